@@ -1,0 +1,75 @@
+"""The `omnieqa` command line."""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+from .errors import OmniEQAError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Question-conditioned viewpoint selection from 360-degree episodes.")
+err = Console(stderr=True)
+
+
+def user_errors(command):
+    """Print a user's error on one line and exit with code 2 instead of a traceback."""
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except (OmniEQAError, ValueError) as exc:
+            err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            raise typer.Exit(code=2) from None
+
+    return wrapper
+
+
+@app.command()
+@user_errors
+def ingest(
+    episode: Path = typer.Argument(..., help="Episode folder: frames in time order, or an OpenEQA episode."),
+    out: Path = typer.Option(Path("runs/ingest"), "--out", "-o", help="Output folder."),
+    face_size: Optional[int] = typer.Option(None, help="Cube face size in px [default: frame width / 4]."),
+    no_rotation: bool = typer.Option(False, "--no-rotation", help="Drop frames turned in place (needs poses)."),
+    interpolation: str = typer.Option("bilinear", help="nearest, bilinear or bicubic."),
+    save_faces: bool = typer.Option(False, "--save-faces", help="Also write every face as a PNG."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+):
+    """Project every frame of an episode to cube faces and write a contact sheet."""
+    from .ingest import ingest as run_ingest
+
+    result = run_ingest(episode, out, face_size=face_size, no_rotation=no_rotation, interpolation=interpolation,
+                        save_faces=save_faces, show_progress=not quiet and sys.stderr.isatty())
+    typer.echo(f"{result.episode}: {result.frames} frames -> {result.views} views of {result.face_size}px "
+               f"in {result.seconds:.2f} s")
+    typer.echo(f"contact sheet: {result.contact_sheet}")
+
+
+@app.command()
+@user_errors
+def project(
+    image: Path = typer.Argument(..., help="An equirectangular (2:1) image."),
+    out: Path = typer.Option(Path("runs/project"), "--out", "-o", help="Output folder."),
+    face_size: Optional[int] = typer.Option(None, help="Cube face size in px [default: image width / 4]."),
+    interpolation: str = typer.Option("bilinear", help="nearest, bilinear or bicubic."),
+):
+    """Write the six cube faces of one panorama as PNG files."""
+    from .episode import Frame
+    from .images import image_size, write_image
+    from .views import frame_faces
+
+    size = face_size or max(1, image_size(image)[0] // 4)
+    faces = frame_faces(Frame(0, image), size, interpolation)
+    for name, pixels in faces.items():
+        typer.echo(write_image(out / f"{image.stem}_{name}.png", pixels))
+
+
+def main() -> None:
+    app()

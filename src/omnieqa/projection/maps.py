@@ -1,0 +1,116 @@
+"""Sampling maps: for every output pixel, the source pixel it samples. Computed once per geometry and cached.
+
+A map is built in float64, stored as float32 (for the torch path) and as OpenCV's fixed-point form (for
+`cv2.remap`, about twice as fast as float maps because remap would otherwise convert them on every call). All
+arrays are read-only so a cached map can be shared safely.
+
+Borders: longitude wraps at the back seam (x is left in [-0.5, W - 0.5] and the remap wraps columns); latitude
+clamps at the poles, done in the map by clamping y to the rows the interpolation kernel may read, since OpenCV's
+wrap mode would otherwise wrap rows too (for bicubic the outermost row is therefore never a kernel centre).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from .geometry import FACE_ANGLES, FACES, camera_rotation, direction_to_equirect, equirect_directions, view_directions
+
+INTERPOLATIONS = {"nearest": cv2.INTER_NEAREST, "bilinear": cv2.INTER_LINEAR, "bicubic": cv2.INTER_CUBIC}
+
+
+@dataclass(frozen=True, eq=False)
+class SamplingMap:
+    """Where each pixel of an (out_h, out_w) output samples a (src_h, src_w) source; x, y are float32."""
+
+    x: np.ndarray
+    y: np.ndarray
+    fixed: tuple[np.ndarray, np.ndarray]
+    src_shape: tuple[int, int]
+    interpolation: str
+    wrap_columns: bool
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.x.shape
+
+    def remap(self, image: np.ndarray) -> np.ndarray:
+        """Sample a uint8 (src_h, src_w, C) image: one `cv2.remap` over all channels."""
+        if image.shape[:2] != self.src_shape:
+            raise ValueError(f"image is {image.shape[1]}x{image.shape[0]} but this map samples a "
+                             f"{self.src_shape[1]}x{self.src_shape[0]} source")
+        border = cv2.BORDER_WRAP if self.wrap_columns else cv2.BORDER_REPLICATE
+        return cv2.remap(image, self.fixed[0], self.fixed[1], INTERPOLATIONS[self.interpolation], borderMode=border)
+
+
+def check_interpolation(interpolation: str) -> str:
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {sorted(INTERPOLATIONS)}, not {interpolation!r}")
+    return interpolation
+
+
+def _readonly(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+def _build(x: np.ndarray, y: np.ndarray, src_shape: tuple[int, int], interpolation: str,
+           wrap_columns: bool) -> SamplingMap:
+    x32 = np.ascontiguousarray(x, dtype=np.float32)
+    y32 = np.ascontiguousarray(y, dtype=np.float32)
+    m1, m2 = cv2.convertMaps(x32, y32, cv2.CV_16SC2, nninterpolation=interpolation == "nearest")
+    return SamplingMap(_readonly(x32), _readonly(y32), (_readonly(m1), _readonly(m2)), src_shape, interpolation,
+                       wrap_columns)
+
+
+def _clamp_rows(y: np.ndarray, height: int, interpolation: str) -> np.ndarray:
+    margin = 1 if interpolation == "bicubic" and height >= 3 else 0
+    return np.clip(y, margin, height - 1 - margin)
+
+
+def _equirect_map(directions: np.ndarray, src_h: int, src_w: int, interpolation: str) -> SamplingMap:
+    x, y = direction_to_equirect(directions, src_h, src_w)
+    return _build(x, _clamp_rows(y, src_h, interpolation), (src_h, src_w), interpolation, wrap_columns=True)
+
+
+@lru_cache(maxsize=32)
+def perspective_map(src_h: int, src_w: int, yaw_deg: float, pitch_deg: float, fov_deg: float, out_h: int,
+                    out_w: int, interpolation: str = "bilinear") -> SamplingMap:
+    """Map of a gnomonic (pinhole) view of an equirectangular source; see `geometry.view_directions`."""
+    check_interpolation(interpolation)
+    directions = view_directions(yaw_deg, pitch_deg, fov_deg, out_h, out_w)
+    return _equirect_map(directions, src_h, src_w, interpolation)
+
+
+@lru_cache(maxsize=16)
+def cubemap_map(src_h: int, src_w: int, face_size: int, interpolation: str = "bilinear") -> SamplingMap:
+    """Map of the six faces stacked top to bottom in FACES order: a (6 * face_size, face_size) output.
+
+    Each face's rows are exactly the 90-degree perspective view of its FACE_ANGLES, so one remap renders all six.
+    """
+    check_interpolation(interpolation)
+    directions = np.concatenate([view_directions(*FACE_ANGLES[f], 90.0, face_size, face_size) for f in FACES])
+    return _equirect_map(directions, src_h, src_w, interpolation)
+
+
+@lru_cache(maxsize=8)
+def cube_to_equirect_map(face_size: int, out_h: int, out_w: int, interpolation: str = "bilinear") -> SamplingMap:
+    """Map of an (out_h, out_w) equirectangular image sampling the six faces stacked as in `cubemap_map`.
+
+    Each pixel samples the face whose camera axis is closest to its direction; coordinates are clamped inside
+    that face, so interpolation never reads a neighbouring face of the stack.
+    """
+    check_interpolation(interpolation)
+    d = equirect_directions(out_h, out_w)
+    rotations = np.stack([camera_rotation(*FACE_ANGLES[f]) for f in FACES])  # (6, 3, 3)
+    local = np.einsum("hwc,fcr->fhwr", d, rotations)  # components along (right, up, forward) of each face
+    face = np.argmax(local[..., 2], axis=0)
+    pick = np.take_along_axis(local, face[None, ..., None], axis=0)[0]
+    a = pick[..., 0] / pick[..., 2]
+    b = pick[..., 1] / pick[..., 2]
+    col = np.clip((a + 1.0) / 2.0 * face_size - 0.5, 0, face_size - 1)
+    row = np.clip((1.0 - b) / 2.0 * face_size - 0.5, 0, face_size - 1) + face * face_size
+    return _build(col, row, (6 * face_size, face_size), interpolation, wrap_columns=False)
