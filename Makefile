@@ -29,7 +29,11 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-bench: $(STAMP)
+$(VENV)/.omnieqa-bench: $(STAMP)
+	@$(PIP) install -e ".[test,bench]" 2>&1 | grep -v "^WARNING: Location" || true
+	@touch $@
+
+bench: $(VENV)/.omnieqa-bench
 	$(PY) benchmarks/projection.py
 
 clean:

@@ -120,25 +120,32 @@ def _check_complete(path: Path, data: np.ndarray, kind: str) -> None:
         declared = int.from_bytes(data[4:8].tobytes(), "little") + 8
         if data.size < declared:
             raise ImageError(path, f"truncated WEBP ({data.size} of {declared} bytes)")
-    if kind == "jpeg" and not _jpeg_has_end(data.tobytes()):
-        raise ImageError(path, f"truncated JPEG ({data.size} bytes, no end-of-image marker after the scan data)")
+    if kind == "jpeg":
+        problem = _jpeg_problem(data.tobytes())
+        if problem:
+            raise ImageError(path, problem)
 
 
-def _jpeg_has_end(buf: bytes) -> bool:
+def _jpeg_problem(buf: bytes) -> str | None:
     # Walk the marker segments to the first scan: APPn segments may hold an EXIF thumbnail with its own markers,
     # and an end-of-image marker cannot occur inside entropy-coded data (0xFF is stuffed there).
     i = 2
     while i + 4 <= len(buf):
         if buf[i] != 0xFF:
-            return False
+            return f"corrupt JPEG (no marker at byte {i} of the headers)"
         marker = buf[i + 1]
         if marker == 0xFF:  # fill byte
             i += 1
             continue
         if marker == 0xDA:
-            return buf.find(b"\xff\xd9", i) != -1
-        i += 2 + int.from_bytes(buf[i + 2:i + 4], "big")
-    return False
+            if buf.find(b"\xff\xd9", i) == -1:
+                return f"truncated JPEG ({len(buf)} bytes, no end-of-image marker after the scan data)"
+            return None
+        length = int.from_bytes(buf[i + 2:i + 4], "big")
+        if length < 2:
+            return f"corrupt JPEG (segment at byte {i} has length {length})"
+        i += 2 + length
+    return f"truncated JPEG ({len(buf)} bytes, ends before the scan data)"
 
 
 def _to_rgb8(path: Path, image: np.ndarray) -> np.ndarray:

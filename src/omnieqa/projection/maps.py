@@ -28,7 +28,7 @@ class SamplingMap:
 
     x: np.ndarray
     y: np.ndarray
-    fixed: tuple[np.ndarray, np.ndarray]
+    fixed: tuple[np.ndarray, np.ndarray | None]
     src_shape: tuple[int, int]
     interpolation: str
     wrap_columns: bool
@@ -61,9 +61,10 @@ def _build(x: np.ndarray, y: np.ndarray, src_shape: tuple[int, int], interpolati
            wrap_columns: bool) -> SamplingMap:
     x32 = np.ascontiguousarray(x, dtype=np.float32)
     y32 = np.ascontiguousarray(y, dtype=np.float32)
+    # For nearest, OpenCV rounds into integer maps and returns no interpolation table (m2 is None).
     m1, m2 = cv2.convertMaps(x32, y32, cv2.CV_16SC2, nninterpolation=interpolation == "nearest")
-    return SamplingMap(_readonly(x32), _readonly(y32), (_readonly(m1), _readonly(m2)), src_shape, interpolation,
-                       wrap_columns)
+    fixed = (_readonly(m1), None if m2 is None else _readonly(m2))
+    return SamplingMap(_readonly(x32), _readonly(y32), fixed, src_shape, interpolation, wrap_columns)
 
 
 def _clamp_rows(y: np.ndarray, height: int, interpolation: str) -> np.ndarray:

@@ -1,0 +1,38 @@
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+REPO = Path(__file__).resolve().parent.parent
+DATA = Path(__file__).resolve().parent / "data"
+SAMPLE_EPISODE = REPO / "examples" / "sample_episode"
+SHARED_PANORAMAS = REPO.parent / "shared" / "data" / "panoramas"
+_SYNTHETIC = ("pytorch360convert_basic", "py360convert_assets_demo")
+
+
+def real_photo_panoramas() -> list[Path]:
+    """The real photo panoramas of shared/ at their original size, or the sample episode's copies without it."""
+    if SHARED_PANORAMAS.is_dir():
+        found = sorted(p for p in SHARED_PANORAMAS.iterdir()
+                       if p.suffix in (".png", ".jpg") and not p.name.startswith(_SYNTHETIC))
+        if found:
+            return found
+    return sorted(SAMPLE_EPISODE.glob("*.jpg"))
+
+
+@pytest.fixture(scope="session")
+def labelled_panorama() -> np.ndarray:
+    from omnieqa.images import read_image
+
+    return read_image(DATA / "labelled_faces_2048x1024.png")
+
+
+@pytest.fixture(scope="session")
+def sample_episode_dir() -> Path:
+    return SAMPLE_EPISODE
