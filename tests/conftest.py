@@ -16,14 +16,20 @@ SHARED_PANORAMAS = REPO.parent / "shared" / "data" / "panoramas"
 _SYNTHETIC = ("pytorch360convert_basic", "py360convert_assets_demo")
 
 
-def real_photo_panoramas() -> list[Path]:
-    """The real photo panoramas of shared/ at their original size, or the sample episode's copies without it."""
+def real_photo_panoramas():
+    """pytest params: the real photo panoramas of ../shared at their original size (CI and developers have
+    ../shared beside the clone; without it these cases are skipped, and the sample episode's copies still run
+    the other tests)."""
     if SHARED_PANORAMAS.is_dir():
         found = sorted(p for p in SHARED_PANORAMAS.iterdir()
                        if p.suffix in (".png", ".jpg") and not p.name.startswith(_SYNTHETIC))
         if found:
-            return found
-    return sorted(SAMPLE_EPISODE.glob("*.jpg"))
+            return [pytest.param(p, id=p.name) for p in found]
+    return [pytest.param(None, marks=pytest.mark.skip(reason=f"{SHARED_PANORAMAS} not found"), id="no-shared")]
+
+
+def sample_photo(name: str = "01_bedroom.jpg") -> Path:
+    return SAMPLE_EPISODE / name
 
 
 @pytest.fixture(scope="session")

@@ -15,7 +15,7 @@ from omnieqa.images import read_image
 from omnieqa.projection import (FACE_ANGLES, FACES, cubemap_map, cubemap_to_equirect, equirect_to_cubemap,
                                 equirect_to_perspective)
 
-from conftest import real_photo_panoramas
+from conftest import real_photo_panoramas, sample_photo
 
 # Face bases written out from DESIGN.md, independently of the package: (right, up, forward) of each face camera.
 BASES = {
@@ -54,7 +54,7 @@ def reference_face(image: np.ndarray, face: str, n: int) -> np.ndarray:
     return top * (1 - fy) + bottom * fy
 
 
-@pytest.fixture(scope="module", params=real_photo_panoramas(), ids=lambda p: p.name)
+@pytest.fixture(scope="module", params=real_photo_panoramas())
 def photo_path(request):
     return request.param
 
@@ -211,7 +211,7 @@ def test_perspective_view_centres_on_its_direction(yaw, pitch, fov):
 
 
 def test_round_trip_psnr_away_from_poles():
-    photo = read_image(real_photo_panoramas()[0])
+    photo = read_image(sample_photo())
     h, w = photo.shape[:2]
     back = cubemap_to_equirect(equirect_to_cubemap(photo, w // 4), h, w)
     band = slice(h // 8, h - h // 8)  # latitudes within 67.5 degrees
@@ -241,8 +241,9 @@ def test_torch_batch_matches_opencv(labelled_panorama):
 
     from omnieqa.projection import project_cubemap_batch
 
-    photo = read_image(real_photo_panoramas()[0])
-    photo = photo if photo.shape == labelled_panorama.shape else __import__("cv2").resize(photo, (2048, 1024))
+    import cv2
+
+    photo = cv2.resize(read_image(sample_photo()), (2048, 1024), interpolation=cv2.INTER_CUBIC)
     frames = np.stack([labelled_panorama, photo])
     for interpolation in ("bilinear", "bicubic"):
         batch = project_cubemap_batch(torch.from_numpy(frames), 512, interpolation)
