@@ -42,3 +42,24 @@ def labelled_panorama() -> np.ndarray:
 @pytest.fixture(scope="session")
 def sample_episode_dir() -> Path:
     return SAMPLE_EPISODE
+
+
+@pytest.fixture(scope="session")
+def tiny_blip2(tmp_path_factory) -> Path:
+    from tiny_models import make_tiny_blip2
+
+    return make_tiny_blip2(tmp_path_factory.mktemp("tiny_blip2"))
+
+
+@pytest.fixture(scope="session")
+def tiny_clip(tmp_path_factory) -> Path:
+    from tiny_models import make_tiny_clip
+
+    return make_tiny_clip(tmp_path_factory.mktemp("tiny_clip"))
+
+
+@pytest.fixture(scope="session")
+def tiny_siglip(tmp_path_factory) -> Path:
+    from tiny_models import make_tiny_siglip
+
+    return make_tiny_siglip(tmp_path_factory.mktemp("tiny_siglip"))

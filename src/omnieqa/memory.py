@@ -1,0 +1,308 @@
+"""Episodic memory: the question-independent features of an episode's candidate views, computed once, kept on disk.
+
+Layout under the cache folder (content-addressed, so frames shared by episodes or re-recorded unchanged are
+encoded once):
+
+    <cache>/<settings key>/settings.json                 model spec, fingerprint, projection settings, keep
+    <cache>/<settings key>/frames/<frame hash>.safetensors one file per frame: its views' features
+    <cache>/<settings key>/episodes/<episode id>.json      the manifest: frames in order with their hashes
+
+The settings key hashes the model's fingerprint (weights and adapter), the projection settings and what is kept;
+a frame's hash is its file content's. So a changed frame re-encodes that frame only, added frames encode only the
+new ones, and a changed model, adapter or face size uses another key, i.e. rebuilds. Every file is written to a
+temporary name and renamed into place, so a killed build leaves no corrupt file and the next build resumes from
+the frames already written. Each frame file carries a checksum of its tensors: a corrupt file is detected when
+read and re-encoded. With keep="embeddings" (a disk budget) the heavy `state_keys` of the model (BLIP-2's vision
+states, about 1.9 MB per view in fp16) are not stored and are recomputed from the frames when a question needs
+them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal, Sequence
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save as save_safetensors
+
+from .episode import Episode, Frame
+from .errors import EpisodeError
+from .models.base import Features, RelevanceModel, Scores, concat_features
+from .progress import progress_bar
+from .projection import FACES
+from .views import CandidateView, auto_face_size, candidate_views, materialize
+
+FORMAT = "omnieqa-memory-1"
+Keep = Literal["all", "embeddings"]
+
+
+@dataclass(frozen=True)
+class ProjectionSettings:
+    """How candidates are made: cube faces (face_size px, None = a quarter of the frame width) or whole frames."""
+
+    candidates: Literal["cube", "frames"] = "cube"
+    face_size: int | None = None
+    interpolation: str = "bilinear"
+
+    def resolved(self, episode: Episode) -> "ProjectionSettings":
+        if self.candidates == "frames":
+            return ProjectionSettings("frames", None, self.interpolation)
+        return ProjectionSettings("cube", self.face_size or auto_face_size(episode), self.interpolation)
+
+
+def default_cache_dir() -> Path:
+    """$OMNIEQA_CACHE, else $XDG_CACHE_HOME/omnieqa, else ~/.cache/omnieqa."""
+    if os.environ.get("OMNIEQA_CACHE"):
+        return Path(os.environ["OMNIEQA_CACHE"])
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "omnieqa"
+
+
+def file_hash(path: Path) -> str:
+    """blake2b-128 of a file's bytes, hex."""
+    h = hashlib.blake2b(digest_size=16)
+    with Path(path).open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _tensor_checksum(tensors: dict[str, torch.Tensor]) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    for key in sorted(tensors):
+        t = tensors[key].detach().cpu().contiguous()
+        h.update(f"{key}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _frame_views(frame: Frame, settings: ProjectionSettings) -> list[CandidateView]:
+    if settings.candidates == "frames":
+        return [CandidateView(frame.index)]
+    return [CandidateView(frame.index, face) for face in FACES]
+
+
+class FrameStore:
+    """The frame files of one settings key: write, check and read per-frame features."""
+
+    def __init__(self, root: Path):
+        self.root = root
+
+    def path(self, frame_hash: str) -> Path:
+        return self.root / "frames" / f"{frame_hash}.safetensors"
+
+    def write(self, frame_hash: str, features: Features, settings_key: str) -> None:
+        tensors = {k: v.contiguous() for k, v in features.items()}
+        metadata = {"format": FORMAT, "settings_key": settings_key, "frame_hash": frame_hash,
+                    "checksum": _tensor_checksum(tensors)}
+        _atomic_write(self.path(frame_hash), save_safetensors(tensors, metadata=metadata))
+
+    def read(self, frame_hash: str, settings_key: str, keys: Sequence[str]) -> Features | None:
+        """The frame's features, or None when the file is missing, unreadable, foreign or fails its checksum."""
+        path = self.path(frame_hash)
+        try:
+            data = path.read_bytes()
+            tensors = load_safetensors(data)
+            metadata = _safetensors_metadata(data)
+        except (FileNotFoundError, SafetensorError, ValueError, OSError, RuntimeError):
+            return None
+        if (metadata.get("format") != FORMAT or metadata.get("settings_key") != settings_key
+                or metadata.get("frame_hash") != frame_hash or set(tensors) != set(keys)
+                or metadata.get("checksum") != _tensor_checksum(tensors)):
+            return None
+        return tensors
+
+    def looks_complete(self, frame_hash: str, settings_key: str) -> bool:
+        """Cheap check at build time (header only): the file exists, parses and belongs to this key."""
+        path = self.path(frame_hash)
+        try:
+            with path.open("rb") as f:
+                n = int.from_bytes(f.read(8), "little")
+                header = json.loads(f.read(n))
+            end = max(v["data_offsets"][1] for k, v in header.items() if k != "__metadata__")
+            meta = header.get("__metadata__", {})
+            return (path.stat().st_size == 8 + n + end and meta.get("settings_key") == settings_key
+                    and meta.get("frame_hash") == frame_hash)
+        except (OSError, ValueError, KeyError, TypeError):
+            return False
+
+
+def _safetensors_metadata(data: bytes) -> dict:
+    n = int.from_bytes(data[:8], "little")
+    return json.loads(data[8:8 + n]).get("__metadata__", {})
+
+
+@dataclass
+class EpisodeMemory:
+    """A built memory: the candidate views of an episode and their stored features."""
+
+    episode: Episode
+    model: RelevanceModel
+    settings: ProjectionSettings
+    keep: Keep
+    key: str
+    root: Path
+    views: list[CandidateView]
+    frame_hashes: list[str]
+
+    def __post_init__(self):
+        self._features: Features | None = None
+        self._prepared: Features | None = None
+
+    @property
+    def view_ids(self) -> list[str]:
+        return [v.id for v in self.views]
+
+    @property
+    def stored_keys(self) -> tuple[str, ...]:
+        return _stored_keys(self.model, self.keep)
+
+    def features(self) -> Features:
+        """All stored features, concatenated in view order (read once, checksums verified; a corrupt frame file
+        is re-encoded)."""
+        if self._features is None:
+            store = FrameStore(self.root)
+            parts = []
+            for frame, frame_hash in zip(self.episode.frames, self.frame_hashes):
+                part = store.read(frame_hash, self.key, self.stored_keys)
+                if part is None:
+                    part = _encode_frames(self.model, self.episode, [frame], self.settings, self.stored_keys)[0]
+                    store.write(frame_hash, part, self.key)
+                parts.append(part)
+            self._features = concat_features(parts)
+        return self._features
+
+    def embeddings(self) -> np.ndarray:
+        """(N, D) L2-normalised view embeddings."""
+        return self.model.embed(self.features())
+
+    def scoring_features(self) -> Features:
+        """Features for `score`, placed on the model's device; state keys recomputed if the disk budget dropped
+        them. Kept for the life of this object, so every later question costs only the question-dependent part."""
+        if self._prepared is None:
+            features = dict(self.features())
+            missing = tuple(k for k in self.model.state_keys if k not in features)
+            if missing:
+                parts = [part for chunk in _batched_frames(self.episode.frames, 8)
+                         for part in _encode_frames(self.model, self.episode, chunk, self.settings, missing)]
+                features.update(concat_features(parts))
+            self._prepared = self.model.prepare(features)
+        return self._prepared
+
+    def score(self, questions: str | Sequence[str]) -> Scores:
+        """(Q, N) relevance of every candidate view to each question."""
+        questions = [questions] if isinstance(questions, str) else list(questions)
+        return self.model.score(self.scoring_features(), questions)
+
+    def disk_bytes(self) -> int:
+        store = FrameStore(self.root)
+        return sum(store.path(h).stat().st_size for h in set(self.frame_hashes))
+
+
+def _stored_keys(model: RelevanceModel, keep: Keep) -> tuple[str, ...]:
+    keys = tuple(model.feature_keys)
+    return keys if keep == "all" else tuple(k for k in keys if k not in model.state_keys)
+
+
+def _batched_frames(frames: Sequence[Frame], size: int):
+    for start in range(0, len(frames), size):
+        yield list(frames[start:start + size])
+
+
+def _encode_frames(model: RelevanceModel, episode: Episode, frames: Sequence[Frame], settings: ProjectionSettings,
+                   keys: Sequence[str]) -> list[Features]:
+    """Encode the views of `frames` in one batch; split back per frame, keeping the features named by `keys`."""
+    views = [v for f in frames for v in _frame_views(f, settings)]
+    encoded = model.encode(materialize(episode, views, settings.face_size or 0, settings.interpolation))
+    per_frame = len(views) // len(frames)
+    return [{k: encoded[k][i * per_frame:(i + 1) * per_frame].clone() for k in keys} for i in range(len(frames))]
+
+
+def settings_key(model: RelevanceModel, settings: ProjectionSettings, keep: Keep) -> str:
+    payload = {"format": FORMAT, "model": model.spec.split(":", 1)[0], "fingerprint": model.fingerprint,
+               "projection": asdict(settings), "keep": keep}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _stat_key(path: Path) -> str:
+    stat = path.stat()
+    return f"{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
+
+
+def _known_hashes(manifest_path: Path, key: str) -> dict[str, str]:
+    """Content hashes recorded by an earlier build, by (path, size, mtime): they spare re-reading unchanged
+    frames. A manifest that is unreadable or of other settings is ignored, so everything is hashed anew."""
+    try:
+        manifest = json.loads(manifest_path.read_text())
+        if manifest.get("format") != FORMAT or manifest.get("settings_key") != key:
+            return {}
+        return {f["stat"]: f["hash"] for f in manifest["frames"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
+def _episode_id(episode: Episode) -> str:
+    where = hashlib.sha256(str(episode.root.resolve()).encode()).hexdigest()[:8]
+    return f"{episode.name}-{where}"
+
+
+def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path | None = None,
+                 settings: ProjectionSettings = ProjectionSettings(), keep: Keep = "all", batch_frames: int = 8,
+                 show_progress: bool = True) -> EpisodeMemory:
+    """Build (or update, or simply open) the memory of an episode; see the module docstring.
+
+    Frames are decoded, projected and encoded `batch_frames` at a time and written as they are done, so peak RAM
+    does not grow with the episode and a killed build resumes where it stopped.
+    """
+    if keep not in ("all", "embeddings"):
+        raise ValueError(f"keep must be 'all' or 'embeddings', not {keep!r}")
+    settings = settings.resolved(episode)
+    if settings.candidates == "cube" and episode.kind != "equirect":
+        raise EpisodeError(episode.root, "frames are perspective; cube-face candidates need equirectangular "
+                                         "frames (use candidates='frames')")
+    key = settings_key(model, settings, keep)
+    root = Path(cache_dir or default_cache_dir()) / key
+    store = FrameStore(root)
+    _atomic_write(root / "settings.json", json.dumps(
+        {"format": FORMAT, "model": model.spec, "fingerprint": model.fingerprint, "projection": asdict(settings),
+         "keep": keep, "stored_keys": list(_stored_keys(model, keep))}, indent=2).encode())
+    manifest_path = root / "episodes" / f"{_episode_id(episode)}.json"
+    known = _known_hashes(manifest_path, key)
+    hashes = [known.get(_stat_key(f.path)) or file_hash(f.path)
+              for f in progress_bar(episode.frames, len(episode), "hashing frames", enabled=show_progress)]
+    todo = [(f, h) for f, h in zip(episode.frames, hashes) if not store.looks_complete(h, key)]
+    unique = list({h: f for f, h in todo}.items())  # identical frames are encoded once
+    chunks = list(_batched_frames([f for _, f in unique], batch_frames))
+    hash_of = {id(f): h for h, f in unique}
+    for chunk in progress_bar(chunks, len(chunks), f"encoding {len(unique)} frames ({model.spec})",
+                              enabled=show_progress and bool(chunks)):
+        for frame, features in zip(chunk, _encode_frames(model, episode, chunk, settings, _stored_keys(model, keep))):
+            store.write(hash_of[id(frame)], features, key)
+    views = candidate_views(episode, settings.candidates)
+    manifest = {"format": FORMAT, "settings_key": key, "episode": episode.name, "root": str(episode.root),
+                "frames": [{"index": f.index, "path": str(f.path), "stat": _stat_key(f.path), "hash": h}
+                           for f, h in zip(episode.frames, hashes)],
+                "views": [v.id for v in views]}
+    _atomic_write(manifest_path, json.dumps(manifest, indent=1).encode())
+    return EpisodeMemory(episode, model, settings, keep, key, root, views, hashes)

@@ -1,0 +1,92 @@
+"""The relevance-model protocol, split at the line the whole design rests on.
+
+- `encode(views)`: everything that does not depend on the question (preprocessing, the vision encoder, the view
+  embedding), batched, on the model's device. Returns `Features`: named CPU tensors whose first dimension is the
+  view, so an episode's features can be stored per frame and concatenated again.
+- `score(features, questions)`: the question-dependent part, batched over all candidates and questions.
+- `embed(features)`: L2-normalised view embeddings for the diversity constraint.
+
+`state_keys` names the heavy features that `score` needs but that can be recomputed from the views (BLIP-2's
+vision states); a memory with a disk budget keeps only `embedding_key` and re-encodes on demand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, Sequence, runtime_checkable
+
+import numpy as np
+import torch
+
+Features = dict[str, torch.Tensor]
+
+
+@dataclass(frozen=True)
+class Scores:
+    """Relevance of N views to Q questions: `score` (Q, N), the raw score (BLIP-2: l_match - l_mismatch; CLIP and
+    SigLIP: cosine similarity; lite: expected label similarity), and `probability` (Q, N), the model's match
+    probability, or None for models that have none (CLIP, lite), where thresholds apply to `score`."""
+
+    score: np.ndarray
+    probability: np.ndarray | None
+
+    def relevance(self, on: str = "probability") -> np.ndarray:
+        """The values a threshold such as gamma applies to: the probability when the model has one, or `score`."""
+        if on == "probability" and self.probability is not None:
+            return self.probability
+        if on not in ("probability", "score"):
+            raise ValueError(f"relevance is thresholded on 'probability' or 'score', not {on!r}")
+        return self.score
+
+    def __getitem__(self, q: int) -> "Scores":
+        """The scores of question q as a (1, N) Scores."""
+        return Scores(self.score[q:q + 1], None if self.probability is None else self.probability[q:q + 1])
+
+
+@runtime_checkable
+class RelevanceModel(Protocol):
+    spec: str
+    feature_keys: tuple[str, ...]  # what encode returns
+    state_keys: tuple[str, ...]    # the heavy, recomputable part of it
+    embedding_key: str
+    has_probability: bool
+
+    @property
+    def fingerprint(self) -> str:
+        """Identifies the weights (and adapter): part of every memory key."""
+
+    def encode(self, views: Sequence[np.ndarray]) -> Features:
+        """Question-independent features of uint8 (H, W, 3) RGB views."""
+
+    def prepare(self, features: Features) -> Features:
+        """Features placed for repeated scoring (e.g. on the GPU)."""
+
+    def score(self, features: Features, questions: Sequence[str]) -> Scores:
+        """(Q, N) relevance of every view to every question."""
+
+    def embed(self, features: Features) -> np.ndarray:
+        """(N, D) float32 L2-normalised view embeddings."""
+
+
+def concat_features(parts: Sequence[Features]) -> Features:
+    """Concatenate per-chunk features along the view dimension."""
+    if not parts:
+        raise ValueError("no features to concatenate")
+    return {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
+
+
+def l2_normalise(x: torch.Tensor) -> torch.Tensor:
+    return torch.nn.functional.normalize(x.float(), dim=-1)
+
+
+def batches(n: int, size: int):
+    """Slices covering range(n) in chunks of `size`."""
+    for start in range(0, n, size):
+        yield slice(start, min(n, start + size))
+
+
+def pick_device(device: str | torch.device | None) -> torch.device:
+    """The requested device, or CUDA when available, else CPU."""
+    if device is not None:
+        return torch.device(device)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")

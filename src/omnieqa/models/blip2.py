@@ -1,0 +1,144 @@
+"""BLIP-2 image-text matching (ITM) relevance on transformers' `Blip2ForImageTextRetrieval`, as in LAVIS.
+
+Split so the vision encoder runs once per view:
+- `encode`: pixels -> ViT-g vision states (N, 677, 1408) at 364 px, kept in fp16 on a GPU; plus the view embedding,
+  the mean of the 32 query outputs of an image-only Q-Former pass (N, 768), as the paper's diversity embedding;
+- `score`: per question only the Q-Former (fp32, as transformers keeps it) and the ITM head run over the kept
+  states, in chunks of views. ITM logits are the mean of the ITM head over the 32 query outputs; the score is
+  l_match - l_mismatch and the probability softmax(l)[match].
+
+Text follows LAVIS's caption processor: lower case, `.!"()*#:;~` replaced by spaces, white space collapsed,
+at most 50 words, at most 32 tokens. The question is tokenised without the `<image>` query placeholders and the
+32 query positions are prepended here, so the model's `image_token_index` slicing (which silently drops the first
+32 text tokens when a checkpoint sets it but the text has no placeholders) never applies.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .base import Features, Scores, batches, l2_normalise, pick_device
+from .hub import fingerprint_of, load_pretrained
+from .preprocess import ImageTransform
+
+DEFAULT_CHECKPOINT = "Salesforce/blip2-itm-vit-g-coco"
+MAX_TEXT_TOKENS = 32
+MAX_WORDS = 50
+_STRIP = re.compile(r"([.!\"()*#:;~])")
+
+
+def lavis_text(question: str) -> str:
+    """LAVIS `BlipCaptionProcessor.pre_caption`."""
+    text = _STRIP.sub(" ", question.lower())
+    text = re.sub(r"\s{2,}", " ", text).rstrip("\n").strip(" ")
+    words = text.split(" ")
+    return " ".join(words[:MAX_WORDS]) if len(words) > MAX_WORDS else text
+
+
+class Blip2Relevance:
+    """Relevance model `blip2:<hub id or folder>[+<LoRA adapter folder>]`."""
+
+    feature_keys = ("vision", "embedding")
+    state_keys = ("vision",)
+    embedding_key = "embedding"
+    has_probability = True
+
+    def __init__(self, source: str = DEFAULT_CHECKPOINT, adapter: str | None = None, device=None,
+                 dtype: torch.dtype | None = None, encode_batch: int | None = None, score_batch: int | None = None):
+        from transformers import AutoImageProcessor, AutoTokenizer, Blip2ForImageTextRetrieval
+
+        self.device = pick_device(device)
+        on_gpu = self.device.type == "cuda"
+        # fp16 vision on a GPU as LAVIS runs it; transformers keeps the Q-Former and query tokens in fp32.
+        self.dtype = dtype or (torch.float16 if on_gpu else torch.float32)
+        self.source, self.adapter = source, adapter
+        self.spec = f"blip2:{source}" + (f"+{adapter}" if adapter else "")
+        model = load_pretrained(Blip2ForImageTextRetrieval, source, dtype=self.dtype)
+        if adapter:
+            from peft import PeftModel
+
+            if not Path(adapter).is_dir():
+                raise FileNotFoundError(f"LoRA adapter folder not found: {adapter}")
+            # LoRA layers are injected in place; the base model's submodules then run the adapted Q-Former.
+            model = PeftModel.from_pretrained(model, adapter).get_base_model()
+        self.model = model.to(self.device).eval()
+        self.tokenizer = load_pretrained(AutoTokenizer, source)
+        self.transform = ImageTransform.from_processor(load_pretrained(AutoImageProcessor, source))
+        self.num_query = self.model.config.num_query_tokens
+        self.encode_batch = encode_batch or (64 if on_gpu else 16)
+        self.score_batch = score_batch or (256 if on_gpu else 64)
+        self._fingerprint = fingerprint_of(source, adapter)
+
+    @property
+    def fingerprint(self) -> str:
+        return self._fingerprint
+
+    @property
+    def qformer_dtype(self) -> torch.dtype:
+        return self.model.query_tokens.dtype
+
+    @torch.inference_mode()
+    def encode(self, views: Sequence[np.ndarray]) -> Features:
+        """{"vision": (N, S, Dv) in the vision dtype, "embedding": (N, Dq) float32}, on CPU."""
+        states, embeddings = [], []
+        for chunk in batches(len(views), self.encode_batch):
+            pixels = self.transform(views[chunk], self.device, self.dtype)
+            vision = self.model.vision_model(pixel_values=pixels).last_hidden_state
+            embeddings.append(self._query_outputs(vision).mean(dim=1).float().cpu())
+            states.append(vision.cpu())
+        return {"vision": torch.cat(states), "embedding": torch.cat(embeddings)}
+
+    def _query_outputs(self, vision: torch.Tensor) -> torch.Tensor:
+        n = vision.shape[0]
+        vision = vision.to(self.qformer_dtype)
+        return self.model.qformer(query_embeds=self.model.query_tokens.expand(n, -1, -1),
+                                  encoder_hidden_states=vision,
+                                  encoder_attention_mask=torch.ones(vision.shape[:-1], dtype=torch.long,
+                                                                    device=vision.device)).last_hidden_state
+
+    def tokenize(self, questions: Sequence[str]) -> dict[str, torch.Tensor]:
+        return self.tokenizer([lavis_text(q) for q in questions], padding="longest", truncation=True,
+                              max_length=MAX_TEXT_TOKENS, return_tensors="pt", return_token_type_ids=False)
+
+    def itm_logits(self, vision: torch.Tensor, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
+        """(N, 2) ITM logits of N (vision states, text) pairs; text (N, L) or (1, L) broadcast over the views."""
+        n = vision.shape[0]
+        vision = vision.to(self.device, self.qformer_dtype)
+        input_ids = input_ids.to(self.device).expand(n, -1)
+        attention_mask = attention_mask.to(self.device).expand(n, -1)
+        queries = self.model.query_tokens.expand(n, -1, -1)
+        embeds = self.model.embeddings(input_ids=input_ids, query_embeds=queries)
+        mask = torch.cat([torch.ones(n, self.num_query, dtype=attention_mask.dtype, device=self.device),
+                          attention_mask], dim=1)
+        hidden = self.model.qformer(query_embeds=embeds, query_length=self.num_query, attention_mask=mask,
+                                    encoder_hidden_states=vision,
+                                    encoder_attention_mask=torch.ones(vision.shape[:-1], dtype=torch.long,
+                                                                      device=self.device)).last_hidden_state
+        head = self.model.itm_head
+        return head(hidden[:, :self.num_query].to(head.weight.dtype)).mean(dim=1).float()
+
+    def prepare(self, features: Features) -> Features:
+        """Features placed for repeated scoring: vision states on the model's device."""
+        return {**features, "vision": features["vision"].to(self.device)}
+
+    @torch.inference_mode()
+    def score(self, features: Features, questions: Sequence[str]) -> Scores:
+        vision = features["vision"]
+        tokens = self.tokenize(questions)
+        logits = torch.empty(len(questions), vision.shape[0], 2)
+        for q in range(len(questions)):
+            ids = tokens["input_ids"][q:q + 1, : int(tokens["attention_mask"][q].sum())]
+            mask = torch.ones_like(ids)
+            for chunk in batches(vision.shape[0], self.score_batch):
+                logits[q, chunk] = self.itm_logits(vision[chunk], ids, mask).cpu()
+        score = (logits[..., 1] - logits[..., 0]).numpy()
+        probability = logits.softmax(dim=-1)[..., 1].numpy()
+        return Scores(score=score, probability=probability)
+
+    def embed(self, features: Features) -> np.ndarray:
+        return l2_normalise(features["embedding"]).numpy()

@@ -1,0 +1,174 @@
+"""The episodic memory: built once, served from disk, updated minimally, rebuilt when it must be, never stale."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from omnieqa.episode import load_episode
+from omnieqa.images import read_image, write_image
+from omnieqa.memory import FrameStore, ProjectionSettings, build_memory
+from omnieqa.models import load_model
+from omnieqa.views import candidate_views, materialize
+
+QUESTIONS = ["where is the bed", "is there a tv in the room"]
+SMALL = ProjectionSettings(face_size=48)
+
+
+class CountingModel:
+    """Wraps a relevance model, counting encoded views; can fail after a number of views (a killed build)."""
+
+    def __init__(self, model, fail_after: int | None = None):
+        self.inner, self.fail_after, self.encoded = model, fail_after, 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def encode(self, views):
+        if self.fail_after is not None and self.encoded + len(views) > self.fail_after:
+            raise KeyboardInterrupt("simulated kill")
+        self.encoded += len(views)
+        return self.inner.encode(views)
+
+
+@pytest.fixture(scope="module")
+def blip2(tiny_blip2):
+    return load_model(f"blip2:{tiny_blip2}", device="cpu")
+
+
+@pytest.fixture
+def episode_dir(sample_episode_dir, tmp_path):
+    return shutil.copytree(sample_episode_dir, tmp_path / "episode")
+
+
+def _direct_scores(model, episode, settings):
+    """Scores computed with no memory at all: materialise every view, encode, score."""
+    views = materialize(episode, candidate_views(episode), settings.face_size)
+    return model.score(model.encode(views), QUESTIONS)
+
+
+def test_memory_scores_equal_scoring_without_memory(blip2, episode_dir, tmp_path):
+    episode = load_episode(episode_dir)
+    memory = build_memory(episode, blip2, tmp_path / "cache", SMALL, show_progress=False)
+    assert memory.view_ids[:2] == ["000000/front", "000000/right"] and len(memory.views) == 30
+    reference = _direct_scores(blip2, episode, SMALL)
+    reopened = build_memory(episode, CountingModel(blip2), tmp_path / "cache", SMALL, show_progress=False)
+    got = reopened.score(QUESTIONS)
+    np.testing.assert_allclose(got.score, reference.score, atol=1e-6)
+    np.testing.assert_allclose(got.probability, reference.probability, atol=1e-6)
+    assert reopened.model.encoded == 0, "a complete memory must not encode anything"
+    emb = reopened.embeddings()
+    assert emb.shape == (30, 32)
+    np.testing.assert_allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-6)
+
+
+def test_changed_and_added_frames_encode_only_themselves(blip2, episode_dir, tmp_path):
+    cache = tmp_path / "cache"
+    build_memory(load_episode(episode_dir), blip2, cache, SMALL, show_progress=False)
+    image = read_image(episode_dir / "02_bedroom_suite.jpg")
+    write_image(episode_dir / "02_bedroom_suite.jpg", np.ascontiguousarray(image[:, ::-1]))  # a changed frame
+    counting = CountingModel(blip2)
+    memory = build_memory(load_episode(episode_dir), counting, cache, SMALL, show_progress=False)
+    assert counting.encoded == 6
+    np.testing.assert_allclose(memory.score(QUESTIONS).score,
+                               _direct_scores(blip2, memory.episode, SMALL).score, atol=1e-6)
+    shutil.copy(episode_dir / "01_bedroom.jpg", episode_dir / "05_more.jpg")  # an added (duplicate) frame
+    write_image(episode_dir / "06_new.png", image)
+    counting = CountingModel(blip2)
+    memory = build_memory(load_episode(episode_dir), counting, cache, SMALL, show_progress=False)
+    assert counting.encoded == 6, "the copy shares its content hash; only the new frame encodes"
+    assert len(memory.views) == 42
+
+
+@pytest.mark.parametrize("change", ["face size", "adapter", "model", "keep"])
+def test_other_settings_rebuild(blip2, tiny_blip2, tiny_clip, episode_dir, tmp_path, change):
+    cache = tmp_path / "cache"
+    episode = load_episode(episode_dir)
+    first = build_memory(episode, blip2, cache, SMALL, show_progress=False)
+    model, settings, keep = blip2, SMALL, "all"
+    if change == "face size":
+        settings = ProjectionSettings(face_size=40)
+    elif change == "adapter":
+        from peft import get_peft_model
+        from transformers import Blip2ForImageTextRetrieval
+
+        from omnieqa.training.lora import lora_config
+
+        adapter = tmp_path / "adapter"
+        get_peft_model(Blip2ForImageTextRetrieval.from_pretrained(tiny_blip2), lora_config()).save_pretrained(adapter)
+        model = load_model(f"blip2:{tiny_blip2}+{adapter}", device="cpu")
+    elif change == "model":
+        model = load_model(f"clip:{tiny_clip}", device="cpu")
+    else:
+        keep = "embeddings"
+    counting = CountingModel(model)
+    second = build_memory(episode, counting, cache, settings, keep=keep, show_progress=False)
+    assert second.key != first.key and counting.encoded == 30
+
+
+def test_killed_build_resumes_and_equals_uninterrupted(blip2, episode_dir, tmp_path):
+    episode = load_episode(episode_dir)
+    dying = CountingModel(blip2, fail_after=12)
+    with pytest.raises(KeyboardInterrupt):
+        build_memory(episode, dying, tmp_path / "cache", SMALL, batch_frames=1, show_progress=False)
+    frames_dir = next((tmp_path / "cache").glob("*/frames"))
+    assert len(list(frames_dir.glob("*.safetensors"))) == 2
+    assert not list(frames_dir.glob(".*tmp")), "no partial files are left"
+    resumed_model = CountingModel(blip2)
+    resumed = build_memory(episode, resumed_model, tmp_path / "cache", SMALL, show_progress=False)
+    assert resumed_model.encoded == 18
+    clean = build_memory(episode, blip2, tmp_path / "clean", SMALL, show_progress=False)
+    for key in ("vision", "embedding"):
+        torch.testing.assert_close(resumed.features()[key], clean.features()[key], rtol=0, atol=0)
+
+
+def test_corrupt_manifest_and_tensor_files_are_rebuilt(blip2, episode_dir, tmp_path):
+    cache = tmp_path / "cache"
+    episode = load_episode(episode_dir)
+    memory = build_memory(episode, blip2, cache, SMALL, show_progress=False)
+    reference = memory.score(QUESTIONS).score
+    manifest = next((cache / memory.key / "episodes").glob("*.json"))
+    manifest.write_text("{ not json")
+    store = FrameStore(cache / memory.key)
+    flipped = store.path(memory.frame_hashes[1])
+    data = bytearray(flipped.read_bytes())
+    data[-100] ^= 0xFF  # a flipped bit in the tensor data: only the checksum can tell
+    flipped.write_bytes(bytes(data))
+    truncated = store.path(memory.frame_hashes[3])
+    truncated.write_bytes(truncated.read_bytes()[:1000])
+    counting = CountingModel(blip2)
+    again = build_memory(episode, counting, cache, SMALL, show_progress=False)
+    assert counting.encoded == 6, "the truncated file is caught at build time"
+    np.testing.assert_allclose(again.score(QUESTIONS).score, reference, atol=1e-6)
+    assert counting.encoded == 12, "the bit flip is caught by the checksum when read, and re-encoded"
+    assert json.loads(manifest.read_text())["frames"][0]["hash"] == memory.frame_hashes[0]
+
+
+def test_disk_budget_keeps_embeddings_and_recomputes_states(blip2, episode_dir, tmp_path):
+    episode = load_episode(episode_dir)
+    full = build_memory(episode, blip2, tmp_path / "cache", SMALL, show_progress=False)
+    lean = build_memory(episode, blip2, tmp_path / "cache", SMALL, keep="embeddings", show_progress=False)
+    assert set(lean.features()) == {"embedding"}
+    assert lean.disk_bytes() < full.disk_bytes() / 2
+    np.testing.assert_allclose(lean.score(QUESTIONS).score, full.score(QUESTIONS).score, atol=1e-6)
+    np.testing.assert_allclose(lean.embeddings(), full.embeddings(), atol=1e-7)
+
+
+def test_perspective_frames_as_candidates(blip2, tmp_path):
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        write_image(tmp_path / "ep" / f"{i}.png", rng.integers(0, 256, (45, 80, 3), dtype=np.uint8))
+    episode = load_episode(tmp_path / "ep")
+    memory = build_memory(episode, blip2, tmp_path / "cache", ProjectionSettings("frames"), show_progress=False)
+    assert memory.view_ids == ["000000", "000001", "000002"]
+    views = materialize(episode, memory.views, 0)
+    np.testing.assert_allclose(memory.score(QUESTIONS).score, blip2.score(blip2.encode(views), QUESTIONS).score,
+                               atol=1e-6)
+    from omnieqa.errors import EpisodeError
+
+    with pytest.raises(EpisodeError, match="perspective"):
+        build_memory(episode, blip2, tmp_path / "cache", ProjectionSettings("cube"), show_progress=False)
