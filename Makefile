@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml | $(PY)
 	@$(PY) -c "import omnieqa, torch, cv2, py360convert" && touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/omnieqa ingest examples/sample_episode --out $(DEMO_OUT)
+	$(VENV)/bin/omnieqa ingest examples/sample_episode --out $(DEMO_OUT) --model lite --cache runs/cache
 
 test: $(STAMP)
 	$(PY) -m pytest -q

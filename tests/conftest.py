@@ -46,20 +46,20 @@ def sample_episode_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_blip2(tmp_path_factory) -> Path:
-    from tiny_models import make_tiny_blip2
+    from omnieqa.testing import make_tiny_blip2
 
     return make_tiny_blip2(tmp_path_factory.mktemp("tiny_blip2"))
 
 
 @pytest.fixture(scope="session")
 def tiny_clip(tmp_path_factory) -> Path:
-    from tiny_models import make_tiny_clip
+    from omnieqa.testing import make_tiny_clip
 
     return make_tiny_clip(tmp_path_factory.mktemp("tiny_clip"))
 
 
 @pytest.fixture(scope="session")
 def tiny_siglip(tmp_path_factory) -> Path:
-    from tiny_models import make_tiny_siglip
+    from omnieqa.testing import make_tiny_siglip
 
     return make_tiny_siglip(tmp_path_factory.mktemp("tiny_siglip"))

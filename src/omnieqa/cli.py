@@ -17,6 +17,14 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 err = Console(stderr=True)
 
 
+@app.callback()
+def _quiet_libraries() -> None:
+    # transformers draws its own bar for every checkpoint it loads; ours already say what is happening.
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.disable_progress_bar()
+
+
 def user_errors(command):
     """Print a user's error on one line and exit with code 2 instead of a traceback."""
 
@@ -40,15 +48,25 @@ def ingest(
     no_rotation: bool = typer.Option(False, "--no-rotation", help="Drop frames turned in place (needs poses)."),
     interpolation: str = typer.Option("bilinear", help="nearest, bilinear or bicubic."),
     save_faces: bool = typer.Option(False, "--save-faces", help="Also write every face as a PNG."),
+    model: Optional[str] = typer.Option(None, "--model", "-m", help="Relevance model spec (blip2:<id or folder>"
+                                        "[+<adapter>], clip:..., siglip:..., lite): build the episode's memory."),
+    cache: Optional[Path] = typer.Option(None, "--cache", help="Memory cache folder [default: $OMNIEQA_CACHE or "
+                                         "~/.cache/omnieqa]."),
+    keep: str = typer.Option("all", help="all, or embeddings: a disk budget that recomputes vision states on "
+                                         "demand."),
+    device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when available]."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ):
-    """Project every frame of an episode to cube faces and write a contact sheet."""
+    """Project every frame of an episode to cube faces, build its memory with --model, write a contact sheet."""
     from .ingest import ingest as run_ingest
 
     result = run_ingest(episode, out, face_size=face_size, no_rotation=no_rotation, interpolation=interpolation,
-                        save_faces=save_faces, show_progress=not quiet and sys.stderr.isatty())
+                        save_faces=save_faces, show_progress=not quiet and sys.stderr.isatty(), model=model,
+                        cache_dir=cache, keep=keep, device=device)
     typer.echo(f"{result.episode}: {result.frames} frames -> {result.views} views of {result.face_size}px "
                f"in {result.seconds:.2f} s")
+    if result.memory:
+        typer.echo(f"memory: {result.memory} ({result.memory_bytes / 1e6:.1f} MB)")
     typer.echo(f"contact sheet: {result.contact_sheet}")
 
 

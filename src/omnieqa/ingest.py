@@ -1,16 +1,17 @@
-"""Ingest: project every frame of an episode to cube faces and write what a person can look at.
+"""Ingest: build an episode's memory (with a relevance model) and write what a person can look at.
 
-Writes into the output folder:
-- `contact_sheet.png`: each frame with its six faces (at most `sheet_rows` frames, evenly spaced in time);
+With a model, every frame is projected and encoded once into the episodic memory (`omnieqa.memory`). Writes into
+the output folder:
+- `contact_sheet.png`: frames with their six faces (at most `sheet_rows` frames, evenly spaced in time);
 - `faces/NNNNNN_<face>.png` when `save_faces` is set;
-- `ingest.json`: the episode, settings, counts, the view ids and the seconds spent.
+- `ingest.json`: the episode, settings, counts, the view ids, the memory's key and size, and the seconds spent.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,8 @@ class IngestResult:
     seconds: float
     out: Path
     contact_sheet: Path
+    memory: Path | None = None
+    memory_bytes: int = 0
 
 
 def sheet_frames(n: int, rows: int) -> set[int]:
@@ -41,8 +44,10 @@ def sheet_frames(n: int, rows: int) -> set[int]:
 
 def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None = None, no_rotation: bool = False,
            interpolation: str = "bilinear", save_faces: bool = False, sheet_rows: int = 24,
-           show_progress: bool = True) -> IngestResult:
-    """Project all frames of an equirectangular episode; see the module docstring for what is written."""
+           show_progress: bool = True, model=None, cache_dir: str | Path | None = None, keep: str = "all",
+           device: str | None = None) -> IngestResult:
+    """Ingest an equirectangular episode; see the module docstring. `model`: a spec string or a RelevanceModel
+    (None: project only)."""
     if not isinstance(episode, Episode):
         episode = load_episode(episode)
     if episode.kind != "equirect":
@@ -53,25 +58,36 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
     face_size = face_size or auto_face_size(episode)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    shown = sheet_frames(len(episode), sheet_rows)
-    rows = []
     start = time.perf_counter()
-    faces_iter = iter_episode_faces(episode, face_size, interpolation)
-    for position, (frame, image, faces) in enumerate(progress_bar(faces_iter, total=len(episode),
-                                                                  description="projecting frames",
-                                                                  enabled=show_progress)):
+    memory = None
+    if model is not None:
+        from .memory import ProjectionSettings, build_memory
+        from .models import load_model
+
+        relevance = load_model(model, device=device) if isinstance(model, str) else model
+        memory = build_memory(episode, relevance, cache_dir, ProjectionSettings("cube", face_size, interpolation),
+                              keep=keep, show_progress=show_progress)
+    shown = sheet_frames(len(episode), sheet_rows)
+    wanted = episode.frames if save_faces else [f for i, f in enumerate(episode.frames) if i in shown]
+    rows = []
+    faces_iter = iter_episode_faces(replace(episode, frames=tuple(wanted)), face_size, interpolation)
+    positions = {f.index: i for i, f in enumerate(episode.frames)}
+    for frame, image, faces in progress_bar(faces_iter, total=len(wanted), description="projecting frames",
+                                            enabled=show_progress):
         if save_faces:
             for name, pixels in faces.items():
                 write_image(out / "faces" / f"{frame.index:06d}_{name}.png", pixels)
-        if position in shown:
+        if positions[frame.index] in shown:
             rows.append(contact_sheet_row(f"{frame.index:06d} {frame.path.name}"[:38], image, faces))
     seconds = time.perf_counter() - start
     title = f"{episode.name}: {len(rows)} of {len(episode)} frames, {face_size}px faces"
     sheet = write_image(out / "contact_sheet.png", assemble_sheet(rows, title))
     views = candidate_views(episode, "cube")
-    result = IngestResult(episode.name, len(episode), len(views), face_size, round(seconds, 3), out, sheet)
+    result = IngestResult(episode.name, len(episode), len(views), face_size, round(seconds, 3), out, sheet,
+                          memory.root if memory else None, memory.disk_bytes() if memory else 0)
     summary = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(result).items()}
     summary.update(root=str(episode.root), interpolation=interpolation, no_rotation=no_rotation,
-                   view_ids=[v.id for v in views])
+                   model=memory.model.spec if memory else None, memory_key=memory.key if memory else None,
+                   keep=keep if memory else None, view_ids=[v.id for v in views])
     (out / "ingest.json").write_text(json.dumps(summary, indent=2) + "\n")
     return result

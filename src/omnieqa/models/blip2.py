@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from .base import Features, Scores, batches, l2_normalise, pick_device
-from .hub import fingerprint_of, load_pretrained
+from .hub import ModelLoadError, fingerprint_of, load_pretrained
 from .preprocess import ImageTransform
 
 DEFAULT_CHECKPOINT = "Salesforce/blip2-itm-vit-g-coco"
@@ -38,6 +38,34 @@ def lavis_text(question: str) -> str:
     text = re.sub(r"\s{2,}", " ", text).rstrip("\n").strip(" ")
     words = text.split(" ")
     return " ".join(words[:MAX_WORDS]) if len(words) > MAX_WORDS else text
+
+
+def query_outputs(model, vision: torch.Tensor) -> torch.Tensor:
+    """(N, 32, Dq) outputs of an image-only Q-Former pass over kept vision states (N, S, Dv)."""
+    dtype = model.query_tokens.dtype
+    vision = vision.to(dtype)
+    return model.qformer(query_embeds=model.query_tokens.expand(vision.shape[0], -1, -1),
+                         encoder_hidden_states=vision,
+                         encoder_attention_mask=torch.ones(vision.shape[:-1], dtype=torch.long,
+                                                           device=vision.device)).last_hidden_state
+
+
+def itm_logits(model, vision: torch.Tensor, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
+    """(N, 2) ITM logits of N (kept vision states, text) pairs, as `Blip2ForImageTextRetrieval.forward` with
+    `use_image_text_matching_head=True` computes them; text (N, L) or (1, L), broadcast over the views."""
+    n, num_query = vision.shape[0], model.config.num_query_tokens
+    device = vision.device
+    vision = vision.to(model.query_tokens.dtype)
+    input_ids = input_ids.to(device).expand(n, -1)
+    attention_mask = attention_mask.to(device).expand(n, -1)
+    embeds = model.embeddings(input_ids=input_ids, query_embeds=model.query_tokens.expand(n, -1, -1))
+    mask = torch.cat([torch.ones(n, num_query, dtype=attention_mask.dtype, device=device), attention_mask], dim=1)
+    hidden = model.qformer(query_embeds=embeds, query_length=num_query, attention_mask=mask,
+                           encoder_hidden_states=vision,
+                           encoder_attention_mask=torch.ones(vision.shape[:-1], dtype=torch.long,
+                                                             device=device)).last_hidden_state
+    head = model.itm_head
+    return head(hidden[:, :num_query].to(head.weight.dtype)).mean(dim=1).float()
 
 
 class Blip2Relevance:
@@ -63,13 +91,12 @@ class Blip2Relevance:
             from peft import PeftModel
 
             if not Path(adapter).is_dir():
-                raise FileNotFoundError(f"LoRA adapter folder not found: {adapter}")
+                raise ModelLoadError(f"LoRA adapter folder not found: {adapter} (the part of the spec after '+')")
             # LoRA layers are injected in place; the base model's submodules then run the adapted Q-Former.
             model = PeftModel.from_pretrained(model, adapter).get_base_model()
         self.model = model.to(self.device).eval()
         self.tokenizer = load_pretrained(AutoTokenizer, source)
         self.transform = ImageTransform.from_processor(load_pretrained(AutoImageProcessor, source))
-        self.num_query = self.model.config.num_query_tokens
         self.encode_batch = encode_batch or (64 if on_gpu else 16)
         self.score_batch = score_batch or (256 if on_gpu else 64)
         self._fingerprint = fingerprint_of(source, adapter)
@@ -78,10 +105,6 @@ class Blip2Relevance:
     def fingerprint(self) -> str:
         return self._fingerprint
 
-    @property
-    def qformer_dtype(self) -> torch.dtype:
-        return self.model.query_tokens.dtype
-
     @torch.inference_mode()
     def encode(self, views: Sequence[np.ndarray]) -> Features:
         """{"vision": (N, S, Dv) in the vision dtype, "embedding": (N, Dq) float32}, on CPU."""
@@ -89,38 +112,13 @@ class Blip2Relevance:
         for chunk in batches(len(views), self.encode_batch):
             pixels = self.transform(views[chunk], self.device, self.dtype)
             vision = self.model.vision_model(pixel_values=pixels).last_hidden_state
-            embeddings.append(self._query_outputs(vision).mean(dim=1).float().cpu())
+            embeddings.append(query_outputs(self.model, vision).mean(dim=1).float().cpu())
             states.append(vision.cpu())
         return {"vision": torch.cat(states), "embedding": torch.cat(embeddings)}
-
-    def _query_outputs(self, vision: torch.Tensor) -> torch.Tensor:
-        n = vision.shape[0]
-        vision = vision.to(self.qformer_dtype)
-        return self.model.qformer(query_embeds=self.model.query_tokens.expand(n, -1, -1),
-                                  encoder_hidden_states=vision,
-                                  encoder_attention_mask=torch.ones(vision.shape[:-1], dtype=torch.long,
-                                                                    device=vision.device)).last_hidden_state
 
     def tokenize(self, questions: Sequence[str]) -> dict[str, torch.Tensor]:
         return self.tokenizer([lavis_text(q) for q in questions], padding="longest", truncation=True,
                               max_length=MAX_TEXT_TOKENS, return_tensors="pt", return_token_type_ids=False)
-
-    def itm_logits(self, vision: torch.Tensor, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
-        """(N, 2) ITM logits of N (vision states, text) pairs; text (N, L) or (1, L) broadcast over the views."""
-        n = vision.shape[0]
-        vision = vision.to(self.device, self.qformer_dtype)
-        input_ids = input_ids.to(self.device).expand(n, -1)
-        attention_mask = attention_mask.to(self.device).expand(n, -1)
-        queries = self.model.query_tokens.expand(n, -1, -1)
-        embeds = self.model.embeddings(input_ids=input_ids, query_embeds=queries)
-        mask = torch.cat([torch.ones(n, self.num_query, dtype=attention_mask.dtype, device=self.device),
-                          attention_mask], dim=1)
-        hidden = self.model.qformer(query_embeds=embeds, query_length=self.num_query, attention_mask=mask,
-                                    encoder_hidden_states=vision,
-                                    encoder_attention_mask=torch.ones(vision.shape[:-1], dtype=torch.long,
-                                                                      device=self.device)).last_hidden_state
-        head = self.model.itm_head
-        return head(hidden[:, :self.num_query].to(head.weight.dtype)).mean(dim=1).float()
 
     def prepare(self, features: Features) -> Features:
         """Features placed for repeated scoring: vision states on the model's device."""
@@ -135,7 +133,7 @@ class Blip2Relevance:
             ids = tokens["input_ids"][q:q + 1, : int(tokens["attention_mask"][q].sum())]
             mask = torch.ones_like(ids)
             for chunk in batches(vision.shape[0], self.score_batch):
-                logits[q, chunk] = self.itm_logits(vision[chunk], ids, mask).cpu()
+                logits[q, chunk] = itm_logits(self.model, vision[chunk].to(self.device), ids, mask).cpu()
         score = (logits[..., 1] - logits[..., 0]).numpy()
         probability = logits.softmax(dim=-1)[..., 1].numpy()
         return Scores(score=score, probability=probability)

@@ -139,3 +139,17 @@ def make_tiny_siglip(folder: Path, seed: int = 0) -> Path:
     tokenizer.save_pretrained(folder)
     _image_processor("siglip").save_pretrained(folder)
     return folder
+
+
+def blip2_itm_vit_g_config():
+    """The architecture of Salesforce/blip2-itm-vit-g-coco (ViT-g/14 at 364 px, 12-layer Q-Former with
+    cross-attention every 2nd layer, 32 queries), written in code for benchmarks with random weights."""
+    from transformers import Blip2Config, Blip2QFormerConfig, Blip2VisionConfig
+
+    vision = Blip2VisionConfig(hidden_size=1408, intermediate_size=6144, num_hidden_layers=39, num_attention_heads=16,
+                               image_size=364, patch_size=14, layer_norm_eps=1e-6)
+    qformer = Blip2QFormerConfig(vocab_size=30523, hidden_size=768, num_hidden_layers=12, num_attention_heads=12,
+                                 intermediate_size=3072, cross_attention_frequency=2, encoder_hidden_size=1408,
+                                 max_position_embeddings=512, use_qformer_text_input=True)
+    return Blip2Config(vision_config=vision.to_dict(), qformer_config=qformer.to_dict(), num_query_tokens=32,
+                       image_text_hidden_size=256)
