@@ -23,8 +23,12 @@ $(STAMP): pyproject.toml | $(PY)
 	@$(PIP) install -e ".[test]" 2>&1 | grep -v "^WARNING: Location" || true
 	@$(PY) -c "import omnieqa, torch, cv2, py360convert" && touch $(STAMP)
 
+DEMO_QUESTION ?= Where is the sofa?
+# lite has no match probability: gamma thresholds its score, P(view label = question label); 0.01 is 10x chance.
 demo: $(STAMP)
 	$(VENV)/bin/omnieqa ingest examples/sample_episode --out $(DEMO_OUT) --model lite --cache runs/cache
+	$(VENV)/bin/omnieqa select examples/sample_episode "$(DEMO_QUESTION)" --model lite --gamma 0.01 \
+		--cache runs/cache --out $(DEMO_OUT)/select
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -13,7 +13,9 @@ Sections:
    blip2-itm-vit-g-coco architecture (counted by torch's FlopCounterMode on the meta device), and the expected
    real-size ratio;
 5. with --gpu: the real-size architecture with random weights, fp16 vision encoder, 1020 views: time to build
-   the memory and time per question.
+   the memory and time per question;
+6. the selectors over 1020 candidates with 768-d embeddings: DAGS (no fallback, and forced through its
+   fallbacks), MMR, Top-K, median microseconds (the paper's Table S4 reports 0.001 s for DAGS).
 """
 
 from __future__ import annotations
@@ -201,6 +203,25 @@ def gpu_section(tmp: Path, views: int, arch: str) -> None:
     print(f"   peak GPU memory {peak:.1f} GiB")
 
 
+def selector_section(n: int = 1020, dim: int = 768, k: int = 5, repeats: int = 200) -> None:
+    from omnieqa.selection import dags, mmr, top_k
+
+    rng = np.random.default_rng(0)
+    emb = rng.normal(size=(n, dim))
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    probability = rng.beta(0.5, 4.0, n)
+    near_duplicates = np.repeat(emb[:4], n // 4, axis=0) + 1e-3 * rng.normal(size=(n, dim))
+    cases = [("DAGS, no fallback", lambda: dags(probability, emb, k)),
+             ("DAGS, near-duplicates (relaxed/low/fill)", lambda: dags(probability, near_duplicates, k)),
+             ("DAGS, nothing above gamma (uniform)", lambda: dags(probability * 0.01, emb, k)),
+             ("MMR, lambda 0.5", lambda: mmr(probability, emb, k)),
+             ("Top-K", lambda: top_k(probability, k))]
+    print(f"\n6. selectors over {n} candidates, {dim}-d embeddings, K={k} (median of {repeats})")
+    for name, fn in cases:
+        fn()
+        print(f"   {name:44s} {median_seconds(fn, repeats) * 1e6:10.1f} us")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=170)
@@ -213,6 +234,7 @@ def main() -> None:
     from transformers.utils import logging as hf_logging
 
     hf_logging.disable_progress_bar()
+    selector_section()
     with tempfile.TemporaryDirectory() as tmp:
         if not args.skip_tiny:
             tiny_section(Path(tmp), args.frames, args.face)

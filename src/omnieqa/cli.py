@@ -89,5 +89,71 @@ def project(
         typer.echo(write_image(out / f"{image.stem}_{name}.png", pixels))
 
 
+@app.command()
+@user_errors
+def select(
+    episode: Path = typer.Argument(..., help="Episode folder: frames in time order, or an OpenEQA episode."),
+    question: str = typer.Argument(..., help="The question to select views for."),
+    method: str = typer.Option("ours", "--method", help="Preset: multi-frame, rag-blip, rag-blip-cube, mmr, ours."),
+    model: Optional[str] = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's."),
+    k: Optional[int] = typer.Option(None, "-k", help="How many views [default: the preset's, 5]."),
+    gamma: Optional[float] = typer.Option(None, help="DAGS score threshold (on the probability, or on the score "
+                                                     "for models without one: CLIP, lite)."),
+    tau: Optional[float] = typer.Option(None, help="DAGS similarity threshold."),
+    face_size: Optional[int] = typer.Option(None, help="Cube face size in px [default: frame width / 4]."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write selection.json, the views and report.html."),
+    as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object to stdout."),
+    scores: bool = typer.Option(False, "--scores", help="With --json: include every candidate's scores."),
+    no_ingest: bool = typer.Option(False, "--no-ingest", help="Use only an existing memory; fail if there is none."),
+    cache: Optional[Path] = typer.Option(None, "--cache", help="Memory cache folder."),
+    device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when available]."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+):
+    """Choose the K views of an episode that best answer a question, and show why."""
+    import json as json_lib
+    import warnings
+
+    from .config import load_preset
+    from .episode import load_episode
+    from .pipeline import Pipeline
+
+    config = load_preset(method).override(model=model, k=k, gamma=gamma, tau=tau, face_size=face_size)
+    ep = load_episode(episode)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pipeline = Pipeline(config, device=device, cache_dir=cache, show_progress=not quiet and not as_json
+                            and sys.stderr.isatty(), require_memory=no_ingest)
+    for warning in caught:
+        err.print(f"[yellow]warning:[/] {warning.message}", highlight=False)
+    result = pipeline.select(ep, question)
+    pixels = pipeline.materialize(ep, result) if out else None
+    if out:
+        from .report import write_selection_report
+
+        gamma_line = config.selector.gamma if config.selector.name == "dags" else None
+        report = write_selection_report(out, ep, result, pixels, config.model, gamma_line)
+    if as_json:
+        typer.echo(json_lib.dumps(result.to_json(candidates=scores)))
+        return
+    _print_selection(result)
+    if out:
+        typer.echo(f"report: {report}")
+
+
+def _print_selection(result) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"{result.method}: {result.question}", title_justify="left")
+    for column in ("#", "view", "frame", "face", "score", "probability"):
+        table.add_column(column, justify="right" if column in ("#", "frame", "score", "probability") else "left")
+    for rank, row in enumerate(result.to_json()["selected"], 1):
+        fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
+        table.add_row(str(rank), row["view"], str(row["frame"]), row["face"] or "-", fmt(row["score"]),
+                      fmt(row["probability"]))
+    console = Console()
+    console.print(table)
+    console.print(f"fallback: {result.selection.fallback or 'none'}", highlight=False)
+
+
 def main() -> None:
     app()

@@ -34,7 +34,7 @@ from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
 from .episode import Episode, Frame
-from .errors import EpisodeError
+from .errors import EpisodeError, OmniEQAError
 from .models.base import Features, RelevanceModel, Scores, concat_features
 from .progress import progress_bar
 from .projection import FACES
@@ -42,6 +42,10 @@ from .views import CandidateView, auto_face_size, candidate_views, materialize
 
 FORMAT = "omnieqa-memory-1"
 Keep = Literal["all", "embeddings"]
+
+
+class MemoryNotFoundError(OmniEQAError):
+    """No complete memory with the requested settings (when building is not allowed)."""
 
 
 @dataclass(frozen=True)
@@ -267,13 +271,31 @@ def _episode_id(episode: Episode) -> str:
     return f"{episode.name}-{where}"
 
 
+def existing_memories(episode: Episode, cache_dir: str | Path | None = None) -> list[dict]:
+    """The settings of every memory of this episode in the cache (complete or not)."""
+    found = []
+    for manifest in sorted(Path(cache_dir or default_cache_dir()).glob(f"*/episodes/{_episode_id(episode)}.json")):
+        try:
+            found.append(json.loads((manifest.parent.parent / "settings.json").read_text()))
+        except (OSError, ValueError):
+            continue
+    return found
+
+
+def _describe(settings: dict) -> str:
+    projection = settings.get("projection", {})
+    where = f"{projection.get('face_size')}px faces" if projection.get("candidates") == "cube" else "whole frames"
+    return f"{settings.get('model')} ({where}, keep {settings.get('keep')})"
+
+
 def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path | None = None,
                  settings: ProjectionSettings = ProjectionSettings(), keep: Keep = "all", batch_frames: int = 8,
-                 show_progress: bool = True) -> EpisodeMemory:
+                 show_progress: bool = True, must_exist: bool = False) -> EpisodeMemory:
     """Build (or update, or simply open) the memory of an episode; see the module docstring.
 
     Frames are decoded, projected and encoded `batch_frames` at a time and written as they are done, so peak RAM
-    does not grow with the episode and a killed build resumes where it stopped.
+    does not grow with the episode and a killed build resumes where it stopped. With `must_exist`, nothing is
+    encoded: a memory missing any frame raises MemoryNotFoundError naming the memories that do exist.
     """
     if keep not in ("all", "embeddings"):
         raise ValueError(f"keep must be 'all' or 'embeddings', not {keep!r}")
@@ -284,14 +306,21 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     key = settings_key(model, settings, keep)
     root = Path(cache_dir or default_cache_dir()) / key
     store = FrameStore(root)
-    _atomic_write(root / "settings.json", json.dumps(
-        {"format": FORMAT, "model": model.spec, "fingerprint": model.fingerprint, "projection": asdict(settings),
-         "keep": keep, "stored_keys": list(_stored_keys(model, keep))}, indent=2).encode())
     manifest_path = root / "episodes" / f"{_episode_id(episode)}.json"
     known = _known_hashes(manifest_path, key)
     hashes = [known.get(_stat_key(f.path)) or file_hash(f.path)
               for f in progress_bar(episode.frames, len(episode), "hashing frames", enabled=show_progress)]
     todo = [(f, h) for f, h in zip(episode.frames, hashes) if not store.looks_complete(h, key)]
+    if must_exist and todo:
+        others = [_describe(m) for m in existing_memories(episode, cache_dir) if m.get("fingerprint")]
+        wanted = _describe({"model": model.spec, "projection": asdict(settings), "keep": keep})
+        have = "; it has " + ", ".join(others) if others else "; it has none for this episode"
+        raise MemoryNotFoundError(f"no complete memory of {episode.root} for {wanted} in {root.parent}{have}. "
+                                  f"Run `omnieqa ingest {episode.root} --model {model.spec}` with these settings, "
+                                  "or allow building")
+    _atomic_write(root / "settings.json", json.dumps(
+        {"format": FORMAT, "model": model.spec, "fingerprint": model.fingerprint, "projection": asdict(settings),
+         "keep": keep, "stored_keys": list(_stored_keys(model, keep))}, indent=2).encode())
     unique = list({h: f for f, h in todo}.items())  # identical frames are encoded once
     chunks = list(_batched_frames([f for _, f in unique], batch_frames))
     hash_of = {id(f): h for h, f in unique}

@@ -43,7 +43,8 @@ class SamplingMap:
             raise ValueError(f"image is {image.shape[1]}x{image.shape[0]} but this map samples a "
                              f"{self.src_shape[1]}x{self.src_shape[0]} source")
         border = cv2.BORDER_WRAP if self.wrap_columns else cv2.BORDER_REPLICATE
-        return cv2.remap(image, self.fixed[0], self.fixed[1], INTERPOLATIONS[self.interpolation], borderMode=border)
+        out = cv2.remap(image, self.fixed[0], self.fixed[1], INTERPOLATIONS[self.interpolation], borderMode=border)
+        return out[..., None] if image.ndim == 3 and out.ndim == 2 else out  # OpenCV drops a single channel
 
 
 def check_interpolation(interpolation: str) -> str:

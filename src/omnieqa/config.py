@@ -1,0 +1,83 @@
+"""Method configuration: candidates + relevance model + selector, and the named presets built from JSON files.
+
+The presets in `omnieqa/presets/*.json` are the paper's method and baselines (DESIGN.md's table). Any field can be
+overridden, e.g. `load_preset("ours").override(model="lite", k=3, gamma=0.02)`.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .errors import OmniEQAError
+
+
+class PresetError(OmniEQAError, ValueError):
+    """An unknown preset name or an invalid config file."""
+
+
+class SelectorConfig(BaseModel):
+    """Which selector and its parameters. `threshold_on`: what gamma (DAGS) and the relevance of MMR and Top-K
+    use; "probability" falls back to the raw score for models without a probability (CLIP, lite), so gamma must
+    then be set on that model's score scale."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    name: Literal["dags", "top_k", "mmr", "uniform"]
+    gamma: float = 0.1
+    tau: float = 0.97
+    lam: float = Field(0.5, ge=0.0, le=1.0)
+    threshold_on: Literal["probability", "score"] = "probability"
+
+
+class MethodConfig(BaseModel):
+    """One method: how candidates are made, which relevance model scores them, which selector picks K."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    name: str
+    description: str = ""
+    candidates: Literal["cube", "frames"] = "cube"
+    face_size: int | None = Field(None, ge=1, description="cube face px; None: a quarter of the frame width")
+    model: str | None = Field(None, description="relevance model spec; None for selectors that need none")
+    fine_tuned: bool = Field(False, description="the paper runs it with the fine-tuned BLIP-2 adapter")
+    selector: SelectorConfig
+    k: int = Field(5, ge=1)
+
+    def override(self, **changes) -> "MethodConfig":
+        """A copy with top-level fields (name, model, k, ...) or selector fields (gamma, tau, lam, threshold_on)
+        replaced; None values are ignored."""
+        changes = {key: value for key, value in changes.items() if value is not None}
+        selector_fields = set(SelectorConfig.model_fields) - {"name"}
+        selector = {key: changes.pop(key) for key in list(changes) if key in selector_fields}
+        if "selector" in changes and isinstance(changes["selector"], str):
+            selector["name"] = changes.pop("selector")
+        data = self.model_dump()
+        data["selector"].update(selector)
+        data.update(changes)
+        try:
+            return MethodConfig.model_validate(data)
+        except ValidationError as exc:
+            raise PresetError(f"invalid override of method {self.name!r}: {_first_error(exc)}") from None
+
+
+def _first_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    return f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}"
+
+
+def preset_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("omnieqa.presets").iterdir() if p.name.endswith(".json"))
+
+
+def load_preset(name: str) -> MethodConfig:
+    """The named preset (see `preset_names()`)."""
+    path = resources.files("omnieqa.presets").joinpath(f"{name}.json")
+    if not path.is_file():
+        raise PresetError(f"unknown method {name!r}; the presets are {', '.join(preset_names())}")
+    try:
+        return MethodConfig.model_validate(json.loads(path.read_text()))
+    except (ValueError, ValidationError) as exc:
+        detail = _first_error(exc) if isinstance(exc, ValidationError) else str(exc)
+        raise PresetError(f"preset file {path}: {detail}") from None

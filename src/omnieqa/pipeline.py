@@ -1,0 +1,166 @@
+"""Pipeline: episode -> memory -> scores -> selection -> the selected views at answer resolution.
+
+One `Pipeline` serves many questions and episodes: the relevance model is loaded once, each episode's memory is
+built (or opened) once and kept, and a question then costs only the question-dependent part.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .config import MethodConfig, SelectorConfig, load_preset
+from .episode import Episode
+from .errors import OmniEQAError
+from .memory import EpisodeMemory, ProjectionSettings, build_memory
+from .models import Scores, load_model
+from .selection import Selection, dags, mmr, top_k, uniform
+from .views import CandidateView, auto_face_size, candidate_views, materialize
+
+
+class SelectionError(OmniEQAError, ValueError):
+    """A question or K that cannot be served (empty question, K above the number of candidates)."""
+
+
+def run_selector(config: SelectorConfig, n: int, k: int, relevance: np.ndarray | None = None,
+                 embeddings: np.ndarray | None = None) -> Selection:
+    """Apply the configured selector to n candidates."""
+    if config.name == "uniform":
+        return uniform(n, k)
+    if relevance is None:
+        raise ValueError(f"selector {config.name} needs relevance scores")
+    if config.name == "top_k":
+        return top_k(relevance, k)
+    if config.name == "dags":
+        return dags(relevance, embeddings, k, config.gamma, config.tau)
+    return mmr(relevance, embeddings, k, config.lam)
+
+
+@dataclass
+class SelectionResult:
+    """What a method chose for one question, with everything needed to explain it."""
+
+    question: str
+    method: str
+    k: int
+    selection: Selection
+    views: list[CandidateView]           # all candidates, in view order
+    score: np.ndarray | None = None        # (N,) raw scores
+    probability: np.ndarray | None = None  # (N,) match probabilities, if the model has them
+    relevance: np.ndarray | None = None    # (N,) what the selector used
+    relevance_on: str | None = None        # "probability" or "score": which of the two `relevance` is
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def selected(self) -> list[CandidateView]:
+        return [self.views[i] for i in self.selection.indices]
+
+    def _row(self, i: int) -> dict:
+        view = self.views[i]
+        return {"view": view.id, "frame": view.frame, "face": view.face,
+                "score": None if self.score is None else float(self.score[i]),
+                "probability": None if self.probability is None else float(self.probability[i])}
+
+    def to_json(self, candidates: bool = False) -> dict:
+        """The JSON object of `omnieqa select --json`; all candidates with `candidates`."""
+        out = {"question": self.question, "method": self.method, "k": self.k, "fallback": self.selection.fallback,
+               "selected": [self._row(i) for i in self.selection.indices]}
+        if candidates:
+            out["candidates"] = [self._row(i) for i in range(len(self.views))]
+        out["seconds"] = {key: round(value, 6) for key, value in self.seconds.items()}
+        return out
+
+
+class Pipeline:
+    """A method ready to answer selection queries; see the module docstring."""
+
+    def __init__(self, config: MethodConfig | str, model=None, device: str | None = None,
+                 cache_dir: str | Path | None = None, keep: str = "all", show_progress: bool = True,
+                 require_memory: bool = False):
+        self.config = load_preset(config) if isinstance(config, str) else config
+        self.device, self.cache_dir, self.keep, self.show_progress = device, cache_dir, keep, show_progress
+        self.require_memory = require_memory
+        self._model = model
+        self._memories: dict[tuple, EpisodeMemory] = {}
+        if self.config.fine_tuned and self.config.model and "+" not in self.config.model \
+                and self.config.model.startswith("blip2"):
+            warnings.warn(f"method {self.config.name!r} uses the fine-tuned BLIP-2 in the paper, but {self.config.model}"
+                          " has no adapter (blip2:<checkpoint>+<adapter folder>): running it pretrained", stacklevel=2)
+
+    @property
+    def model(self):
+        """The relevance model, loaded on first use (None for methods without one)."""
+        if self._model is None and self.config.model is not None:
+            self._model = load_model(self.config.model, device=self.device)
+        return self._model
+
+    def face_size(self, episode: Episode) -> int:
+        return self.config.face_size or auto_face_size(episode)
+
+    def settings(self, episode: Episode) -> ProjectionSettings:
+        return ProjectionSettings(self.config.candidates, self.config.face_size).resolved(episode)
+
+    def memory(self, episode: Episode) -> EpisodeMemory | None:
+        """The episode's memory, built on first use and kept."""
+        if self.model is None:
+            return None
+        key = (str(episode.root.resolve()), tuple(f.path for f in episode.frames))
+        if key not in self._memories:
+            self._memories[key] = build_memory(episode, self.model, self.cache_dir, self.settings(episode),
+                                               keep=self.keep, show_progress=self.show_progress,
+                                               must_exist=self.require_memory)
+        return self._memories[key]
+
+    def candidates(self, episode: Episode) -> list[CandidateView]:
+        return candidate_views(episode, self.config.candidates)
+
+    def select(self, episode: Episode, question: str, k: int | None = None) -> SelectionResult:
+        """Select views for one question."""
+        return self.select_many(episode, [question], k)[0]
+
+    def select_many(self, episode: Episode, questions: Sequence[str], k: int | None = None) -> list[SelectionResult]:
+        """Select views for several questions about one episode; scoring is batched over them."""
+        k = k or self.config.k
+        cleaned = [q.strip() for q in questions]
+        if any(not q for q in cleaned):
+            raise SelectionError("the question is empty; ask something about the episode")
+        start = time.perf_counter()
+        memory = self.memory(episode)
+        views = memory.views if memory else self.candidates(episode)
+        if k > len(views):
+            raise SelectionError(f"k={k} but episode {episode.name} has only {len(views)} candidate views; "
+                                 f"use -k {len(views)} or less")
+        opened = time.perf_counter()
+        scores: Scores | None = memory.score(cleaned) if memory else None
+        embeddings = memory.embeddings() if memory else None
+        scored = time.perf_counter()
+        per_question_scoring = (scored - opened) / len(cleaned)
+        threshold_on = self.config.selector.threshold_on
+        relevance_on = None if scores is None else \
+            ("probability" if threshold_on == "probability" and scores.probability is not None else "score")
+        results = []
+        for q, question in enumerate(cleaned):
+            t0 = time.perf_counter()
+            relevance = scores[q].relevance(threshold_on)[0] if scores else None
+            selection = run_selector(self.config.selector, len(views), k, relevance, embeddings)
+            seconds = {"ingest": (opened - start) if q == 0 else 0.0, "scoring": per_question_scoring,
+                       "selection": time.perf_counter() - t0}
+            results.append(SelectionResult(
+                question, self.config.name, k, selection, views,
+                score=None if scores is None else scores.score[q],
+                probability=None if scores is None or scores.probability is None else scores.probability[q],
+                relevance=relevance, relevance_on=relevance_on, seconds=seconds))
+        return results
+
+    def materialize(self, episode: Episode, result: SelectionResult) -> list[np.ndarray]:
+        """The selected views' pixels, in selection order, at answer resolution (faces of the configured size,
+        or whole frames)."""
+        start = time.perf_counter()
+        pixels = materialize(episode, result.selected, self.face_size(episode))
+        result.seconds["materialization"] = time.perf_counter() - start
+        return pixels
