@@ -18,7 +18,7 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 
 $(STAMP): pyproject.toml | $(PY)
-	@$(PY) -c "import torch" 2>/dev/null || { echo "installing $(TORCH_PIN) (CPU build)"; $(PIP) install "$(TORCH_PIN)" 2>&1 | grep -v "^WARNING: Location" || true; $(PY) -c "import torch"; }
+	@$(PY) -c "import torch" 2>/dev/null || { echo "installing $(TORCH_PIN) (CPU build)"; $(PIP) install "$(TORCH_PIN)" 2>&1 | grep -v "^WARNING: Location" || true; $(PY) -c "import torch" 2>/dev/null; }
 	@echo "installing omnieqa and its dependencies into $(VENV)"
 	@$(PIP) install -e ".[test]" 2>&1 | grep -v "^WARNING: Location" || true
 	@$(PY) -c "import omnieqa, torch, cv2, py360convert" && touch $(STAMP)
@@ -39,6 +39,7 @@ $(VENV)/.omnieqa-bench: $(STAMP)
 
 bench: $(VENV)/.omnieqa-bench
 	$(PY) benchmarks/projection.py
+	$(PY) benchmarks/selection_latency.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis

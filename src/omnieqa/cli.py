@@ -101,6 +101,8 @@ def select(
                                                      "for models without one: CLIP, lite)."),
     tau: Optional[float] = typer.Option(None, help="DAGS similarity threshold."),
     face_size: Optional[int] = typer.Option(None, help="Cube face size in px [default: frame width / 4]."),
+    candidates: Optional[str] = typer.Option(None, help="cube or frames, overriding the preset's (perspective "
+                                                        "episodes always use frames)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write selection.json, the views and report.html."),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object to stdout."),
     scores: bool = typer.Option(False, "--scores", help="With --json: include every candidate's scores."),
@@ -117,7 +119,8 @@ def select(
     from .episode import load_episode
     from .pipeline import Pipeline
 
-    config = load_preset(method).override(model=model, k=k, gamma=gamma, tau=tau, face_size=face_size)
+    config = load_preset(method).override(model=model, k=k, gamma=gamma, tau=tau, face_size=face_size,
+                                          candidates=candidates)
     ep = load_episode(episode)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -102,8 +102,13 @@ class Pipeline:
     def face_size(self, episode: Episode) -> int:
         return self.config.face_size or auto_face_size(episode)
 
+    def candidate_kind(self, episode: Episode) -> str:
+        """The configured candidates; perspective episodes have no cube faces, so their frames are the candidates
+        (as the paper runs its method on perspective observations)."""
+        return self.config.candidates if episode.kind == "equirect" else "frames"
+
     def settings(self, episode: Episode) -> ProjectionSettings:
-        return ProjectionSettings(self.config.candidates, self.config.face_size).resolved(episode)
+        return ProjectionSettings(self.candidate_kind(episode), self.config.face_size).resolved(episode)
 
     def memory(self, episode: Episode) -> EpisodeMemory | None:
         """The episode's memory, built on first use and kept."""
@@ -117,7 +122,7 @@ class Pipeline:
         return self._memories[key]
 
     def candidates(self, episode: Episode) -> list[CandidateView]:
-        return candidate_views(episode, self.config.candidates)
+        return candidate_views(episode, self.candidate_kind(episode))
 
     def select(self, episode: Episode, question: str, k: int | None = None) -> SelectionResult:
         """Select views for one question."""

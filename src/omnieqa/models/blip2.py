@@ -98,12 +98,20 @@ class Blip2Relevance:
         self.tokenizer = load_pretrained(AutoTokenizer, source)
         self.transform = ImageTransform.from_processor(load_pretrained(AutoImageProcessor, source))
         self.encode_batch = encode_batch or (64 if on_gpu else 16)
-        self.score_batch = score_batch or (256 if on_gpu else 64)
+        self.score_batch = score_batch or self._score_batch_for_memory()
         self._fingerprint = fingerprint_of(source, adapter)
 
     @property
     def fingerprint(self) -> str:
         return self._fingerprint
+
+    def _score_batch_for_memory(self) -> int:
+        """Views per Q-Former chunk: on a GPU, what a quarter of the free memory holds at about 16 MB of fp32
+        activations per view-question pair (real-size Q-Former, 677 vision tokens); 64 on the CPU."""
+        if self.device.type != "cuda":
+            return 64
+        free, _ = torch.cuda.mem_get_info(self.device)
+        return int(min(1024, max(16, free // 4 // (16 << 20))))
 
     @torch.inference_mode()
     def encode(self, views: Sequence[np.ndarray]) -> Features:
