@@ -63,3 +63,10 @@ def tiny_siglip(tmp_path_factory) -> Path:
     from omnieqa.testing import make_tiny_siglip
 
     return make_tiny_siglip(tmp_path_factory.mktemp("tiny_siglip"))
+
+
+@pytest.fixture(scope="session", params=["2", "2.5"], ids=["qwen2-vl", "qwen2.5-vl"])
+def tiny_qwen(request, tmp_path_factory) -> Path:
+    from omnieqa.testing import make_tiny_qwen_vl
+
+    return make_tiny_qwen_vl(tmp_path_factory.mktemp(f"tiny_qwen{request.param}"), request.param)

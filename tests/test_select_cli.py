@@ -101,7 +101,7 @@ def test_no_ingest_lists_existing_memories(base_args, tmp_path):
 
 
 def test_presets_build_and_override():
-    assert preset_names() == ["mmr", "multi-frame", "ours", "rag-blip", "rag-blip-cube"]
+    assert preset_names() == ["mmr", "multi-frame", "ours", "rag-blip", "rag-blip-cube", "reqa-style"]
     ours = load_preset("ours")
     assert (ours.candidates, ours.selector.name, ours.selector.gamma, ours.selector.tau, ours.k) == \
         ("cube", "dags", 0.1, 0.97, 5)

@@ -89,30 +89,30 @@ def project(
         typer.echo(write_image(out / f"{image.stem}_{name}.png", pixels))
 
 
-@app.command()
-@user_errors
-def select(
-    episode: Path = typer.Argument(..., help="Episode folder: frames in time order, or an OpenEQA episode."),
-    question: str = typer.Argument(..., help="The question to select views for."),
-    method: str = typer.Option("ours", "--method", help="Preset: multi-frame, rag-blip, rag-blip-cube, mmr, ours."),
-    model: Optional[str] = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's."),
-    k: Optional[int] = typer.Option(None, "-k", help="How many views [default: the preset's, 5]."),
-    gamma: Optional[float] = typer.Option(None, help="DAGS score threshold (on the probability, or on the score "
-                                                     "for models without one: CLIP, lite)."),
-    tau: Optional[float] = typer.Option(None, help="DAGS similarity threshold."),
-    face_size: Optional[int] = typer.Option(None, help="Cube face size in px [default: frame width / 4]."),
-    candidates: Optional[str] = typer.Option(None, help="cube or frames, overriding the preset's (perspective "
-                                                        "episodes always use frames)."),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write selection.json, the views and report.html."),
-    as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON object to stdout."),
-    scores: bool = typer.Option(False, "--scores", help="With --json: include every candidate's scores."),
-    no_ingest: bool = typer.Option(False, "--no-ingest", help="Use only an existing memory; fail if there is none."),
-    cache: Optional[Path] = typer.Option(None, "--cache", help="Memory cache folder."),
-    device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when available]."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
-):
-    """Choose the K views of an episode that best answer a question, and show why."""
-    import json as json_lib
+_EPISODE = typer.Argument(..., help="Episode folder: frames in time order, or an OpenEQA episode.")
+_QUESTION = typer.Argument(..., help="The question about the episode.")
+_METHOD = typer.Option("ours", "--method", help="Preset: multi-frame, rag-blip, rag-blip-cube, mmr, ours, "
+                                                 "reqa-style.")
+_MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's.")
+_K = typer.Option(None, "-k", help="How many views [default: the preset's, 5].")
+_GAMMA = typer.Option(None, help="DAGS score threshold (on the probability, or on the score for models without "
+                                 "one: CLIP, lite).")
+_TAU = typer.Option(None, help="DAGS similarity threshold.")
+_FACE_SIZE = typer.Option(None, help="Cube face size in px [default: frame width / 4].")
+_CANDIDATES = typer.Option(None, help="cube or frames, overriding the preset's (perspective episodes always use "
+                                      "frames).")
+_OUT = typer.Option(None, "--out", "-o", help="Write selection.json, the views and report.html.")
+_JSON = typer.Option(False, "--json", help="Print exactly one JSON object to stdout.")
+_SCORES = typer.Option(False, "--scores", help="With --json: include every candidate's scores.")
+_NO_INGEST = typer.Option(False, "--no-ingest", help="Use only an existing memory; fail if there is none.")
+_CACHE = typer.Option(None, "--cache", help="Memory cache folder.")
+_DEVICE = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when available].")
+_QUIET = typer.Option(False, "--quiet", "-q", help="No progress bars.")
+
+
+def _select(episode, question, method, model, k, gamma, tau, face_size, candidates, cache, device, quiet, as_json,
+            no_ingest, materialize):
+    """The shared part of `select` and `ask`: (config, episode, selection result, selected pixels or None)."""
     import warnings
 
     from .config import load_preset
@@ -129,17 +129,71 @@ def select(
     for warning in caught:
         err.print(f"[yellow]warning:[/] {warning.message}", highlight=False)
     result = pipeline.select(ep, question)
-    pixels = pipeline.materialize(ep, result) if out else None
-    if out:
-        from .report import write_selection_report
+    pixels = pipeline.materialize(ep, result) if materialize else None
+    return config, ep, result, pixels
 
-        gamma_line = config.selector.gamma if config.selector.name == "dags" else None
-        report = write_selection_report(out, ep, result, pixels, config.model, gamma_line)
+
+def _report(out, config, ep, result, pixels, extra=None):
+    from .report import write_selection_report
+
+    gamma_line = config.selector.gamma if config.selector.name == "dags" else None
+    return write_selection_report(out, ep, result, pixels, config.model, gamma_line, extra)
+
+
+@app.command()
+@user_errors
+def select(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METHOD, model: Optional[str] = _MODEL,
+           k: Optional[int] = _K, gamma: Optional[float] = _GAMMA, tau: Optional[float] = _TAU,
+           face_size: Optional[int] = _FACE_SIZE, candidates: Optional[str] = _CANDIDATES,
+           out: Optional[Path] = _OUT, as_json: bool = _JSON, scores: bool = _SCORES, no_ingest: bool = _NO_INGEST,
+           cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET):
+    """Choose the K views of an episode that best answer a question, and show why."""
+    import json as json_lib
+
+    config, ep, result, pixels = _select(episode, question, method, model, k, gamma, tau, face_size, candidates,
+                                         cache, device, quiet, as_json, no_ingest, materialize=out is not None)
+    report = _report(out, config, ep, result, pixels) if out else None
     if as_json:
         typer.echo(json_lib.dumps(result.to_json(candidates=scores)))
         return
     _print_selection(result)
-    if out:
+    if report:
+        typer.echo(f"report: {report}")
+
+
+@app.command()
+@user_errors
+def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METHOD, model: Optional[str] = _MODEL,
+        answerer: str = typer.Option(..., "--answerer", "-a", help="hf:<hub id or folder>, openai:<model> or "
+                                     "blind:<answerer spec>."),
+        base_url: Optional[str] = typer.Option(None, help="openai: server URL [default: $OPENAI_BASE_URL]; the "
+                                               "key comes from $OPENAI_API_KEY."),
+        prompt: Optional[Path] = typer.Option(None, help="Prompt template with {question} [default: OpenEQA's "
+                                              "multi-frame prompt]."),
+        k: Optional[int] = _K, gamma: Optional[float] = _GAMMA, tau: Optional[float] = _TAU,
+        face_size: Optional[int] = _FACE_SIZE, candidates: Optional[str] = _CANDIDATES,
+        out: Optional[Path] = _OUT, as_json: bool = _JSON, scores: bool = _SCORES, no_ingest: bool = _NO_INGEST,
+        cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET):
+    """Select views as `select` does, then answer the question from them with a VLM."""
+    import json as json_lib
+
+    from .answer import Prompt, load_answerer
+
+    vlm = load_answerer(answerer, prompt=Prompt.from_file(prompt) if prompt else None, base_url=base_url,
+                        device=device)
+    config, ep, result, pixels = _select(episode, question, method, model, k, gamma, tau, face_size, candidates,
+                                         cache, device, quiet, as_json, no_ingest, materialize=True)
+    reply = vlm.answer(result.question, pixels)
+    result.seconds["answer"] = reply.seconds
+    extra = {"answer": reply.text, "answerer": vlm.spec, "prompt_tokens": reply.prompt_tokens,
+             "completion_tokens": reply.completion_tokens}
+    report = _report(out, config, ep, result, pixels, extra) if out else None
+    if as_json:
+        typer.echo(json_lib.dumps({**result.to_json(candidates=scores), **extra}))
+        return
+    _print_selection(result)
+    Console().print(f"[bold]answer[/] ({vlm.spec}, {reply.seconds:.2f} s): {reply.text}", highlight=False)
+    if report:
         typer.echo(f"report: {report}")
 
 

@@ -4,6 +4,7 @@
     clip:<hub id or folder>                           CLIP cosine similarity
     siglip:<hub id or folder>                         SigLIP cosine similarity and sigmoid probability
     lite                                              EfficientNet-Lite0 + MiniLM, packaged weights, no network
+    caption:<answerer spec>                           R-EQA-style: caption every view, MiniLM cosine to the question
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 
 from ..errors import OmniEQAError
 
-BACKENDS = ("blip2", "clip", "siglip", "lite")
+BACKENDS = ("blip2", "clip", "siglip", "lite", "caption")
 
 
 class SpecError(OmniEQAError, ValueError):
@@ -36,13 +37,17 @@ def parse_spec(spec: str) -> ModelSpec:
     text = spec.strip()
     backend, sep, rest = text.partition(":")
     help_text = ("expected blip2:<hub id or folder>[+<adapter folder>], clip:<id or folder>, "
-                 "siglip:<id or folder> or lite")
+                 "siglip:<id or folder>, lite or caption:<answerer spec>")
     if backend not in BACKENDS:
         raise SpecError(f"model spec {spec!r}: unknown backend {backend!r}; {help_text}")
     if backend == "lite":
         if rest:
             raise SpecError(f"model spec {spec!r}: lite takes no checkpoint; {help_text}")
         return ModelSpec("lite")
+    if backend == "caption":
+        if not rest.strip():
+            raise SpecError(f"model spec {spec!r}: caption needs an answerer spec, e.g. caption:hf:<folder>")
+        return ModelSpec("caption", rest.strip())
     if not sep or not rest.strip():
         if backend == "blip2":
             from .blip2 import DEFAULT_CHECKPOINT
@@ -72,6 +77,10 @@ def load_model(spec: str | ModelSpec, device=None, **kwargs):
         from .clip import SiglipRelevance
 
         return SiglipRelevance(parsed.source, device=device, **kwargs)
+    if parsed.backend == "caption":
+        from .caption import CaptionRelevance
+
+        return CaptionRelevance(parsed.source, device=device, **kwargs)
     from .lite import LiteRelevance
 
     return LiteRelevance(device=device, **kwargs)
