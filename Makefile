@@ -40,6 +40,7 @@ $(VENV)/.omnieqa-bench: $(STAMP)
 bench: $(VENV)/.omnieqa-bench
 	$(PY) benchmarks/projection.py
 	$(PY) benchmarks/selection_latency.py
+	$(PY) benchmarks/answer_latency.py --arch tiny
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis
