@@ -212,5 +212,116 @@ def _print_selection(result) -> None:
     console.print(f"fallback: {result.selection.fallback or 'none'}", highlight=False)
 
 
+eval_app = typer.Typer(no_args_is_help=True, help="OpenEQA evaluation: run, judge, report.")
+app.add_typer(eval_app, name="eval")
+
+
+def _int_list(text: str) -> list[int]:
+    """"5", "1,3,5" or "1-10"."""
+    out: list[int] = []
+    for part in text.split(","):
+        a, dash, b = part.strip().partition("-")
+        if not a.isdigit() or (dash and not b.isdigit()):
+            raise ValueError(f"expected K values like 5, 1,3,5 or 1-10, got {text!r}")
+        out += list(range(int(a), int(b) + 1)) if dash else [int(a)]
+    return sorted(set(out))
+
+
+def _shard(text: str) -> tuple[int, int]:
+    i, slash, n = text.partition("/")
+    if not (slash and i.isdigit() and n.isdigit()):
+        raise ValueError(f"--shard takes i/n (e.g. 0/4), got {text!r}")
+    return int(i), int(n)
+
+
+@eval_app.command("run")
+@user_errors
+def eval_run(
+    frames_root: Path = typer.Option(..., help="Folder holding the episodes as OpenEQA lays them out "
+                                               "(hm3d-v0/<episode>/NNNNN-rgb.png ...)."),
+    answerer: str = typer.Option(..., "--answerer", "-a", help="hf:..., openai:... or blind:..."),
+    out: Path = typer.Option(..., "--out", "-o", help="Predictions JSONL (appended to; re-running resumes)."),
+    method: list[str] = typer.Option(["ours"], "--method", help="Preset or variant (ours:tau=0.9); repeatable."),
+    ks: str = typer.Option("5", "--k", help="K values: 5, 1,3,5 or 1-10."),
+    setting: list[str] = typer.Option(["original"], "--setting", help="original and/or no-rotation; repeatable."),
+    source: str = typer.Option("hm3d", help="hm3d, scannet or all."),
+    subset: Optional[str] = typer.Option(None, help="a-eqa: the 184-question subset."),
+    questions: Optional[Path] = typer.Option(None, help="Another question file in OpenEQA's schema."),
+    limit: Optional[int] = typer.Option(None, help="Only the first N questions (a trial run)."),
+    shard: str = typer.Option("0/1", help="i/n: this machine's share of the episodes."),
+    strict: bool = typer.Option(False, "--strict", help="Fail on a missing episode instead of skipping it."),
+    base_url: Optional[str] = typer.Option(None, help="openai: server URL."),
+    cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET,
+):
+    """Run methods x K x settings over OpenEQA questions, appending predictions as they come."""
+    from .answer import load_answerer
+    from .evaluation.openeqa import load_questions
+    from .evaluation.runs import run_evaluation
+
+    qs = load_questions(source, subset, questions)[:limit]
+    vlm = load_answerer(answerer, base_url=base_url, device=device)
+    summary = run_evaluation(qs, method, _int_list(ks), setting, frames_root, vlm, out, _shard(shard), strict,
+                             cache, device, show_progress=not quiet and sys.stderr.isatty(),
+                             report=lambda m: err.print(f"[yellow]{m}[/]", highlight=False))
+    missing = sum(summary.missing_episodes.values())
+    typer.echo(f"{summary.written} predictions written, {summary.skipped} already done, "
+               f"{len(summary.missing_episodes)} episodes missing ({missing} questions): {out}")
+
+
+@eval_app.command("judge")
+@user_errors
+def eval_judge(
+    predictions: list[Path] = typer.Argument(..., help="Prediction JSONL files (shards are merged)."),
+    judge: str = typer.Option(..., help="openai:<model>, e.g. openai:gpt-4-turbo-2024-04-09."),
+    out: Path = typer.Option(..., "--out", "-o", help="Judged JSONL."),
+    base_url: Optional[str] = typer.Option(None, help="Judge server URL [default: $OPENAI_BASE_URL]."),
+    judge_cache: Optional[Path] = typer.Option(None, "--cache", help="Judgement cache JSONL [default: beside --out]."),
+    retries: int = typer.Option(2, help="Asks again this often for an unusable reply."),
+    openeqa_truncation: bool = typer.Option(False, "--openeqa-truncation", help="Cut predictions after their last "
+                                            "period before judging, as OpenEQA's reference code does."),
+    quiet: bool = _QUIET,
+):
+    """Mark every prediction with LLM-Match."""
+    import json as json_lib
+
+    from .evaluation.judge import LLMMatchJudge, judge_predictions
+    from .evaluation.runs import read_predictions
+    from .models.spec import SpecError
+
+    backend, _, model_name = judge.partition(":")
+    if backend != "openai" or not model_name:
+        raise SpecError(f"judge spec {judge!r}: expected openai:<model>")
+    records = read_predictions(predictions)
+    llm = LLMMatchJudge(model_name, base_url=base_url, cache=judge_cache or out.with_suffix(".cache.jsonl"),
+                        retries=retries, openeqa_truncation=openeqa_truncation)
+    counts = judge_predictions(records, llm, out, show_progress=not quiet and sys.stderr.isatty())
+    manifests = [json_lib.loads(Path(f"{p}.run.json").read_text()) for p in predictions
+                 if Path(f"{p}.run.json").exists()]
+    Path(f"{out}.run.json").write_text(json_lib.dumps(manifests))
+    typer.echo(f"{counts['judged']} judged ({counts['cached']} from the cache), {counts['failed']} failures: {out}")
+
+
+@eval_app.command("report")
+@user_errors
+def eval_report(
+    judged: list[Path] = typer.Argument(..., help="Judged JSONL files."),
+    out: Path = typer.Option(Path("runs/report"), "--out", "-o", help="Folder for the tables and the figure."),
+    k: int = typer.Option(5, "--k", help="K of Tables 4, S3 and S4."),
+):
+    """Tables 2, 3, 4, S3, S4 (Markdown and CSV) and LLM-Match against K."""
+    from .evaluation.runs import read_predictions
+    from .evaluation.tables import write_report
+
+    manifests = [Path(f"{p}.run.json") for p in judged if Path(f"{p}.run.json").exists()]
+    summary = write_report(read_predictions(judged), out, k, manifests)
+    typer.echo(summary["tables"]["table2"].markdown())
+    typer.echo(f"{summary['predictions']} predictions, {summary['missing']} missing (counted as 0, listed in "
+               f"{out / 'missing.txt'}), {summary['judge_failures']} judge failures; tables in {out}")
+
+
 def main() -> None:
     app()
+
+
+if __name__ == "__main__":
+    main()

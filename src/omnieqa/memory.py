@@ -179,6 +179,12 @@ class EpisodeMemory:
         return [v.id for v in self.views]
 
     @property
+    def content_key(self) -> str:
+        """Identifies these exact views under these settings: the settings key and every frame's hash, in order
+        (the same episode in another observation setting has another content key)."""
+        return hashlib.sha256(":".join([self.key, *self.frame_hashes]).encode()).hexdigest()[:24]
+
+    @property
     def stored_keys(self) -> tuple[str, ...]:
         return _stored_keys(self.model, self.keep)
 

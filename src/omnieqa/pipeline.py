@@ -128,39 +128,58 @@ class Pipeline:
         """Select views for one question."""
         return self.select_many(episode, [question], k)[0]
 
-    def select_many(self, episode: Episode, questions: Sequence[str], k: int | None = None) -> list[SelectionResult]:
-        """Select views for several questions about one episode; scoring is batched over them."""
-        k = k or self.config.k
+    def select_many(self, episode: Episode, questions: Sequence[str], k: int | Sequence[int] | None = None,
+                    score_cache=None) -> list[SelectionResult]:
+        """Select views for several questions about one episode, for one K or several (results ordered by
+        question, then K). Relevance is scored once for all questions and K, batched over the questions; with a
+        `score_cache` (`get(key, question) -> Scores | None`, `put(key, question, Scores)`) scores stored by an
+        earlier run are reused, so variants of a method (other tau, gamma, lambda) cost no relevance at all."""
+        ks = [k or self.config.k] if k is None or isinstance(k, int) else list(k)
         cleaned = [q.strip() for q in questions]
         if any(not q for q in cleaned):
             raise SelectionError("the question is empty; ask something about the episode")
         start = time.perf_counter()
         memory = self.memory(episode)
         views = memory.views if memory else self.candidates(episode)
-        if k > len(views):
-            raise SelectionError(f"k={k} but episode {episode.name} has only {len(views)} candidate views; "
+        if max(ks) > len(views):
+            raise SelectionError(f"k={max(ks)} but episode {episode.name} has only {len(views)} candidate views; "
                                  f"use -k {len(views)} or less")
         opened = time.perf_counter()
-        scores: Scores | None = memory.score(cleaned) if memory else None
+        scores = self._scores(memory, cleaned, score_cache) if memory else None
         embeddings = memory.embeddings() if memory else None
-        scored = time.perf_counter()
-        per_question_scoring = (scored - opened) / len(cleaned)
+        per_question_scoring = (time.perf_counter() - opened) / len(cleaned)
         threshold_on = self.config.selector.threshold_on
         relevance_on = None if scores is None else \
             ("probability" if threshold_on == "probability" and scores.probability is not None else "score")
         results = []
         for q, question in enumerate(cleaned):
-            t0 = time.perf_counter()
             relevance = scores[q].relevance(threshold_on)[0] if scores else None
-            selection = run_selector(self.config.selector, len(views), k, relevance, embeddings)
-            seconds = {"ingest": (opened - start) if q == 0 else 0.0, "scoring": per_question_scoring,
-                       "selection": time.perf_counter() - t0}
-            results.append(SelectionResult(
-                question, self.config.name, k, selection, views,
-                score=None if scores is None else scores.score[q],
-                probability=None if scores is None or scores.probability is None else scores.probability[q],
-                relevance=relevance, relevance_on=relevance_on, seconds=seconds))
+            for kk in ks:
+                t0 = time.perf_counter()
+                selection = run_selector(self.config.selector, len(views), kk, relevance, embeddings)
+                seconds = {"ingest": (opened - start) if q == 0 and kk == ks[0] else 0.0,
+                           "scoring": per_question_scoring if kk == ks[0] else 0.0,
+                           "selection": time.perf_counter() - t0}
+                results.append(SelectionResult(
+                    question, self.config.name, kk, selection, views,
+                    score=None if scores is None else scores.score[q],
+                    probability=None if scores is None or scores.probability is None else scores.probability[q],
+                    relevance=relevance, relevance_on=relevance_on, seconds=seconds))
         return results
+
+    def _scores(self, memory: EpisodeMemory, questions: list[str], cache) -> Scores:
+        if cache is None:
+            return memory.score(questions)
+        cached = [cache.get(memory.content_key, q) for q in questions]
+        todo = [q for q, c in zip(questions, cached) if c is None]
+        fresh = iter(memory.score(todo).split()) if todo else iter(())
+        rows = []
+        for question, hit in zip(questions, cached):
+            if hit is None:
+                hit = next(fresh)
+                cache.put(memory.content_key, question, hit)
+            rows.append(hit)
+        return Scores.stack(rows)
 
     def materialize(self, episode: Episode, result: SelectionResult) -> list[np.ndarray]:
         """The selected views' pixels, in selection order, at answer resolution (faces of the configured size,

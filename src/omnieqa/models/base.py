@@ -42,6 +42,16 @@ class Scores:
         """The scores of question q as a (1, N) Scores."""
         return Scores(self.score[q:q + 1], None if self.probability is None else self.probability[q:q + 1])
 
+    def split(self) -> list["Scores"]:
+        """One (1, N) Scores per question."""
+        return [self[q] for q in range(self.score.shape[0])]
+
+    @staticmethod
+    def stack(rows: Sequence["Scores"]) -> "Scores":
+        """(Q, N) Scores from (1, N) rows."""
+        probability = None if rows[0].probability is None else np.concatenate([r.probability for r in rows])
+        return Scores(np.concatenate([r.score for r in rows]), probability)
+
 
 @runtime_checkable
 class RelevanceModel(Protocol):

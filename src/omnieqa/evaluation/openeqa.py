@@ -1,0 +1,113 @@
+"""The OpenEQA question set (shipped with the package, MIT, facebookresearch/open-eqa) and its episodes.
+
+`load_questions("hm3d")` gives the 557 HM3D questions of the paper (63 episodes, 7 categories); `subset="a-eqa"`
+the 184 of the A-EQA subset. Episodes are resolved under a frames root laid out as OpenEQA distributes them
+(`<root>/hm3d-v0/000-hm3d-BFRyYbPCCPE/00000-rgb.png ...`), with equirectangular renderings or OpenEQA's own
+perspective frames, in the paper's two observation settings: `original` and `no-rotation`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter, defaultdict
+from importlib import resources
+from pathlib import Path
+from typing import Iterable, Literal
+
+from pydantic import BaseModel, ConfigDict, field_validator
+
+from ..episode import Episode, drop_rotation_frames, load_episode
+from ..errors import EpisodeError
+
+Setting = Literal["original", "no-rotation"]
+SETTINGS: tuple[str, ...] = ("original", "no-rotation")
+CATEGORIES = {  # the paper's column codes, in its order
+    "object recognition": "OR", "attribute recognition": "AR", "object state recognition": "OSR",
+    "object localization": "OL", "spatial understanding": "SU", "functional reasoning": "FR",
+    "world knowledge": "WK",
+}
+
+
+class Question(BaseModel):
+    """One OpenEQA record; strings are stripped of stray white space on load."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    question_id: str
+    question: str
+    answer: str
+    category: str
+    episode_history: str
+    extra_answers: tuple[str, ...] | None = None
+
+    @field_validator("question", "answer", "category", "episode_history", "question_id", mode="before")
+    @classmethod
+    def _strip(cls, value):
+        return value.strip() if isinstance(value, str) else value
+
+    @field_validator("extra_answers", mode="before")
+    @classmethod
+    def _strip_all(cls, value):
+        return tuple(v.strip() for v in value) if value is not None else None
+
+    @property
+    def source(self) -> str:
+        return self.episode_history.split("-", 1)[0]  # "hm3d" or "scannet"
+
+    @property
+    def category_code(self) -> str:
+        return CATEGORIES.get(self.category, self.category)
+
+
+def _data_text(name: str) -> str:
+    return resources.files("omnieqa.evaluation").joinpath(f"data/{name}").read_text()
+
+
+def load_questions(source: str = "hm3d", subset: str | None = None, path: str | Path | None = None
+                   ) -> list[Question]:
+    """Questions filtered by source ("hm3d", "scannet" or "all") and optionally the "a-eqa" subset.
+
+    path: another file in the same schema instead of the shipped one.
+    """
+    raw = json.loads(Path(path).read_text() if path else _data_text("open-eqa-v0.json"))
+    questions = []
+    for i, record in enumerate(raw):
+        try:
+            questions.append(Question.model_validate(record))
+        except ValueError as exc:
+            raise ValueError(f"{path or 'open-eqa-v0.json'}: record {i}: {exc}") from None
+    if source != "all":
+        questions = [q for q in questions if q.source == source]
+    if subset == "a-eqa":
+        ids = set(json.loads(_data_text("open-eqa-v0-184-questions.json")))
+        questions = [q for q in questions if q.question_id in ids]
+    elif subset is not None:
+        raise ValueError(f"subset must be 'a-eqa' or None, not {subset!r}")
+    return questions
+
+
+def by_episode(questions: Iterable[Question]) -> dict[str, list[Question]]:
+    """Questions grouped by episode, episodes in first-seen order."""
+    groups: dict[str, list[Question]] = defaultdict(list)
+    for q in questions:
+        groups[q.episode_history].append(q)
+    return dict(groups)
+
+
+def category_counts(questions: Iterable[Question]) -> Counter:
+    return Counter(q.category for q in questions)
+
+
+def episode_folder(frames_root: str | Path, episode_history: str) -> Path:
+    return Path(frames_root) / episode_history
+
+
+def load_setting(frames_root: str | Path, episode_history: str, setting: str,
+                 rotation_tolerance: float = 0.05) -> Episode:
+    """The episode in an observation setting; raises EpisodeError when its folder is missing."""
+    if setting not in SETTINGS:
+        raise ValueError(f"setting must be one of {SETTINGS}, not {setting!r}")
+    folder = episode_folder(frames_root, episode_history)
+    if not folder.is_dir():
+        raise EpisodeError(folder, "episode folder not found")
+    episode = load_episode(folder)
+    return drop_rotation_frames(episode, rotation_tolerance).episode if setting == "no-rotation" else episode

@@ -1,0 +1,228 @@
+"""Resumable evaluation runs: methods x K values x settings over OpenEQA questions.
+
+Work is grouped by episode, so each episode's memory is built once and serves all its questions, methods of the
+same relevance model and every K; relevance is scored once per (question, model, setting) and stored beside the
+memories (`<cache>/scores/<memory key>.json`), so method variants (`ours:tau=0.9`) re-select from stored scores and embeddings without recomputing
+any relevance. Every prediction is appended to a JSONL file as soon as it exists (flushed and fsynced), keyed by
+(question_id, method, k, setting): re-running the same command skips what is done, and a run killed at any
+moment, SIGKILL included, resumes with nothing lost or duplicated (a torn last line is cut off and redone).
+`shard=(i, n)` keeps the episodes whose position in the sorted episode list is i modulo n, so n machines can
+share a run, each writing its own file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..answer import Answerer
+from ..config import MethodConfig, PresetError, load_preset
+from ..errors import EpisodeError
+from ..memory import default_cache_dir
+from ..models import Scores, load_model
+from ..pipeline import Pipeline
+from ..progress import progress_bar
+from .openeqa import SETTINGS, Question, by_episode, load_setting
+
+Key = tuple[str, str, int, str]  # question_id, method, k, setting
+
+
+def parse_method(text: str) -> MethodConfig:
+    """"ours" or a variant "ours:tau=0.9,gamma=0.05" (any MethodConfig or selector field); named as written."""
+    base, _, params = text.partition(":")
+    config = load_preset(base)
+    changes: dict = {}
+    for item in filter(None, params.split(",")):
+        name, eq, value = item.partition("=")
+        if not eq:
+            raise PresetError(f"method {text!r}: expected name=value after ':', got {item!r}")
+        try:
+            changes[name.strip()] = json.loads(value)
+        except ValueError:
+            changes[name.strip()] = value.strip()
+    return config.override(name=text, **changes)
+
+
+class PredictionLog:
+    """An append-only JSONL of predictions that survives being killed mid-write."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.keys: set[Key] = set()
+        if self.path.exists():
+            data = self.path.read_bytes()
+            good = data.rfind(b"\n") + 1
+            if good < len(data):  # a torn last line from a kill: drop it, it will be redone
+                with self.path.open("r+b") as f:
+                    f.truncate(good)
+            for line in data[:good].splitlines():
+                if line.strip():
+                    self.keys.add(record_key(json.loads(line)))
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+
+    def __contains__(self, key: Key) -> bool:
+        return key in self.keys
+
+    def append(self, record: dict) -> None:
+        key = record_key(record)
+        if key in self.keys:
+            raise ValueError(f"prediction {key} is already in {self.path}")
+        with self.path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self.keys.add(key)
+
+
+def record_key(record: dict) -> Key:
+    return record["question_id"], record["method"], int(record["k"]), record["setting"]
+
+
+def read_predictions(paths: Sequence[str | Path]) -> list[dict]:
+    """All complete records of one or more prediction files (a torn last line is ignored)."""
+    out = []
+    for path in paths:
+        for line in Path(path).read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except ValueError:
+                continue
+    return out
+
+
+class ScoreStore:
+    """Relevance scores by (memory key, question), one JSON file per memory key, written atomically."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self._loaded: dict[str, dict] = {}
+
+    def _table(self, key: str) -> dict:
+        if key not in self._loaded:
+            path = self.root / f"{key}.json"
+            try:
+                self._loaded[key] = json.loads(path.read_text())
+            except (OSError, ValueError):
+                self._loaded[key] = {}
+        return self._loaded[key]
+
+    @staticmethod
+    def _id(question: str) -> str:
+        return hashlib.sha256(question.encode()).hexdigest()[:24]
+
+    def get(self, key: str, question: str) -> Scores | None:
+        row = self._table(key).get(self._id(question))
+        if row is None:
+            return None
+        probability = None if row["probability"] is None else np.array([row["probability"]], dtype=np.float32)
+        return Scores(np.array([row["score"]], dtype=np.float32), probability)
+
+    def put(self, key: str, question: str, scores: Scores) -> None:
+        table = self._table(key)
+        table[self._id(question)] = {"score": scores.score[0].tolist(), "probability":
+                                     None if scores.probability is None else scores.probability[0].tolist()}
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = self.root / f".{key}.json.tmp"
+        tmp.write_text(json.dumps(table))
+        os.replace(tmp, self.root / f"{key}.json")
+
+
+@dataclass
+class RunSummary:
+    written: int = 0
+    skipped: int = 0
+    missing_episodes: dict[str, int] = field(default_factory=dict)  # episode -> questions affected
+
+
+def shard_episodes(episodes: Sequence[str], shard: tuple[int, int]) -> list[str]:
+    i, n = shard
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
+    return [e for j, e in enumerate(sorted(episodes)) if j % n == i]
+
+
+def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Sequence[int],
+                   settings: Sequence[str], frames_root: str | Path, answerer: Answerer, out: str | Path,
+                   shard: tuple[int, int] = (0, 1), strict: bool = False, cache_dir: str | Path | None = None,
+                   device: str | None = None, show_progress: bool = True, report=print) -> RunSummary:
+    """Run (or resume) an evaluation; see the module docstring. `report(message)` receives warnings such as a
+    missing episode folder (once per episode, with the number of questions it affects)."""
+    for setting in settings:
+        if setting not in SETTINGS:
+            raise ValueError(f"setting must be one of {SETTINGS}, not {setting!r}")
+    configs = [parse_method(m) for m in methods]
+    models: dict[str, object] = {}
+    pipelines = []
+    for config in configs:
+        if config.model is not None and config.model not in models:
+            models[config.model] = load_model(config.model, device=device)
+        pipelines.append(Pipeline(config, model=models.get(config.model), device=device, cache_dir=cache_dir,
+                                  show_progress=False))
+    log = PredictionLog(out)
+    scores = ScoreStore(Path(cache_dir or default_cache_dir()) / "scores")
+    _write_manifest(Path(str(out) + ".run.json"), questions, methods, ks, settings, shard)
+    groups = by_episode(questions)
+    summary = RunSummary()
+    episodes = shard_episodes(list(groups), shard)
+    for episode_id in progress_bar(episodes, len(episodes), "episodes", enabled=show_progress):
+        qs = groups[episode_id]
+        for setting in settings:
+            pending = {(q.question_id, c.name, k, setting) for q in qs for c in configs for k in ks} - log.keys
+            summary.skipped += len(qs) * len(configs) * len(ks) - len(pending)
+            if not pending:
+                continue
+            try:
+                episode = load_setting(frames_root, episode_id, setting)
+            except EpisodeError as exc:
+                if strict:
+                    raise
+                if episode_id not in summary.missing_episodes:
+                    summary.missing_episodes[episode_id] = len(qs)
+                    report(f"warning: {exc} ({len(qs)} questions skipped)")
+                break
+            for config, pipeline in zip(configs, pipelines):
+                todo = [q for q in qs if any((q.question_id, config.name, k, setting) in pending for k in ks)]
+                if not todo:
+                    continue
+                results = pipeline.select_many(episode, [q.question for q in todo], ks, score_cache=scores)
+                for position, result in enumerate(results):
+                    q = todo[position // len(ks)]
+                    key = (q.question_id, config.name, result.k, setting)
+                    if key not in pending:
+                        continue
+                    pixels = pipeline.materialize(episode, result)
+                    reply = answerer.answer(q.question, pixels)
+                    result.seconds["answer"] = reply.seconds
+                    log.append(_record(q, config, setting, episode, result, reply, answerer.spec))
+                    summary.written += 1
+    return summary
+
+
+def _record(q: Question, config: MethodConfig, setting: str, episode, result, reply, answerer: str) -> dict:
+    picked = list(result.selection.indices)
+    return {
+        "question_id": q.question_id, "method": config.name, "k": result.k, "setting": setting,
+        "episode": q.episode_history, "category": q.category, "question": q.question, "answer": q.answer,
+        "extra_answers": list(q.extra_answers) if q.extra_answers else None,
+        "prediction": reply.text, "answerer": answerer, "model": config.model,
+        "frames": len(episode), "candidates": len(result.views),
+        "selection": {"views": [result.views[i].id for i in picked],
+                      "scores": None if result.score is None else [float(result.score[i]) for i in picked],
+                      "probabilities": None if result.probability is None else
+                      [float(result.probability[i]) for i in picked],
+                      "fallback": result.selection.fallback},
+        "tokens": {"prompt": reply.prompt_tokens, "completion": reply.completion_tokens},
+        "seconds": {k: round(v, 6) for k, v in result.seconds.items()},
+    }
+
+
+def _write_manifest(path: Path, questions, methods, ks, settings, shard) -> None:
+    manifest = {"questions": [q.question_id for q in questions], "methods": list(methods), "ks": list(ks),
+                "settings": list(settings), "shard": list(shard)}
+    path.write_text(json.dumps(manifest))

@@ -1,0 +1,284 @@
+"""OpenEQA evaluation: the shipped question set, resumable runs (SIGKILL included), LLM-Match, the tables."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from chat_server import ChatServer, completion
+from omnieqa.cli import app
+from omnieqa.evaluation.judge import LLMMatchJudge, judge_predictions, llm_match, openeqa_truncate, parse_mark
+from omnieqa.evaluation.openeqa import by_episode, category_counts, load_questions
+from omnieqa.evaluation.runs import PredictionLog, parse_method, read_predictions, record_key
+from omnieqa.evaluation.tables import write_report
+from omnieqa.images import read_image, write_image
+
+from conftest import SAMPLE_EPISODE
+
+runner = CliRunner()
+EPISODES = ["hm3d-v0/000-hm3d-AAA", "hm3d-v0/001-hm3d-BBB", "hm3d-v0/002-hm3d-MISSING"]
+CATS = ["object recognition", "attribute recognition", "object localization"]
+
+
+@pytest.fixture(scope="module")
+def openeqa(tmp_path_factory):
+    """Two OpenEQA-layout episodes of equirectangular frames with poses (turns and moves), a third missing,
+    and question records in the real schema."""
+    root = tmp_path_factory.mktemp("openeqa")
+    photos = [read_image(p) for p in sorted(SAMPLE_EPISODE.glob("*.jpg"))]
+    positions = [(0, 0, 0), (0, 0, 0), (0.5, 0, 0), (0.5, 0, 0), (1.0, 0, 0.5)]
+    for e, episode in enumerate(EPISODES[:2]):
+        folder = root / "frames" / episode
+        for i, pos in enumerate(positions):
+            frame = np.roll(photos[(i + e) % len(photos)], 97 * i, axis=1)[::4, ::4]  # 256x128
+            write_image(folder / f"{i:05d}-rgb.png", np.ascontiguousarray(frame))
+            pose = np.eye(4)
+            pose[:3, 3] = pos
+            np.savetxt(folder / f"{i:05d}.txt", pose)
+    records = []
+    for e, episode in enumerate(EPISODES):
+        for j in range(2):
+            rec = {"question": f" Where is the {['sofa', 'bed'][j]} in room {e}? ", "answer": f"answer {e}{j} ",
+                   "category": CATS[(e + j) % 3], "question_id": f"q{e}{j}", "episode_history": episode}
+            if rec["category"] == "object localization":
+                rec["extra_answers"] = ["near the wall", "by the window", "left", "right"]
+            records.append(rec)
+    (root / "questions.json").write_text(json.dumps(records))
+    return root
+
+
+def test_shipped_question_set():
+    hm3d = load_questions("hm3d")
+    assert len(hm3d) == 557 and len(by_episode(hm3d)) == 63
+    assert category_counts(hm3d) == Counter({"object localization": 103, "object state recognition": 90,
+                                             "attribute recognition": 77, "object recognition": 75,
+                                             "world knowledge": 72, "functional reasoning": 71,
+                                             "spatial understanding": 69})
+    assert len(load_questions("hm3d", "a-eqa")) == 184 and len(load_questions("all")) == 1636
+    everything = load_questions("all")
+    assert all(q.question == q.question.strip() and q.answer == q.answer.strip() for q in everything)
+    assert sum(q.extra_answers is not None for q in everything) == 263
+    assert sum(q.extra_answers is not None for q in hm3d) == 103
+
+
+def _run_args(openeqa, tiny_blip2, tiny_qwen_path, out, methods=("ours", "rag-blip-cube"), extra=""):
+    args = ["eval", "run", "--frames-root", str(openeqa / "frames"), "--questions", str(openeqa / "questions.json"),
+            "--answerer", f"hf:{tiny_qwen_path}", "--out", str(out), "--k", "1,3", "--setting", "original",
+            "--setting", "no-rotation", "--cache", str(openeqa / "cache"), "--device", "cpu", "-q"]
+    for m in methods:
+        args += ["--method", f"{m}:model=blip2:{tiny_blip2},face_size=32{extra}"]
+    return args
+
+
+@pytest.fixture(scope="module")
+def qwen_path(tmp_path_factory):
+    from omnieqa.testing import make_tiny_qwen_vl
+
+    return make_tiny_qwen_vl(tmp_path_factory.mktemp("qwen_eval"))
+
+
+@pytest.fixture(scope="module")
+def full_run(openeqa, tiny_blip2, qwen_path):
+    out = openeqa / "full.jsonl"
+    result = runner.invoke(app, _run_args(openeqa, tiny_blip2, qwen_path, out))
+    assert result.exit_code == 0, result.output
+    return out, result.output
+
+
+def _comparable(record):
+    return {k: v for k, v in record.items() if k != "seconds"}
+
+
+def test_run_writes_every_prediction_once_and_reports_the_missing_episode(full_run, openeqa, tiny_blip2,
+                                                                         qwen_path):
+    out, output = full_run
+    records = read_predictions([out])
+    keys = [record_key(r) for r in records]
+    assert len(keys) == len(set(keys)) == 4 * 2 * 2 * 2  # 4 present questions x 2 methods x 2 K x 2 settings
+    assert output.count("002-hm3d-MISSING") == 1 and "2 questions skipped" in output
+    r = next(r for r in records if r["setting"] == "no-rotation")
+    assert r["frames"] == 3 and r["candidates"] == 18  # turns in place dropped: 5 frames -> 3
+    assert r["question"] == r["question"].strip() and r["answer"] == r["answer"].strip()
+    assert set(r["seconds"]) == {"ingest", "scoring", "selection", "materialization", "answer"}
+    assert len(r["selection"]["views"]) == r["k"]
+    again = runner.invoke(app, _run_args(openeqa, tiny_blip2, qwen_path, out))
+    assert again.exit_code == 0 and "0 predictions written, 32 already done" in again.output
+
+
+def test_sigkill_then_resume_equals_uninterrupted(full_run, openeqa, tiny_blip2, qwen_path):
+    out = openeqa / "killed.jsonl"
+    args = _run_args(openeqa, tiny_blip2, qwen_path, out)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "omnieqa.cli", *args], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and (not out.exists() or out.read_text().count("\n") < 5):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    partial = out.read_text().count("\n")
+    assert 5 <= partial < 32, partial
+    with out.open("a") as f:
+        f.write('{"question_id": "q00", "method": "ours')  # a torn line, as a kill mid-write leaves
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    resumed = read_predictions([out])
+    keys = [record_key(r) for r in resumed]
+    assert len(keys) == len(set(keys)) == 32
+    reference = {record_key(r): _comparable(r) for r in read_predictions([full_run[0]])}
+    assert {record_key(r): _comparable(r) for r in resumed} == reference
+
+
+def test_variants_reselect_from_stored_scores(full_run, openeqa, tiny_blip2, qwen_path, monkeypatch):
+    from omnieqa.memory import EpisodeMemory
+
+    calls = []
+    original = EpisodeMemory.score
+    monkeypatch.setattr(EpisodeMemory, "score", lambda self, q: calls.append(q) or original(self, q))
+    out = openeqa / "variants.jsonl"
+    result = runner.invoke(app, _run_args(openeqa, tiny_blip2, qwen_path, out, ("ours",), extra=",tau=0.5"))
+    assert result.exit_code == 0, result.output
+    assert calls == [], "a variant of the same model and projection must not recompute relevance"
+    assert len(read_predictions([out])) == 16
+
+
+def test_judge_and_report(full_run, tmp_path):
+    out, _ = full_run
+    records = read_predictions([out])
+    with ChatServer([(200, completion("5"), 0)]) as server:
+        judged = tmp_path / "judged.jsonl"
+        result = runner.invoke(app, ["eval", "judge", str(out), "--judge", "openai:judge-model", "--base-url",
+                                     server.url, "--out", str(judged), "-q"])
+        assert result.exit_code == 0, result.output
+        first_requests = len(server.requests)
+        body = server.requests[0]["body"]
+        assert body["temperature"] == 0.2 and body["seed"] == 1234 and body["max_tokens"] == 32
+        unique_predictions = {(r["question_id"], r["prediction"]) for r in records}
+        assert first_requests == len(unique_predictions), "identical predictions are judged once"
+        rerun = runner.invoke(app, ["eval", "judge", str(out), "--judge", "openai:judge-model", "--base-url",
+                                    server.url, "--out", str(judged), "-q"])
+        assert rerun.exit_code == 0 and len(server.requests) == first_requests, "the cache is hit"
+    report_dir = tmp_path / "report"
+    result = runner.invoke(app, ["eval", "report", str(judged), "--out", str(report_dir), "--k", "3"])
+    assert result.exit_code == 0, result.output
+    judged_records = read_predictions([judged])
+    assert all(r["mark"] == 5 for r in judged_records)
+    # every present question scores 100; the missing episode's 2 questions count 0: 4 of 6 -> 66.7
+    import csv
+
+    table3 = list(csv.reader((report_dir / "table3.csv").read_text().splitlines()))
+    assert table3[0] == ["method", "setting", "K=1", "K=3"]
+    assert len(table3) == 1 + 2 * 2
+    for row in table3[1:]:
+        assert [round(float(v), 1) for v in row[2:]] == [66.7, 66.7]
+    table4 = (report_dir / "table4.csv").read_text().splitlines()
+    assert table4[0] == "method,setting,OR,AR,OSR,OL,SU,FR,WK,all"
+    for name in ("table2", "table3", "table4", "table_s3", "table_s4"):
+        assert (report_dir / f"{name}.md").is_file() and (report_dir / f"{name}.csv").is_file()
+    assert (report_dir / "llm_match_vs_k.png").stat().st_size > 1000
+    assert len((report_dir / "missing.txt").read_text().splitlines()) == 2 * 2 * 2 * 2
+    s4 = (report_dir / "table_s4.csv").read_text().splitlines()
+    assert s4[0] == "method,setting,ingest,scoring,selection,materialization,answer,total"
+
+
+def test_tables_equal_a_direct_computation(tmp_path):
+    rng = np.random.default_rng(0)
+    records = []
+    for q in range(12):
+        for method in ("ours", "multi-frame"):
+            for k in (1, 5):
+                records.append({"question_id": f"q{q}", "method": method, "k": k, "setting": "original",
+                                "category": CATS[q % 3], "mark": int(rng.integers(1, 6)),
+                                "selection": {"fallback": ["relaxed", None, "uniform"][q % 3] if method == "ours"
+                                              else None},
+                                "seconds": {"answer": 1.0, "scoring": 0.5}})
+    summary = write_report(records, tmp_path, k=5)
+    direct = {}
+    for r in records:
+        direct.setdefault((r["method"], r["k"]), []).append(100 * (r["mark"] - 1) / 4)
+    t3 = summary["tables"]["table3"]
+    for row in t3.rows:
+        assert row[2] == pytest.approx(np.mean(direct[(row[0], 1)]))
+        assert row[3] == pytest.approx(np.mean(direct[(row[0], 5)]))
+    t2 = summary["tables"]["table2"]
+    for row in t2.rows:
+        best = max((np.mean(direct[(row[0], k)]), -k) for k in (1, 5))
+        assert row[2] == pytest.approx(best[0]) and row[3] == -best[1]
+    t4 = summary["tables"]["table4"]
+    ours = next(row for row in t4.rows if row[0] == "ours")
+    headers = t4.headers
+    for cat, code in (("object recognition", "OR"), ("attribute recognition", "AR"),
+                      ("object localization", "OL")):
+        marks = [100 * (r["mark"] - 1) / 4 for r in records if r["method"] == "ours" and r["k"] == 5
+                 and r["category"] == cat]
+        assert ours[headers.index(code)] == pytest.approx(np.mean(marks))
+    assert ours[headers.index("SU")] is None
+    s3 = summary["tables"]["table_s3"]
+    relaxed = next(row for row in s3.rows if row[2] == "relaxed")
+    hit = [100 * (r["mark"] - 1) / 4 for r in records if r["method"] == "ours" and r["k"] == 5
+           and r["selection"]["fallback"] == "relaxed"]
+    rest = [100 * (r["mark"] - 1) / 4 for r in records if r["method"] == "ours" and r["k"] == 5
+            and r["selection"]["fallback"] != "relaxed"]
+    assert relaxed[3] == "4 (33.3%)" and relaxed[4] == pytest.approx(np.mean(hit))
+    assert relaxed[5] == pytest.approx(np.mean(rest))
+    s4 = summary["tables"]["table_s4"]
+    assert s4.rows[0][2:] == [0.0, 0.5, 0.0, 0.0, 1.0, 1.5]
+
+
+@pytest.mark.parametrize("reply,mark", [("4", 4), (" 5\n", 5), ("Your mark: 4", 4), ("your mark: 2 - close", 2),
+                                        ("The response matches. Your mark: 5.", 5), ("7", None),
+                                        ("Your mark: 0", None), ("I cannot judge this.", None), ("", None)])
+def test_parse_mark(reply, mark):
+    assert parse_mark(reply) == mark
+
+
+def test_score_formula_and_truncation():
+    assert llm_match([5, 1, 3]) == pytest.approx((100 + 0 + 50) / 3)
+    assert llm_match([5, None]) == pytest.approx(50.0)
+    assert openeqa_truncate("It is 3.5 meters away") == "It is 3."
+    assert openeqa_truncate("no period") == "no period"
+
+
+def test_judge_retries_garbage_then_records_a_failure(tmp_path):
+    record = {"question_id": "q", "method": "m", "k": 1, "setting": "original", "question": "Where?",
+              "answer": "here", "prediction": "there", "extra_answers": None}
+    with ChatServer([(200, completion("hmm"), 0), (200, completion("no idea"), 0), (200, completion("??"), 0),
+                     (200, completion("Your mark: 4"), 0)]) as server:
+        judge = LLMMatchJudge("j", base_url=server.url, cache=tmp_path / "cache.jsonl", retries=2)
+        counts = judge_predictions([record], judge, tmp_path / "out.jsonl", show_progress=False)
+        assert counts == {"judged": 0, "failed": 1, "cached": 0} and len(server.requests) == 3
+        assert json.loads((tmp_path / "out.jsonl").read_text())["mark"] is None
+        counts = judge_predictions([record], judge, tmp_path / "out.jsonl", show_progress=False)
+        assert counts["judged"] == 1, "failures are not cached: they are asked again"
+        text = server.requests[0]["body"]["messages"][0]["content"][0]["text"]
+        assert "Question: Where?" in text and "Answer: here" in text and text.rstrip().endswith("Response: there")
+
+
+def test_extra_answers_prompt_and_log_tolerates_torn_lines(tmp_path):
+    from omnieqa.evaluation.judge import judge_prompt
+
+    text = judge_prompt("Where is the mirror?", "by the stairs", "near stairs", ["a", "b"])
+    assert "Extra Answers: ['a', 'b']" in text
+    log_path = tmp_path / "p.jsonl"
+    log_path.write_text(json.dumps({"question_id": "a", "method": "m", "k": 1, "setting": "original"}) + "\n{\"qu")
+    log = PredictionLog(log_path)
+    assert ("a", "m", 1, "original") in log and log_path.read_text().endswith("}\n")
+    with pytest.raises(ValueError, match="already"):
+        log.append({"question_id": "a", "method": "m", "k": 1, "setting": "original"})
+
+
+def test_method_variants_parse():
+    config = parse_method("ours:tau=0.9,gamma=0.05,k=3")
+    assert (config.name, config.selector.tau, config.selector.gamma, config.k) == \
+        ("ours:tau=0.9,gamma=0.05,k=3", 0.9, 0.05, 3)
+    assert parse_method("mmr:lam=0.3").selector.lam == 0.3
