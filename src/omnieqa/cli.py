@@ -319,6 +319,80 @@ def eval_report(
                f"{out / 'missing.txt'}), {summary['judge_failures']} judge failures; tables in {out}")
 
 
+train_app = typer.Typer(no_args_is_help=True, help="Fine-tune BLIP-2 ITM on VQAv2 (filter, run).")
+app.add_typer(train_app, name="train")
+_DATA = typer.Option(..., "--data", help="Folder with the VQAv2 question and annotation files.")
+_SPLIT = typer.Option("train", help="VQAv2 split.")
+_IMAGES = typer.Option(None, help="COCO image folder [default: DATA/<split>2014].")
+
+
+@train_app.command("filter")
+@user_errors
+def train_filter(
+    data: Path = _DATA, split: str = _SPLIT, images: Optional[Path] = _IMAGES,
+    judge: str = typer.Option(..., help="openai:<model> that labels questions SPECIFIC or GENERIC."),
+    base_url: Optional[str] = typer.Option(None, help="Its server URL [default: $OPENAI_BASE_URL]."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder: labels cache, GENERIC list, filtered pairs."),
+    verified: Optional[Path] = typer.Option(None, help="The verified GENERIC list: write the training pairs."),
+    batch_size: int = typer.Option(50, help="Questions per request."),
+    quiet: bool = _QUIET,
+):
+    """Label VQAv2 questions with an LLM; with --verified, drop the GENERIC ones from the training pairs."""
+    import json as json_lib
+
+    from .answer import load_answerer
+    from .training.question_filter import apply_verified, classify, read_verified, write_generic
+    from .training.vqav2 import load_pairs
+
+    pairs = load_pairs(data, split, images)
+    out.mkdir(parents=True, exist_ok=True)
+    if verified:
+        kept = apply_verified(pairs, read_verified(verified))
+        with (out / "train_pairs.jsonl").open("w") as f:
+            for p in kept:
+                f.write(json_lib.dumps({"image": str(p.image), "question": p.question}) + "\n")
+        typer.echo(f"{len(pairs)} pairs in, {len(kept)} out: {out / 'train_pairs.jsonl'}")
+        return
+    if not judge.startswith("openai:"):
+        raise ValueError(f"judge {judge!r}: expected openai:<model>")
+    labels = classify([p.question for p in pairs], load_answerer(judge, base_url=base_url),
+                      out / "question_labels.jsonl", batch_size, show_progress=not quiet and sys.stderr.isatty())
+    n_generic = write_generic(labels, out / "generic_questions.txt")
+    typer.echo(f"{len(pairs)} pairs, {len(labels)} distinct questions: {n_generic} GENERIC, listed in "
+               f"{out / 'generic_questions.txt'} for you to verify; then rerun with --verified FILE")
+
+
+@train_app.command("run")
+@user_errors
+def train_run(
+    data: Path = _DATA, split: str = _SPLIT, images: Optional[Path] = _IMAGES,
+    pairs: Optional[Path] = typer.Option(None, help="Filtered pairs (train_pairs.jsonl of `train filter`)."),
+    base: str = typer.Option("Salesforce/blip2-itm-vit-g-coco", help="Base checkpoint (hub id or folder)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder: metrics, checkpoints, adapter."),
+    epochs: int = typer.Option(10), lr: float = typer.Option(1e-4), batch_size: int = typer.Option(16),
+    grad_accum: int = typer.Option(1), qformer_chunk: int = typer.Option(64, help="Pairs per Q-Former pass."),
+    checkpoint_every: int = typer.Option(500), max_steps: Optional[int] = typer.Option(None),
+    val_fraction: float = typer.Option(0.05), seed: int = typer.Option(1234),
+    device: Optional[str] = _DEVICE, quiet: bool = _QUIET,
+):
+    """Fine-tune with LoRA and the supervised contrastive ITM loss; resumes from the newest checkpoint."""
+    import json as json_lib
+
+    from .training.trainer import Example, TrainConfig, Trainer
+    from .training.vqav2 import load_pairs
+
+    if pairs:
+        examples = [Example(Path(r["image"]), r["question"]) for r in
+                    map(json_lib.loads, pairs.read_text().splitlines())]
+    else:
+        examples = [Example(p.image, p.question) for p in load_pairs(data, split, images)]
+    config = TrainConfig(base=base, epochs=epochs, lr=lr, batch_size=batch_size, grad_accum=grad_accum,
+                         qformer_chunk=qformer_chunk, checkpoint_every=checkpoint_every, max_steps=max_steps,
+                         val_fraction=val_fraction, seed=seed)
+    adapter = Trainer(config, examples, out, device, show_progress=not quiet and sys.stderr.isatty()).fit()
+    typer.echo(f"adapter: {adapter}  (use it as --model blip2:{base}+{adapter})")
+
+
 def main() -> None:
     app()
 

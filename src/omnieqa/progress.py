@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Iterable, Iterator, TypeVar
+from typing import Callable, Iterable, Iterator, TypeVar
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -11,8 +11,8 @@ T = TypeVar("T")
 
 
 def progress_bar(items: Iterable[T], total: int | None = None, description: str = "working",
-                 enabled: bool = True) -> Iterator[T]:
-    """Iterate `items`, showing a bar on stderr."""
+                 enabled: bool = True, status: Callable[[], str] | None = None) -> Iterator[T]:
+    """Iterate `items`, showing a bar on stderr; `status()` (e.g. the loss) is shown after each item."""
     if not enabled:
         yield from items
         return
@@ -23,3 +23,5 @@ def progress_bar(items: Iterable[T], total: int | None = None, description: str 
         for item in items:
             yield item
             progress.advance(task)
+            if status is not None:
+                progress.update(task, description=f"{description} {status()}")

@@ -253,3 +253,41 @@ def make_tiny_qwen_vl(folder: Path, version: str = "2", seed: int = 0) -> Path:
     Proc(size={"shortest_edge": 28 * 28, "longest_edge": 28 * 28 * 1280}, patch_size=14, temporal_patch_size=2,
          merge_size=2).save_pretrained(folder)
     return folder
+
+
+VQA_COLOURS = {"red": (220, 30, 30), "green": (30, 200, 40), "blue": (30, 60, 230), "yellow": (235, 220, 30)}
+
+
+def make_vqav2(root: Path, split: str = "train", n_images: int = 48, seed: int = 0) -> Path:
+    """A VQAv2-format dataset of coloured shapes: each image is asked which colour its shape is and whether there
+    is a <colour> shape, the latter question repeated across every image of that colour, as VQAv2 repeats
+    questions; plus one generic question. Files named and laid out as the official ones."""
+    import json
+
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    images = root / f"{split}2014"
+    images.mkdir(parents=True, exist_ok=True)
+    questions, annotations = [], []
+    names = list(VQA_COLOURS)
+    for image_id in range(1, n_images + 1):
+        colour = names[(image_id - 1) % len(names)]
+        canvas = np.full((48, 48, 3), 245, np.uint8)
+        centre = tuple(int(v) for v in rng.integers(14, 34, 2))
+        if image_id % 2:
+            cv2.circle(canvas, centre, int(rng.integers(9, 14)), VQA_COLOURS[colour], -1)
+        else:
+            half = int(rng.integers(8, 13))
+            cv2.rectangle(canvas, (centre[0] - half, centre[1] - half), (centre[0] + half, centre[1] + half),
+                          VQA_COLOURS[colour], -1)
+        cv2.imwrite(str(images / f"COCO_{split}2014_{image_id:012d}.jpg"), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
+        for k, (text, answer) in enumerate([(f"is there a {colour} shape?", "yes"),
+                                            ("what is in the picture?", "a shape")]):
+            qid = image_id * 10 + k
+            questions.append({"image_id": image_id, "question": text, "question_id": qid})
+            annotations.append({"question_id": qid, "image_id": image_id, "multiple_choice_answer": answer,
+                                "answers": [{"answer": answer, "answer_id": 1}]})
+    (root / f"v2_OpenEnded_mscoco_{split}_questions.json").write_text(json.dumps({"questions": questions}))
+    (root / f"v2_mscoco_{split}_annotations.json").write_text(json.dumps({"annotations": annotations}))
+    return root

@@ -1,0 +1,276 @@
+"""LoRA fine-tuning of BLIP-2 ITM for question-conditioned relevance, the paper's recipe by default.
+
+Per batch of B (image, question) pairs the vision encoder runs once per image without gradients (it is frozen);
+the B x B Q-Former passes that give the score matrix are chunked so memory stays bounded, with the loss's
+gradient carried back chunk by chunk: a first pass without gradients gives the scores and dLoss/dScores, a
+second pass per chunk backpropagates exactly that gradient (the same dropout masks are drawn in both passes).
+LoRA (r 16, alpha 32) sits on every Q-Former attention and feed-forward linear; the ITM head is trained fully;
+vision encoder and query tokens stay frozen. AdamW 1e-4, batch 16, 10 epochs, 10% linear warm-up then cosine,
+bf16 autocast on a GPU, gradient accumulation, a fixed seed.
+
+Written as it goes into the output folder: `metrics.jsonl` (loss and learning rate per step, validation per
+epoch: recall@1 of the right image among the batch and the mean match probability of positive and negative
+pairs), `checkpoints/step-NNNNNN/` every `checkpoint_every` steps (adapter, optimizer, scheduler, position in
+the data order), from which a restart resumes exactly, and finally `adapter/`, which
+`blip2:<base>+<out>/adapter` loads for selection.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..images import read_image
+from ..models.base import batches, pick_device
+from ..models.blip2 import DEFAULT_CHECKPOINT, itm_logits, lavis_text
+from ..models.hub import load_pretrained
+from ..models.preprocess import ImageTransform
+from ..progress import progress_bar
+from .lora import lora_config
+from .loss import positives, supcon_itm_loss
+
+
+class TrainConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    base: str = DEFAULT_CHECKPOINT
+    lr: float = Field(1e-4, gt=0)
+    batch_size: int = Field(16, ge=2)
+    epochs: int = Field(10, ge=1)
+    warmup: float = Field(0.1, ge=0, lt=1)
+    grad_accum: int = Field(1, ge=1)
+    lora_r: int = 16
+    lora_alpha: int = 32
+    seed: int = 1234
+    qformer_chunk: int = Field(64, ge=1, description="image-question pairs per Q-Former pass")
+    checkpoint_every: int = Field(500, ge=1, description="optimizer steps between checkpoints")
+    val_fraction: float = Field(0.05, ge=0, lt=1, description="share of images held out for validation")
+    max_steps: int | None = Field(None, description="stop after this many optimizer steps (a trial)")
+
+
+@dataclass(frozen=True)
+class Example:
+    image: Path
+    question: str
+
+
+def split_by_image(examples: Sequence[Example], fraction: float, seed: int) -> tuple[list[Example], list[Example]]:
+    """Hold out a share of the images (with all their questions) for validation."""
+    images = sorted({str(e.image) for e in examples})
+    rng = random.Random(seed)
+    held = set(rng.sample(images, int(round(len(images) * fraction)))) if fraction else set()
+    return [e for e in examples if str(e.image) not in held], [e for e in examples if str(e.image) in held]
+
+
+def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
+    """The data order of an epoch: a permutation fixed by (seed, epoch), so a restart sees the same order."""
+    return torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1000 + epoch)).tolist()
+
+
+def cosine_with_warmup(step: int, total: int, warmup: int) -> float:
+    if step < warmup:
+        return (step + 1) / max(1, warmup)
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+class Trainer:
+    """See the module docstring. `examples`: training pairs; validation is split off by image."""
+
+    def __init__(self, config: TrainConfig, examples: Sequence[Example], out: str | Path, device=None,
+                 show_progress: bool = True):
+        from peft import get_peft_model
+        from transformers import AutoImageProcessor, AutoTokenizer, Blip2ForImageTextRetrieval
+
+        self.config, self.out, self.show_progress = config, Path(out), show_progress
+        self.device = pick_device(device)
+        torch.manual_seed(config.seed)
+        base = load_pretrained(Blip2ForImageTextRetrieval, config.base)
+        self.model = get_peft_model(base, lora_config(config.lora_r, config.lora_alpha)).to(self.device)
+        self.inner = self.model.get_base_model()
+        self.tokenizer = load_pretrained(AutoTokenizer, config.base)
+        self.transform = ImageTransform.from_processor(load_pretrained(AutoImageProcessor, config.base))
+        self.train_set, self.val_set = split_by_image(list(examples), config.val_fraction, config.seed)
+        if len(self.train_set) < config.batch_size:
+            raise ValueError(f"{len(self.train_set)} training pairs are fewer than one batch of {config.batch_size}")
+        self.steps_per_epoch = len(self.train_set) // (config.batch_size * config.grad_accum)
+        self.total_steps = self.steps_per_epoch * config.epochs
+        if config.max_steps:
+            self.total_steps = min(self.total_steps, config.max_steps)
+        trainable = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(trainable, lr=config.lr)
+        warmup = int(round(config.warmup * self.steps_per_epoch * config.epochs))
+        total = self.steps_per_epoch * config.epochs
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: cosine_with_warmup(s, total, warmup))
+        self.step = 0
+        self.autocast = torch.autocast("cuda", dtype=torch.bfloat16) if self.device.type == "cuda" else \
+            torch.autocast("cpu", enabled=False)
+
+    # -- data ------------------------------------------------------------------------------------------------
+    def _pixels(self, batch: Sequence[Example]) -> torch.Tensor:
+        return self.transform([read_image(e.image) for e in batch], self.device)
+
+    def _tokens(self, batch: Sequence[Example]):
+        tokens = self.tokenizer([lavis_text(e.question) for e in batch], padding="longest", truncation=True,
+                                max_length=32, return_tensors="pt", return_token_type_ids=False)
+        return tokens["input_ids"].to(self.device), tokens["attention_mask"].to(self.device)
+
+    # -- the score matrix ------------------------------------------------------------------------------------
+    def _pair_scores(self, vision, ids, mask, pairs: torch.Tensor, chunk_seed: int) -> torch.Tensor:
+        devices = [self.device] if self.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices):
+            torch.manual_seed(chunk_seed)  # the same dropout masks in the no-grad and the grad pass
+            with self.autocast:
+                logits = itm_logits(self.inner, vision[pairs[:, 0]], ids[pairs[:, 1]], mask[pairs[:, 1]])
+        return logits[:, 1] - logits[:, 0]
+
+    def score_matrix(self, vision, ids, mask, seed: int) -> torch.Tensor:
+        """(B, B) ITM scores without gradients, in chunks of `qformer_chunk` pairs."""
+        b = vision.shape[0]
+        pairs = torch.cartesian_prod(torch.arange(b), torch.arange(b)).to(self.device)
+        out = torch.empty(b * b, device=self.device)
+        with torch.no_grad():
+            for n, chunk in enumerate(batches(b * b, self.config.qformer_chunk)):
+                out[chunk] = self._pair_scores(vision, ids, mask, pairs[chunk], seed + n).float()
+        return out.view(b, b)
+
+    def train_batch(self, batch: Sequence[Example], seed: int, scale: float) -> float:
+        """Accumulate the gradient of one batch's loss (times `scale`); returns the loss."""
+        with torch.no_grad():
+            vision = self.inner.vision_model(pixel_values=self._pixels(batch)).last_hidden_state
+        ids, mask = self._tokens(batch)
+        questions = [e.question for e in batch]
+        scores = self.score_matrix(vision, ids, mask, seed).requires_grad_(True)
+        loss = supcon_itm_loss(scores, questions)
+        (loss * scale).backward()
+        grad = scores.grad.reshape(-1)
+        b = len(batch)
+        pairs = torch.cartesian_prod(torch.arange(b), torch.arange(b)).to(self.device)
+        for n, chunk in enumerate(batches(b * b, self.config.qformer_chunk)):
+            s = self._pair_scores(vision, ids, mask, pairs[chunk], seed + n).float()
+            (s * grad[chunk]).sum().backward()
+        return float(loss.detach())
+
+    # -- checkpoints -----------------------------------------------------------------------------------------
+    def _checkpoint_dir(self, step: int) -> Path:
+        return self.out / "checkpoints" / f"step-{step:06d}"
+
+    def save_checkpoint(self) -> Path:
+        final = self._checkpoint_dir(self.step)
+        tmp = final.with_name(final.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        self.model.save_pretrained(tmp / "adapter")
+        torch.save({"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                    "step": self.step}, tmp / "state.pt")
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+        return final
+
+    def resume(self) -> bool:
+        """Load the newest complete checkpoint, if any."""
+        from peft import set_peft_model_state_dict
+        from safetensors.torch import load_file
+
+        found = sorted(p for p in (self.out / "checkpoints").glob("step-*") if not p.name.endswith(".tmp")
+                       and (p / "state.pt").is_file()) if (self.out / "checkpoints").is_dir() else []
+        if not found:
+            return False
+        latest = found[-1]
+        set_peft_model_state_dict(self.model, load_file(str(latest / "adapter" / "adapter_model.safetensors")))
+        state = torch.load(latest / "state.pt", map_location=self.device, weights_only=False)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.step = int(state["step"])
+        return True
+
+    def _log(self, entry: dict) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        with (self.out / "metrics.jsonl").open("a") as f:
+            f.write(json.dumps(entry) + "\n")
+
+    # -- validation ------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def validate(self) -> dict:
+        """Recall@1 of the right image for each question among its batch, and mean match probability of positive
+        and negative pairs, over the held-out images."""
+        if len(self.val_set) < 2:
+            return {}
+        self.model.eval()
+        hits = total = 0
+        pos, neg = [], []
+        size = self.config.batch_size
+        for start in range(0, len(self.val_set) - 1, size):
+            batch = self.val_set[start:start + size]
+            if len(batch) < 2:
+                break
+            vision = self.inner.vision_model(pixel_values=self._pixels(batch)).last_hidden_state
+            ids, mask = self._tokens(batch)
+            b = len(batch)
+            pairs = torch.cartesian_prod(torch.arange(b), torch.arange(b)).to(self.device)
+            logits = torch.cat([itm_logits(self.inner, vision[pairs[c, 0]], ids[pairs[c, 1]], mask[pairs[c, 1]])
+                                for c in batches(b * b, self.config.qformer_chunk)]).float()
+            scores = (logits[:, 1] - logits[:, 0]).view(b, b)
+            probability = logits.softmax(-1)[:, 1].view(b, b)
+            m = positives([e.question for e in batch]).to(self.device)
+            best = scores.argmax(dim=0)  # for each question (column), the top image
+            hits += int(m[best, torch.arange(b, device=self.device)].sum())
+            total += b
+            pos.append(probability[m])
+            neg.append(probability[~m])
+        self.model.train()
+        negatives = torch.cat(neg)
+        return {"val_recall@1": hits / total, "val_p_positive": float(torch.cat(pos).mean()),
+                "val_p_negative": float(negatives.mean()) if negatives.numel() else None}
+
+    # -- the loop --------------------------------------------------------------------------------------------
+    def fit(self, stop_after: int | None = None) -> Path:
+        """Train (resuming from the newest checkpoint); returns the adapter folder. `stop_after`: stop once this
+        many optimizer steps are done in this call, as a kill would (for tests and trials)."""
+        resumed = self.resume()
+        cfg = self.config
+        self.model.train()
+        per_step = cfg.batch_size * cfg.grad_accum
+        done_here = 0
+        if not resumed:
+            self._log({"epoch": 0, **self.validate()})
+        last: dict = {}
+        bar = progress_bar(range(self.step, self.total_steps), self.total_steps - self.step, "training",
+                           enabled=self.show_progress,
+                           status=lambda: f"loss {last.get('loss', float('nan')):.4f} lr {last.get('lr', 0):.2e}")
+        for step in bar:
+            epoch, within = divmod(step, self.steps_per_epoch)
+            order = epoch_order(len(self.train_set), cfg.seed, epoch)
+            losses = []
+            for micro in range(cfg.grad_accum):
+                start = within * per_step + micro * cfg.batch_size
+                batch = [self.train_set[i] for i in order[start:start + cfg.batch_size]]
+                losses.append(self.train_batch(batch, seed=cfg.seed + 7919 * (step * cfg.grad_accum + micro),
+                                               scale=1.0 / cfg.grad_accum))
+            self.optimizer.step()
+            self.optimizer.zero_grad(set_to_none=True)
+            lr = self.scheduler.get_last_lr()[0]
+            self.scheduler.step()
+            self.step = step + 1
+            last.update(loss=float(np.mean(losses)), lr=lr)
+            self._log({"step": self.step, "epoch": epoch, **last})
+            if self.step % self.steps_per_epoch == 0:
+                self._log({"epoch": self.step // self.steps_per_epoch, **self.validate()})
+            if self.step % cfg.checkpoint_every == 0 or self.step == self.total_steps:
+                self.save_checkpoint()
+            done_here += 1
+            if stop_after is not None and done_here >= stop_after:
+                return self._checkpoint_dir(self.step) / "adapter"
+        adapter = self.out / "adapter"
+        shutil.rmtree(adapter, ignore_errors=True)
+        self.model.save_pretrained(adapter)
+        return adapter

@@ -1,0 +1,147 @@
+"""Fine-tuning: the loss against the paper's equation, learning on synthetic VQAv2, exact resume, the filter."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from chat_server import ChatServer, completion
+from omnieqa.cli import app
+from omnieqa.testing import make_vqav2
+from omnieqa.training.loss import supcon_itm_loss
+from omnieqa.training.trainer import Example, TrainConfig, Trainer
+from omnieqa.training.vqav2 import DatasetError, load_pairs
+
+
+def literal_loss(s, questions):
+    """The paper's equations written out with loops."""
+    B = len(questions)
+    M = [[1.0 if questions[i] == questions[j] else 0.0 for j in range(B)] for i in range(B)]
+    i2t = -sum(math.log(sum(M[i][j] * math.exp(s[i][j]) for j in range(B)) /
+                        sum(math.exp(s[i][j]) for j in range(B))) for i in range(B)) / B
+    t2i = -sum(math.log(sum(M[i][j] * math.exp(s[i][j]) for i in range(B)) /
+                        sum(math.exp(s[i][j]) for i in range(B))) for j in range(B)) / B
+    return (i2t + t2i) / 2
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_loss_equals_the_papers_equation(seed):
+    rng = np.random.default_rng(seed)
+    b = int(rng.integers(2, 9))
+    questions = [f"q{int(v)}" for v in rng.integers(0, max(1, b // 2), b)]  # several positives per row
+    scores = rng.normal(scale=3.0, size=(b, b))
+    got = supcon_itm_loss(torch.tensor(scores), questions).item()
+    assert got == pytest.approx(literal_loss(scores.tolist(), questions), rel=1e-10)
+
+
+def test_loss_gradient_by_gradcheck():
+    questions = ["a", "b", "a", "c", "b"]
+    scores = torch.randn(5, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda s: supcon_itm_loss(s, questions), (scores,))
+
+
+@pytest.fixture(scope="module")
+def vqa(tmp_path_factory):
+    return make_vqav2(tmp_path_factory.mktemp("vqav2"), n_images=96)
+
+
+def _examples(vqa):
+    return [Example(p.image, p.question) for p in load_pairs(vqa) if "picture" not in p.question]
+
+
+def _config(tiny_blip2, **changes):
+    base = dict(base=str(tiny_blip2), lr=3e-3, batch_size=8, epochs=8, val_fraction=0.25, qformer_chunk=24,
+                checkpoint_every=1000, seed=7)
+    return TrainConfig(**{**base, **changes})
+
+
+def test_training_learns_and_touches_only_lora_and_itm_head(tiny_blip2, vqa, tmp_path):
+    trainer = Trainer(_config(tiny_blip2), _examples(vqa), tmp_path / "out", device="cpu", show_progress=False)
+    before = {n: p.detach().clone() for n, p in trainer.model.named_parameters()}
+    untrained = trainer.validate()
+    adapter = trainer.fit()
+    trained = trainer.validate()
+    assert trained["val_recall@1"] > untrained["val_recall@1"] + 0.3, (untrained, trained)
+    assert trained["val_p_positive"] - trained["val_p_negative"] > 0.2
+    losses = [json.loads(line)["loss"] for line in (tmp_path / "out" / "metrics.jsonl").read_text().splitlines()
+              if "loss" in json.loads(line)]
+    assert np.mean(losses[-10:]) < np.mean(losses[:10]) - 0.2
+    changed = {n for n, p in trainer.model.named_parameters() if not torch.equal(p.detach(), before[n])}
+    assert changed and all("lora_" in n or "modules_to_save" in n for n in changed), sorted(changed)[:5]
+    assert any("itm_head" in n for n in changed)
+    assert not any("vision_model" in n or "query_tokens" in n for n in changed)
+    epochs = [json.loads(line) for line in (tmp_path / "out" / "metrics.jsonl").read_text().splitlines()
+              if "val_recall@1" in json.loads(line)]
+    assert len(epochs) == 9  # before training, then once per epoch
+    # the adapter loads for selection through the spec
+    from omnieqa.models import load_model
+
+    model = load_model(f"blip2:{tiny_blip2}+{adapter}", device="cpu")
+    assert model.score(model.encode([np.zeros((48, 48, 3), np.uint8)]), ["is there a red shape?"]).score.shape == (1, 1)
+
+
+def test_killed_training_resumes_to_the_same_adapter(tiny_blip2, vqa, tmp_path):
+    from safetensors.torch import load_file
+
+    cfg = _config(tiny_blip2, epochs=2, checkpoint_every=3, grad_accum=2)
+    straight = Trainer(cfg, _examples(vqa), tmp_path / "a", device="cpu", show_progress=False).fit()
+    Trainer(cfg, _examples(vqa), tmp_path / "b", device="cpu", show_progress=False).fit(stop_after=4)  # "killed"
+    assert (tmp_path / "b" / "checkpoints" / "step-000003").is_dir()
+    resumed = Trainer(cfg, _examples(vqa), tmp_path / "b", device="cpu", show_progress=False).fit()
+    a = load_file(str(straight / "adapter_model.safetensors"))
+    b = load_file(str(resumed / "adapter_model.safetensors"))
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-6)
+
+
+def test_vqav2_errors_name_the_file(vqa, tmp_path):
+    with pytest.raises(DatasetError, match="v2_OpenEnded_mscoco_val_questions.json: file not found"):
+        load_pairs(vqa, "val")
+    with pytest.raises(DatasetError, match=r"COCO_train2014_000000000001\.jpg: COCO image not found"):
+        load_pairs(vqa, "train", images=tmp_path)
+    pairs = load_pairs(vqa)
+    assert len(pairs) == 192 and pairs[0].question == "is there a red shape?"
+
+
+def test_filter_caches_and_applies_the_verified_list(vqa, tmp_path):
+    reply = completion("1: SPECIFIC\n2: SPECIFIC\n3: SPECIFIC\n4: SPECIFIC\n5: GENERIC")
+    with ChatServer([(200, reply, 0)]) as server:
+        args = ["train", "filter", "--data", str(vqa), "--judge", "openai:classifier", "--base-url", server.url,
+                "--out", str(tmp_path), "-q"]
+        first = CliRunner().invoke(app, args)
+        assert first.exit_code == 0, first.output
+        assert len(server.requests) == 1
+        prompt = server.requests[0]["body"]["messages"][0]["content"][0]["text"]
+        assert "1. is there a blue shape?" in prompt and "5. what is in the picture?" in prompt
+        assert "192 pairs, 5 distinct questions: 1 GENERIC" in first.output
+        second = CliRunner().invoke(app, args)
+        assert second.exit_code == 0 and len(server.requests) == 1, "the cache answers a restart"
+    generic = (tmp_path / "generic_questions.txt").read_text().splitlines()
+    labels = {json.loads(line)["question"]: json.loads(line)["label"]
+              for line in (tmp_path / "question_labels.jsonl").read_text().splitlines()}
+    assert generic == [q for q, label in labels.items() if label == "GENERIC"]
+    verified = tmp_path / "verified.txt"
+    verified.write_text("what is in the picture?\n")
+    third = CliRunner().invoke(app, [*args, "--verified", str(verified)])
+    assert third.exit_code == 0 and "192 pairs in, 96 out" in third.output
+    kept = [json.loads(line) for line in (tmp_path / "train_pairs.jsonl").read_text().splitlines()]
+    assert len(kept) == 96 and all("picture" not in k["question"] for k in kept)
+
+
+def test_train_run_cli_writes_checkpoints_metrics_and_adapter(tiny_blip2, vqa, tmp_path):
+    result = CliRunner().invoke(app, ["train", "run", "--data", str(vqa), "--base", str(tiny_blip2), "--out",
+                                      str(tmp_path), "--batch-size", "8", "--max-steps", "2", "--checkpoint-every",
+                                      "1", "--device", "cpu", "-q"])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["step-000001", "step-000002"]
+    steps = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()
+             if "loss" in json.loads(line)]
+    assert [s["step"] for s in steps] == [1, 2] and steps[0]["lr"] < steps[1]["lr"]  # warming up
+    assert (tmp_path / "adapter" / "adapter_model.safetensors").is_file()
+    assert f"blip2:{tiny_blip2}+{tmp_path / 'adapter'}" in result.output.replace("\n", "")
