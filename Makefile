@@ -41,6 +41,7 @@ bench: $(VENV)/.omnieqa-bench
 	$(PY) benchmarks/projection.py
 	$(PY) benchmarks/selection_latency.py
 	$(PY) benchmarks/answer_latency.py --arch tiny
+	$(PY) benchmarks/train_step.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis
