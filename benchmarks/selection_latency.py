@@ -21,7 +21,6 @@ Sections:
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import subprocess
 import sys
@@ -156,26 +155,13 @@ def flops_section() -> None:
 
 def gpu_section(tmp: Path, views: int, arch: str) -> None:
     import torch
-    from transformers import BertTokenizerFast, Blip2ForImageTextRetrieval
 
     from omnieqa.models import load_model
-    from omnieqa.testing import WORDS, _image_processor, blip2_itm_vit_g_config, make_tiny_blip2
+    from omnieqa.testing import make_real_size_blip2, make_tiny_blip2
 
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    if arch == "tiny":
-        folder = make_tiny_blip2(tmp / "gpu_tiny")
-    else:
-        folder = tmp / "real_size"
-        config = blip2_itm_vit_g_config()
-        torch.manual_seed(0)
-        model = Blip2ForImageTextRetrieval(config).to(torch.float16)
-        model.save_pretrained(folder)
-        del model
-        vocab = {t: i for i, t in enumerate(["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", *WORDS])}
-        BertTokenizerFast(vocab=vocab, do_lower_case=True).save_pretrained(folder)
-        processor = _image_processor("blip")
-        processor.size = {"height": 364, "width": 364}
-        processor.save_pretrained(folder)
+    folder = make_tiny_blip2(tmp / "gpu_tiny") if arch == "tiny" else \
+        make_real_size_blip2(tmp / "real_size", torch.float16)
     model = load_model(f"blip2:{folder}", device=device)
     rng = np.random.default_rng(0)
     pixels = [rng.integers(0, 256, (512, 512, 3), dtype=np.uint8) for _ in range(16)]

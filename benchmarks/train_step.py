@@ -26,7 +26,7 @@ def main() -> None:
     args = parser.parse_args()
     from transformers.utils import logging as hf_logging
 
-    from omnieqa.testing import make_tiny_blip2, make_vqav2
+    from omnieqa.testing import make_real_size_blip2, make_tiny_blip2, make_vqav2
     from omnieqa.training.trainer import Example, TrainConfig, Trainer
     from omnieqa.training.vqav2 import load_pairs
 
@@ -36,20 +36,7 @@ def main() -> None:
         tmp = Path(tmp)
         data = make_vqav2(tmp / "vqa", n_images=16 * (args.steps + 2))
         examples = [Example(p.image, p.question) for p in load_pairs(data)]
-        if args.real:
-            from transformers import BertTokenizerFast, Blip2ForImageTextRetrieval
-
-            from omnieqa.testing import WORDS, _image_processor, blip2_itm_vit_g_config
-
-            base = tmp / "real"
-            Blip2ForImageTextRetrieval(blip2_itm_vit_g_config()).save_pretrained(base)
-            vocab = {t: i for i, t in enumerate(["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", *WORDS])}
-            BertTokenizerFast(vocab=vocab, do_lower_case=True).save_pretrained(base)
-            processor = _image_processor("blip")
-            processor.size = {"height": 364, "width": 364}
-            processor.save_pretrained(base)
-        else:
-            base = make_tiny_blip2(tmp / "tiny")
+        base = make_real_size_blip2(tmp / "real") if args.real else make_tiny_blip2(tmp / "tiny")
         print(f"{'real-size' if args.real else 'tiny'} BLIP-2, batch 16, {device}")
         print(f"{'Q-Former chunk':>15s} {'steps/s':>9s} {'s/step':>8s} {'peak GPU GiB':>13s}")
         for chunk in [int(c) for c in args.chunks.split(",")]:

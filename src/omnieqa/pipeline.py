@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -85,8 +86,11 @@ class Pipeline:
         self.config = load_preset(config) if isinstance(config, str) else config
         self.device, self.cache_dir, self.keep, self.show_progress = device, cache_dir, keep, show_progress
         self.require_memory = require_memory
+        self.open_memories = 2
         self._model = model
-        self._memories: dict[tuple, EpisodeMemory] = {}
+        # The latest few memories stay open (a real-size BLIP-2 memory holds ~2 GB of vision states, on the GPU
+        # once scored), so a run over many episodes does not accumulate them.
+        self._memories: OrderedDict[tuple, EpisodeMemory] = OrderedDict()
         if self.config.fine_tuned and self.config.model and "+" not in self.config.model \
                 and self.config.model.startswith("blip2"):
             warnings.warn(f"method {self.config.name!r} uses the fine-tuned BLIP-2 in the paper, but {self.config.model}"
@@ -119,6 +123,9 @@ class Pipeline:
             self._memories[key] = build_memory(episode, self.model, self.cache_dir, self.settings(episode),
                                                keep=self.keep, show_progress=self.show_progress,
                                                must_exist=self.require_memory)
+            while len(self._memories) > self.open_memories:
+                self._memories.popitem(last=False)
+        self._memories.move_to_end(key)
         return self._memories[key]
 
     def candidates(self, episode: Episode) -> list[CandidateView]:

@@ -291,3 +291,21 @@ def make_vqav2(root: Path, split: str = "train", n_images: int = 48, seed: int =
     (root / f"v2_OpenEnded_mscoco_{split}_questions.json").write_text(json.dumps({"questions": questions}))
     (root / f"v2_mscoco_{split}_annotations.json").write_text(json.dumps({"annotations": annotations}))
     return root
+
+
+def make_real_size_blip2(folder: Path, dtype=None, seed: int = 0) -> Path:
+    """The blip2-itm-vit-g-coco architecture with random weights (for benchmarks), the tiny test tokenizer
+    (its ids lie within the real vocabulary) and the real 364 px image processing, saved."""
+    from transformers import Blip2ForImageTextRetrieval
+
+    tiny = make_tiny_blip2(folder / "_tokenizer_source")
+    torch.manual_seed(seed)
+    model = Blip2ForImageTextRetrieval(blip2_itm_vit_g_config())
+    (model.to(dtype) if dtype is not None else model).save_pretrained(folder)
+    from transformers import AutoTokenizer
+
+    AutoTokenizer.from_pretrained(tiny).save_pretrained(folder)
+    processor = _image_processor("blip")
+    processor.size = {"height": 364, "width": 364}
+    processor.save_pretrained(folder)
+    return folder

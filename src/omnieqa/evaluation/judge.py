@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from ..answer.openai_api import OpenAIAnswerer
+from ..jsonl import append_jsonl, read_jsonl
 from ..progress import progress_bar
 
 _MARK = re.compile(r"your mark:\s*(-?\d+)", re.IGNORECASE)
@@ -74,14 +75,7 @@ class LLMMatchJudge:
         self.client = OpenAIAnswerer(model, base_url=base_url, temperature=0.2, seed=1234, **client_kwargs)
         self.model, self.retries, self.truncation = model, retries, openeqa_truncation
         self.cache_path = Path(cache) if cache else None
-        self.cache: dict[str, dict] = {}
-        if self.cache_path and self.cache_path.exists():
-            for line in self.cache_path.read_text().splitlines():
-                try:
-                    entry = json.loads(line)
-                    self.cache[entry["key"]] = entry
-                except (ValueError, KeyError):
-                    continue
+        self.cache = {e["key"]: e for e in read_jsonl(self.cache_path) if "key" in e} if self.cache_path else {}
 
     def _key(self, prompt: str, record: dict) -> str:
         payload = [self.model, prompt, record["question"], record["answer"], record.get("extra_answers"),
@@ -110,11 +104,7 @@ class LLMMatchJudge:
         entry = {"key": key, "mark": mark, "reply": reply}
         self.cache[key] = entry
         if self.cache_path:
-            self.cache_path.parent.mkdir(parents=True, exist_ok=True)
-            with self.cache_path.open("a") as f:
-                f.write(json.dumps(entry) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
+            append_jsonl(self.cache_path, entry)
 
 
 def judge_predictions(records: Sequence[dict], judge: LLMMatchJudge, out: str | Path,

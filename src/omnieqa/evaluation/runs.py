@@ -24,6 +24,7 @@ import numpy as np
 from ..answer import Answerer
 from ..config import MethodConfig, PresetError, load_preset
 from ..errors import EpisodeError
+from ..jsonl import append_jsonl, read_jsonl
 from ..memory import default_cache_dir
 from ..models import Scores, load_model
 from ..pipeline import Pipeline
@@ -73,10 +74,7 @@ class PredictionLog:
         key = record_key(record)
         if key in self.keys:
             raise ValueError(f"prediction {key} is already in {self.path}")
-        with self.path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        append_jsonl(self.path, record)
         self.keys.add(key)
 
 
@@ -86,14 +84,7 @@ def record_key(record: dict) -> Key:
 
 def read_predictions(paths: Sequence[str | Path]) -> list[dict]:
     """All complete records of one or more prediction files (a torn last line is ignored)."""
-    out = []
-    for path in paths:
-        for line in Path(path).read_text().splitlines():
-            try:
-                out.append(json.loads(line))
-            except ValueError:
-                continue
-    return out
+    return [record for path in paths for record in read_jsonl(path)]
 
 
 class ScoreStore:

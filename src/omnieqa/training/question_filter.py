@@ -10,12 +10,11 @@ the picture?") match many images and are removed after a person verifies them.
 
 from __future__ import annotations
 
-import json
-import os
 import re
 from pathlib import Path
 from typing import Iterable, Sequence
 
+from ..jsonl import append_jsonl, read_jsonl
 from ..progress import progress_bar
 
 PROMPT = """You sort visual questions for training an image-question relevance model.
@@ -31,35 +30,17 @@ nothing else.
 _LINE = re.compile(r"^\s*(\d+)\s*[:.)-]\s*(SPECIFIC|GENERIC)\b", re.IGNORECASE | re.MULTILINE)
 
 
-def _load_cache(path: Path) -> dict[str, str]:
-    labels: dict[str, str] = {}
-    if path.exists():
-        for line in path.read_text().splitlines():
-            try:
-                entry = json.loads(line)
-                labels[entry["question"]] = entry["label"]
-            except (ValueError, KeyError):
-                continue
-    return labels
-
-
 def classify(questions: Iterable[str], llm, cache: str | Path, batch_size: int = 50, retries: int = 2,
              show_progress: bool = True) -> dict[str, str]:
     """{question: "SPECIFIC" | "GENERIC"} for every distinct question; `llm` completes text (an answerer)."""
     cache = Path(cache)
-    labels = _load_cache(cache)
+    labels = {e["question"]: e["label"] for e in read_jsonl(cache) if "question" in e and "label" in e}
     todo = sorted({q.strip() for q in questions} - set(labels))
     chunks = [todo[i:i + batch_size] for i in range(0, len(todo), batch_size)]
-    cache.parent.mkdir(parents=True, exist_ok=True)
     for chunk in progress_bar(chunks, len(chunks), "classifying questions", enabled=show_progress):
         got = _ask(chunk, llm, retries)
-        with cache.open("a") as f:
-            for question in chunk:
-                if question in got:
-                    labels[question] = got[question]
-                    f.write(json.dumps({"question": question, "label": got[question]}) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        labels.update(got)
+        append_jsonl(cache, *({"question": q, "label": label} for q, label in got.items()))
     return labels
 
 

@@ -17,7 +17,6 @@ the data order), from which a restart resumes exactly, and finally `adapter/`, w
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import random
@@ -31,6 +30,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..images import read_image
+from ..jsonl import append_jsonl
 from ..models.base import batches, pick_device
 from ..models.blip2 import DEFAULT_CHECKPOINT, itm_logits, lavis_text
 from ..models.hub import load_pretrained
@@ -194,9 +194,7 @@ class Trainer:
         return True
 
     def _log(self, entry: dict) -> None:
-        self.out.mkdir(parents=True, exist_ok=True)
-        with (self.out / "metrics.jsonl").open("a") as f:
-            f.write(json.dumps(entry) + "\n")
+        append_jsonl(self.out / "metrics.jsonl", entry)
 
     # -- validation ------------------------------------------------------------------------------------------
     @torch.no_grad()
