@@ -236,6 +236,8 @@ def test_tables_equal_a_direct_computation(tmp_path):
 
 @pytest.mark.parametrize("reply,mark", [("4", 4), (" 5\n", 5), ("Your mark: 4", 4), ("your mark: 2 - close", 2),
                                         ("The response matches. Your mark: 5.", 5), ("7", None),
+                                        ("4. The response is close to the answer.", 4), ("2 because", 2),
+                                        ("3.5", None), ("Mark -1", None),
                                         ("Your mark: 0", None), ("I cannot judge this.", None), ("", None)])
 def test_parse_mark(reply, mark):
     assert parse_mark(reply) == mark

@@ -17,7 +17,7 @@ import torch
 from PIL import Image
 
 from ..models.base import pick_device
-from ..models.hub import fingerprint_of, load_pretrained
+from ..models.hub import fingerprint_of, load_pretrained, weights_bytes
 from .base import MAX_NEW_TOKENS, SEED, Answer, AnswerError, Part, Prompt, PromptedAnswerer
 
 _QWEN_VL = {"qwen2_vl": "Qwen2VLProcessor", "qwen2_5_vl": "Qwen2_5_VLProcessor"}
@@ -64,6 +64,17 @@ def load_processor(source: str, model_type: str, min_pixels: int | None = None, 
     return processor
 
 
+def _larger_than_one_gpu(source: str, device: torch.device, dtype: torch.dtype) -> bool:
+    """Whether the weights (at `dtype`) would take more than 85% of one GPU: then they are spread over all
+    GPUs. Unknown sizes count as large only when there are several GPUs to spread over."""
+    size = weights_bytes(source)
+    if size is None:
+        return torch.cuda.device_count() > 1
+    # stored sizes are in the checkpoint's dtype; assume 2 bytes a parameter as most VLM checkpoints are stored
+    needed = size * torch.finfo(dtype).bits / 16
+    return needed > 0.85 * torch.cuda.get_device_properties(device).total_memory
+
+
 class HFAnswerer(PromptedAnswerer):
     """A local transformers VLM (see the module docstring)."""
 
@@ -79,7 +90,7 @@ class HFAnswerer(PromptedAnswerer):
         on_gpu = self.device.type == "cuda"
         self.dtype = dtype or (torch.bfloat16 if on_gpu else torch.float32)
         config = load_pretrained(transformers.AutoConfig, source)
-        if device_map is None and on_gpu and torch.cuda.device_count() > 1:
+        if device_map is None and on_gpu and _larger_than_one_gpu(source, self.device, self.dtype):
             device_map = "auto"
         kwargs = {"device_map": device_map} if device_map else {}
         model = load_pretrained(transformers.AutoModelForImageTextToText, source, dtype=self.dtype, **kwargs)

@@ -2,7 +2,8 @@
 
 OpenEQA's two prompts (`mmbench.txt`; `mmbench-extra.txt` when the record has extra answers), any `openai:` judge
 (the paper used gpt-4-turbo-2024-04-09, OpenEQA gpt-4-1106-preview; a local vLLM model works too), temperature
-0.2, seed 1234, 32 tokens. A reply is a bare integer or holds `Your mark: N`; anything else, or a mark outside
+0.2, seed 1234, 32 tokens. A reply is an integer (possibly followed by text) or holds `Your mark: N` anywhere;
+anything else, or a mark outside
 1-5, is asked again and, if still unusable, recorded as a failure and reported: never a crash, never a silent
 score. Predictions are judged as they are, unless `openeqa_truncation` asks for the reference code's cut after
 the last period (which turns "3.5 meters" into "3."). Judgements are cached by (judge model, prompt, question,
@@ -27,13 +28,13 @@ from ..jsonl import append_jsonl, read_jsonl
 from ..progress import progress_bar
 
 _MARK = re.compile(r"your mark:\s*(-?\d+)", re.IGNORECASE)
-_BARE = re.compile(r"^\s*(-?\d+)\s*\.?\s*$")
+_LEADING = re.compile(r"^\s*(-?\d+)(?!\.?\d)")  # "4", "4. close enough", but not "3.5"
 
 
 def parse_mark(reply: str) -> int | None:
     """The 1-5 mark in a judge's reply, or None when there is none (or it is out of range)."""
     found = _MARK.search(reply)
-    value = int(found.group(1)) if found else (int(m.group(1)) if (m := _BARE.match(reply)) else None)
+    value = int(found.group(1)) if found else (int(m.group(1)) if (m := _LEADING.match(reply)) else None)
     return value if value is not None and 1 <= value <= 5 else None
 
 

@@ -66,6 +66,24 @@ def fingerprint_of(source: str, adapter: str | None = None) -> str:
     return h.hexdigest()[:16]
 
 
+def weights_bytes(source: str) -> int | None:
+    """Size of a checkpoint's weights: its weight files (a local folder) or its safetensors index (a cached hub
+    snapshot); None when it cannot be told without downloading."""
+    folder = Path(source)
+    if folder.is_dir():
+        return sum(p.stat().st_size for p in folder.iterdir() if p.suffix in _WEIGHT_SUFFIXES) or None
+    try:
+        from huggingface_hub import try_to_load_from_cache
+
+        index = try_to_load_from_cache(source, "model.safetensors.index.json")
+        if isinstance(index, str):
+            return int(json.loads(Path(index).read_text())["metadata"]["total_size"])
+        single = try_to_load_from_cache(source, "model.safetensors")
+        return Path(single).stat().st_size if isinstance(single, str) else None
+    except Exception:  # no hub library answer: unknown
+        return None
+
+
 def _cached_commit(repo_id: str) -> str | None:
     try:
         from huggingface_hub import try_to_load_from_cache
