@@ -180,12 +180,16 @@ def gpu_section(tmp: Path, views: int, arch: str) -> None:
     prepared = model.prepare(features)
     model.score(prepared, QUESTIONS[:1])
     sync()
-    per_q = median_seconds(lambda: (model.score(prepared, [QUESTIONS[1]]), sync()), 5)
+    per_q = {}
+    for precision in ("highest", "high"):  # full fp32 (LAVIS) and TF32 matmuls
+        model.matmul_precision = precision
+        per_q[precision] = median_seconds(lambda: (model.score(prepared, [QUESTIONS[1]]), sync()), 5)
     peak = torch.cuda.max_memory_allocated() / 2**30 if device == "cuda" else float("nan")
     name = torch.cuda.get_device_name() if device == "cuda" else "CPU"
     print(f"\n5. {arch} architecture, random weights, {model.dtype} vision, {views} views on {name}")
     print(f"   build the memory (vision encoder + embeddings)  {build_s:8.2f} s")
-    print(f"   per question (Q-Former + ITM over kept states)  {per_q:8.3f} s  (target <= 0.5 s on one H100)")
+    for precision, seconds in per_q.items():
+        print(f"   per question, Q-Former matmuls {precision:8s}      {seconds:8.3f} s  (target <= 0.5 s on one H100)")
     print(f"   peak GPU memory {peak:.1f} GiB")
 
 

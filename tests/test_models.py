@@ -58,6 +58,14 @@ def test_blip2_embedding_is_mean_of_query_outputs(tiny_blip2, views):
     np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-6)
 
 
+def test_scoring_precision_is_scoped(tiny_blip2, views):
+    model = load_model(f"blip2:{tiny_blip2}", device="cpu", matmul_precision="high")
+    before = torch.get_float32_matmul_precision()
+    model.score(model.encode(views), QUESTIONS[:1])
+    assert torch.get_float32_matmul_precision() == before and model.matmul_precision == "high"
+    assert load_model(f"blip2:{tiny_blip2}", device="cpu").matmul_precision == "highest"
+
+
 def test_blip2_text_follows_lavis():
     assert lavis_text('Where is the "blue" mug?!') == "where is the blue mug?"
     assert lavis_text("  A; B:  c~(d)  ") == "a b c d"

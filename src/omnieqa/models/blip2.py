@@ -16,6 +16,7 @@ at most 50 words, at most 32 tokens. The question is tokenised without the `<ima
 from __future__ import annotations
 
 import re
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Sequence
 
@@ -38,6 +39,17 @@ def lavis_text(question: str) -> str:
     text = re.sub(r"\s{2,}", " ", text).rstrip("\n").strip(" ")
     words = text.split(" ")
     return " ".join(words[:MAX_WORDS]) if len(words) > MAX_WORDS else text
+
+
+@contextmanager
+def float32_matmul_precision(precision: str):
+    """torch.set_float32_matmul_precision for the duration of a block only."""
+    previous = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision(precision)
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision(previous)
 
 
 def query_outputs(model, vision: torch.Tensor) -> torch.Tensor:
@@ -77,7 +89,8 @@ class Blip2Relevance:
     has_probability = True
 
     def __init__(self, source: str = DEFAULT_CHECKPOINT, adapter: str | None = None, device=None,
-                 dtype: torch.dtype | None = None, encode_batch: int | None = None, score_batch: int | None = None):
+                 dtype: torch.dtype | None = None, encode_batch: int | None = None, score_batch: int | None = None,
+                 matmul_precision: str | None = None):
         from transformers import AutoImageProcessor, AutoTokenizer, Blip2ForImageTextRetrieval
 
         self.device = pick_device(device)
@@ -99,6 +112,9 @@ class Blip2Relevance:
         self.transform = ImageTransform.from_processor(load_pretrained(AutoImageProcessor, source))
         self.encode_batch = encode_batch or (64 if on_gpu else 16)
         self.score_batch = score_batch or self._score_batch_for_memory()
+        # "high" lets the fp32 Q-Former's matmuls use TF32 tensor cores on a GPU: several times faster per
+        # question, scores within ~1e-3 of full fp32; "highest" is LAVIS's exact fp32.
+        self.matmul_precision = matmul_precision or ("high" if on_gpu else "highest")
         self._fingerprint = fingerprint_of(source, adapter)
 
     @property
@@ -134,6 +150,10 @@ class Blip2Relevance:
 
     @torch.inference_mode()
     def score(self, features: Features, questions: Sequence[str]) -> Scores:
+        with float32_matmul_precision(self.matmul_precision):
+            return self._score(features, questions)
+
+    def _score(self, features: Features, questions: Sequence[str]) -> Scores:
         vision = features["vision"]
         tokens = self.tokenize(questions)
         logits = torch.empty(len(questions), vision.shape[0], 2)
