@@ -283,3 +283,21 @@ def test_method_variants_parse():
     assert (config.name, config.selector.tau, config.selector.gamma, config.k) == \
         ("ours:tau=0.9,gamma=0.05,k=3", 0.9, 0.05, 3)
     assert parse_method("mmr:lam=0.3").selector.lam == 0.3
+
+
+def test_methods_of_one_model_share_one_memory(sample_episode_dir, tiny_blip2, tmp_path, monkeypatch):
+    import omnieqa.pipeline as pipeline_module
+    from omnieqa.config import load_preset
+    from omnieqa.episode import load_episode
+    from omnieqa.models import load_model
+    from omnieqa.pipeline import MemoryPool, Pipeline
+
+    builds = []
+    real = pipeline_module.build_memory
+    monkeypatch.setattr(pipeline_module, "build_memory", lambda *a, **k: builds.append(1) or real(*a, **k))
+    model, pool, episode = load_model(f"blip2:{tiny_blip2}", device="cpu"), MemoryPool(), load_episode(
+        sample_episode_dir)
+    for name in ("ours", "mmr", "rag-blip-cube"):
+        config = load_preset(name).override(model=f"blip2:{tiny_blip2}", face_size=32)
+        Pipeline(config, model=model, cache_dir=tmp_path, memories=pool, show_progress=False).select(episode, "bed?")
+    assert len(builds) == 1

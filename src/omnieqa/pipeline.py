@@ -77,20 +77,35 @@ class SelectionResult:
         return out
 
 
+class MemoryPool:
+    """Open memories shared by pipelines (methods of one relevance model use the same memory), the latest
+    `size` kept: a real-size BLIP-2 memory holds ~2 GB of vision states, on the GPU once scored, so a run over
+    many episodes must not accumulate them."""
+
+    def __init__(self, size: int = 2):
+        self.size = size
+        self._open: OrderedDict[tuple, EpisodeMemory] = OrderedDict()
+
+    def get(self, key: tuple, build) -> EpisodeMemory:
+        if key not in self._open:
+            self._open[key] = build()
+            while len(self._open) > self.size:
+                self._open.popitem(last=False)
+        self._open.move_to_end(key)
+        return self._open[key]
+
+
 class Pipeline:
     """A method ready to answer selection queries; see the module docstring."""
 
     def __init__(self, config: MethodConfig | str, model=None, device: str | None = None,
                  cache_dir: str | Path | None = None, keep: str = "all", show_progress: bool = True,
-                 require_memory: bool = False):
+                 require_memory: bool = False, memories: "MemoryPool | None" = None):
         self.config = load_preset(config) if isinstance(config, str) else config
         self.device, self.cache_dir, self.keep, self.show_progress = device, cache_dir, keep, show_progress
         self.require_memory = require_memory
-        self.open_memories = 2
         self._model = model
-        # The latest few memories stay open (a real-size BLIP-2 memory holds ~2 GB of vision states, on the GPU
-        # once scored), so a run over many episodes does not accumulate them.
-        self._memories: OrderedDict[tuple, EpisodeMemory] = OrderedDict()
+        self.memories = memories or MemoryPool()
         if self.config.fine_tuned and self.config.model and "+" not in self.config.model \
                 and self.config.model.startswith("blip2"):
             warnings.warn(f"method {self.config.name!r} uses the fine-tuned BLIP-2 in the paper, but {self.config.model}"
@@ -118,15 +133,12 @@ class Pipeline:
         """The episode's memory, built on first use and kept."""
         if self.model is None:
             return None
-        key = (str(episode.root.resolve()), tuple(f.path for f in episode.frames))
-        if key not in self._memories:
-            self._memories[key] = build_memory(episode, self.model, self.cache_dir, self.settings(episode),
-                                               keep=self.keep, show_progress=self.show_progress,
-                                               must_exist=self.require_memory)
-            while len(self._memories) > self.open_memories:
-                self._memories.popitem(last=False)
-        self._memories.move_to_end(key)
-        return self._memories[key]
+        settings = self.settings(episode)
+        key = (id(self.model), settings, self.keep, str(self.cache_dir), str(episode.root.resolve()),
+               tuple(f.path for f in episode.frames))
+        return self.memories.get(key, lambda: build_memory(episode, self.model, self.cache_dir, settings,
+                                                           keep=self.keep, show_progress=self.show_progress,
+                                                           must_exist=self.require_memory))
 
     def candidates(self, episode: Episode) -> list[CandidateView]:
         return candidate_views(episode, self.candidate_kind(episode))

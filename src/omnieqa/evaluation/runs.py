@@ -27,7 +27,7 @@ from ..errors import EpisodeError
 from ..jsonl import append_jsonl, read_jsonl
 from ..memory import default_cache_dir
 from ..models import Scores, load_model
-from ..pipeline import Pipeline
+from ..pipeline import MemoryPool, Pipeline
 from ..progress import progress_bar
 from .openeqa import SETTINGS, Question, by_episode, load_setting
 
@@ -149,12 +149,13 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
             raise ValueError(f"setting must be one of {SETTINGS}, not {setting!r}")
     configs = [parse_method(m) for m in methods]
     models: dict[str, object] = {}
+    pool = MemoryPool(size=2 * len(settings))  # one episode's memories in every setting, shared by the methods
     pipelines = []
     for config in configs:
         if config.model is not None and config.model not in models:
             models[config.model] = load_model(config.model, device=device)
         pipelines.append(Pipeline(config, model=models.get(config.model), device=device, cache_dir=cache_dir,
-                                  show_progress=False))
+                                  show_progress=False, memories=pool))
     log = PredictionLog(out)
     scores = ScoreStore(Path(cache_dir or default_cache_dir()) / "scores")
     _write_manifest(Path(str(out) + ".run.json"), questions, methods, ks, settings, shard)
