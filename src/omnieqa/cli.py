@@ -212,6 +212,16 @@ def _print_selection(result) -> None:
     console.print(f"fallback: {result.selection.fallback or 'none'}", highlight=False)
 
 
+def _openai_model(spec: str, role: str) -> str:
+    """The model name of an `openai:<model>` spec; judges and labellers must be served over that protocol."""
+    from .models.spec import SpecError
+
+    backend, _, name = spec.partition(":")
+    if backend != "openai" or not name:
+        raise SpecError(f"{role} spec {spec!r}: expected openai:<model>")
+    return name
+
+
 eval_app = typer.Typer(no_args_is_help=True, help="OpenEQA evaluation: run, judge, report.")
 app.add_typer(eval_app, name="eval")
 
@@ -286,11 +296,8 @@ def eval_judge(
 
     from .evaluation.judge import LLMMatchJudge, judge_predictions
     from .evaluation.runs import read_predictions
-    from .models.spec import SpecError
 
-    backend, _, model_name = judge.partition(":")
-    if backend != "openai" or not model_name:
-        raise SpecError(f"judge spec {judge!r}: expected openai:<model>")
+    model_name = _openai_model(judge, "judge")
     records = read_predictions(predictions)
     llm = LLMMatchJudge(model_name, base_url=base_url, cache=judge_cache or out.with_suffix(".cache.jsonl"),
                         retries=retries, openeqa_truncation=openeqa_truncation)
@@ -340,7 +347,7 @@ def train_filter(
     """Label VQAv2 questions with an LLM; with --verified, drop the GENERIC ones from the training pairs."""
     import json as json_lib
 
-    from .answer import load_answerer
+    from .answer.openai_api import OpenAIAnswerer
     from .training.question_filter import apply_verified, classify, read_verified, write_generic
     from .training.vqav2 import load_pairs
 
@@ -353,9 +360,8 @@ def train_filter(
                 f.write(json_lib.dumps({"image": str(p.image), "question": p.question}) + "\n")
         typer.echo(f"{len(pairs)} pairs in, {len(kept)} out: {out / 'train_pairs.jsonl'}")
         return
-    if not judge.startswith("openai:"):
-        raise ValueError(f"judge {judge!r}: expected openai:<model>")
-    labels = classify([p.question for p in pairs], load_answerer(judge, base_url=base_url),
+    llm = OpenAIAnswerer(_openai_model(judge, "labeller"), base_url=base_url)
+    labels = classify([p.question for p in pairs], llm,
                       out / "question_labels.jsonl", batch_size, show_progress=not quiet and sys.stderr.isatty())
     n_generic = write_generic(labels, out / "generic_questions.txt")
     typer.echo(f"{len(pairs)} pairs, {len(labels)} distinct questions: {n_generic} GENERIC, listed in "

@@ -2,8 +2,8 @@
 
 The prompt parts become one user turn of the checkpoint's chat template (pictures numbered), the images are not
 resized beyond what the model's patching needs unless `min_pixels` / `max_pixels` say so, and decoding is greedy.
-On a GPU the model runs in bfloat16; with several GPUs it is spread over them (`device_map="auto"`, which needs
-the `accelerate` package). No torchvision is needed: the stock Qwen2-VL processor insists on a video processor
+On a GPU the model runs in bfloat16; when its weights would fill more than 85% of one GPU it is spread over all
+of them (`device_map="auto"`, which needs the `accelerate` package). No torchvision is needed: the stock Qwen2-VL processor insists on a video processor
 that requires it, so for Qwen-VL checkpoints the processor is built from the image processor and tokenizer.
 """
 

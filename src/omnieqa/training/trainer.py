@@ -126,39 +126,41 @@ class Trainer:
         return tokens["input_ids"].to(self.device), tokens["attention_mask"].to(self.device)
 
     # -- the score matrix ------------------------------------------------------------------------------------
-    def _pair_scores(self, vision, ids, mask, pairs: torch.Tensor, chunk_seed: int) -> torch.Tensor:
+    def _pairs(self, b: int) -> torch.Tensor:
+        """(B * B, 2) (image, question) index pairs, row-major: pair n is image n // B with question n % B."""
+        return torch.cartesian_prod(torch.arange(b), torch.arange(b)).to(self.device)
+
+    def _pair_logits(self, vision, ids, mask, pairs: torch.Tensor, chunk_seed: int) -> torch.Tensor:
         devices = [self.device] if self.device.type == "cuda" else []
         with torch.random.fork_rng(devices=devices):
             torch.manual_seed(chunk_seed)  # the same dropout masks in the no-grad and the grad pass
             with self.autocast:
-                logits = itm_logits(self.inner, vision[pairs[:, 0]], ids[pairs[:, 1]], mask[pairs[:, 1]])
-        return logits[:, 1] - logits[:, 0]
+                return itm_logits(self.inner, vision[pairs[:, 0]], ids[pairs[:, 1]], mask[pairs[:, 1]]).float()
 
-    def score_matrix(self, vision, ids, mask, seed: int) -> torch.Tensor:
-        """(B, B) ITM scores without gradients, in chunks of `qformer_chunk` pairs."""
+    def logits_matrix(self, vision, ids, mask, seed: int) -> torch.Tensor:
+        """(B, B, 2) ITM logits without gradients, in chunks of `qformer_chunk` pairs."""
         b = vision.shape[0]
-        pairs = torch.cartesian_prod(torch.arange(b), torch.arange(b)).to(self.device)
-        out = torch.empty(b * b, device=self.device)
+        pairs = self._pairs(b)
+        out = torch.empty(b * b, 2, device=self.device)
         with torch.no_grad():
             for n, chunk in enumerate(batches(b * b, self.config.qformer_chunk)):
-                out[chunk] = self._pair_scores(vision, ids, mask, pairs[chunk], seed + n).float()
-        return out.view(b, b)
+                out[chunk] = self._pair_logits(vision, ids, mask, pairs[chunk], seed + n)
+        return out.view(b, b, 2)
 
     def train_batch(self, batch: Sequence[Example], seed: int, scale: float) -> float:
         """Accumulate the gradient of one batch's loss (times `scale`); returns the loss."""
         with torch.no_grad():
             vision = self.inner.vision_model(pixel_values=self._pixels(batch)).last_hidden_state
         ids, mask = self._tokens(batch)
-        questions = [e.question for e in batch]
-        scores = self.score_matrix(vision, ids, mask, seed).requires_grad_(True)
-        loss = supcon_itm_loss(scores, questions)
+        logits = self.logits_matrix(vision, ids, mask, seed)
+        scores = (logits[..., 1] - logits[..., 0]).requires_grad_(True)
+        loss = supcon_itm_loss(scores, [e.question for e in batch])
         (loss * scale).backward()
         grad = scores.grad.reshape(-1)
-        b = len(batch)
-        pairs = torch.cartesian_prod(torch.arange(b), torch.arange(b)).to(self.device)
-        for n, chunk in enumerate(batches(b * b, self.config.qformer_chunk)):
-            s = self._pair_scores(vision, ids, mask, pairs[chunk], seed + n).float()
-            (s * grad[chunk]).sum().backward()
+        pairs = self._pairs(len(batch))
+        for n, chunk in enumerate(batches(len(batch) ** 2, self.config.qformer_chunk)):
+            pair_logits = self._pair_logits(vision, ids, mask, pairs[chunk], seed + n)
+            ((pair_logits[:, 1] - pair_logits[:, 0]) * grad[chunk]).sum().backward()
         return float(loss.detach())
 
     # -- checkpoints -----------------------------------------------------------------------------------------
@@ -214,11 +216,9 @@ class Trainer:
             vision = self.inner.vision_model(pixel_values=self._pixels(batch)).last_hidden_state
             ids, mask = self._tokens(batch)
             b = len(batch)
-            pairs = torch.cartesian_prod(torch.arange(b), torch.arange(b)).to(self.device)
-            logits = torch.cat([itm_logits(self.inner, vision[pairs[c, 0]], ids[pairs[c, 1]], mask[pairs[c, 1]])
-                                for c in batches(b * b, self.config.qformer_chunk)]).float()
-            scores = (logits[:, 1] - logits[:, 0]).view(b, b)
-            probability = logits.softmax(-1)[:, 1].view(b, b)
+            logits = self.logits_matrix(vision, ids, mask, seed=0)
+            scores = logits[..., 1] - logits[..., 0]
+            probability = logits.softmax(-1)[..., 1]
             m = positives([e.question for e in batch]).to(self.device)
             best = scores.argmax(dim=0)  # for each question (column), the top image
             hits += int(m[best, torch.arange(b, device=self.device)].sum())
