@@ -105,7 +105,7 @@ def test_lora_adapter_changes_scores_and_equals_merged_model(tiny_blip2, tmp_pat
 
     plain = load_model(f"blip2:{tiny_blip2}", device="cpu")
     adapted = load_model(f"blip2:{tiny_blip2}+{adapter}", device="cpu")
-    assert adapted.fingerprint != plain.fingerprint
+    assert adapted.describe()["weights"] != plain.describe()["weights"]
     features = adapted.encode(views)  # the vision tower is frozen: its states are the base model's
     torch.testing.assert_close(features["vision"], plain.encode(views)["vision"])
     got = adapted.score(features, QUESTIONS)

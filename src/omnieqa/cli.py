@@ -101,6 +101,10 @@ _TAU = typer.Option(None, help="DAGS similarity threshold.")
 _FACE_SIZE = typer.Option(None, help="Cube face size in px [default: frame width / 4].")
 _CANDIDATES = typer.Option(None, help="cube or frames, overriding the preset's (perspective episodes always use "
                                       "frames).")
+_INTERPOLATION = typer.Option(None, help="nearest, bilinear or bicubic, overriding the preset's (bilinear); "
+                                         "part of the memory's key, as in `ingest`.")
+_KEEP = typer.Option("all", help="all, or embeddings: a disk budget that recomputes vision states on demand; part "
+                                 "of the memory's key, as in `ingest`.")
 _OUT = typer.Option(None, "--out", "-o", help="Write selection.json, the views and report.html.")
 _JSON = typer.Option(False, "--json", help="Print exactly one JSON object to stdout.")
 _SCORES = typer.Option(False, "--scores", help="With --json: include every candidate's scores.")
@@ -110,8 +114,8 @@ _DEVICE = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when ava
 _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 
 
-def _select(episode, question, method, model, k, gamma, tau, face_size, candidates, cache, device, quiet, as_json,
-            no_ingest, materialize):
+def _select(episode, question, method, model, k, gamma, tau, face_size, candidates, interpolation, keep, cache, device,
+            quiet, as_json, no_ingest, materialize):
     """The shared part of `select` and `ask`: (config, episode, selection result, selected pixels or None)."""
     import warnings
 
@@ -120,11 +124,11 @@ def _select(episode, question, method, model, k, gamma, tau, face_size, candidat
     from .pipeline import Pipeline
 
     config = load_preset(method).override(model=model, k=k, gamma=gamma, tau=tau, face_size=face_size,
-                                          candidates=candidates)
+                                          candidates=candidates, interpolation=interpolation)
     ep = load_episode(episode)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        pipeline = Pipeline(config, device=device, cache_dir=cache, show_progress=not quiet and not as_json
+        pipeline = Pipeline(config, device=device, cache_dir=cache, keep=keep, show_progress=not quiet and not as_json
                             and sys.stderr.isatty(), require_memory=no_ingest)
     for warning in caught:
         err.print(f"[yellow]warning:[/] {warning.message}", highlight=False)
@@ -145,13 +149,15 @@ def _report(out, config, ep, result, pixels, extra=None):
 def select(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METHOD, model: Optional[str] = _MODEL,
            k: Optional[int] = _K, gamma: Optional[float] = _GAMMA, tau: Optional[float] = _TAU,
            face_size: Optional[int] = _FACE_SIZE, candidates: Optional[str] = _CANDIDATES,
+           interpolation: Optional[str] = _INTERPOLATION, keep: str = _KEEP,
            out: Optional[Path] = _OUT, as_json: bool = _JSON, scores: bool = _SCORES, no_ingest: bool = _NO_INGEST,
            cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET):
     """Choose the K views of an episode that best answer a question, and show why."""
     import json as json_lib
 
     config, ep, result, pixels = _select(episode, question, method, model, k, gamma, tau, face_size, candidates,
-                                         cache, device, quiet, as_json, no_ingest, materialize=out is not None)
+                                         interpolation, keep, cache, device, quiet, as_json, no_ingest,
+                                         materialize=out is not None)
     report = _report(out, config, ep, result, pixels) if out else None
     if as_json:
         typer.echo(json_lib.dumps(result.to_json(candidates=scores)))
@@ -172,6 +178,7 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
                                               "multi-frame prompt]."),
         k: Optional[int] = _K, gamma: Optional[float] = _GAMMA, tau: Optional[float] = _TAU,
         face_size: Optional[int] = _FACE_SIZE, candidates: Optional[str] = _CANDIDATES,
+        interpolation: Optional[str] = _INTERPOLATION, keep: str = _KEEP,
         out: Optional[Path] = _OUT, as_json: bool = _JSON, scores: bool = _SCORES, no_ingest: bool = _NO_INGEST,
         cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET):
     """Select views as `select` does, then answer the question from them with a VLM."""
@@ -182,7 +189,8 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
     vlm = load_answerer(answerer, prompt=Prompt.from_file(prompt) if prompt else None, base_url=base_url,
                         device=device)
     config, ep, result, pixels = _select(episode, question, method, model, k, gamma, tau, face_size, candidates,
-                                         cache, device, quiet, as_json, no_ingest, materialize=True)
+                                         interpolation, keep, cache, device, quiet, as_json, no_ingest,
+                                         materialize=True)
     reply = vlm.answer(result.question, pixels)
     result.seconds["answer"] = reply.seconds
     extra = {"answer": reply.text, "answerer": vlm.spec, "prompt_tokens": reply.prompt_tokens,
@@ -261,6 +269,7 @@ def eval_run(
     shard: str = typer.Option("0/1", help="i/n: this machine's share of the episodes."),
     strict: bool = typer.Option(False, "--strict", help="Fail on a missing episode instead of skipping it."),
     base_url: Optional[str] = typer.Option(None, help="openai: server URL."),
+    interpolation: Optional[str] = _INTERPOLATION, keep: str = _KEEP,
     cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET,
 ):
     """Run methods x K x settings over OpenEQA questions, appending predictions as they come."""
@@ -271,7 +280,8 @@ def eval_run(
     qs = load_questions(source, subset, questions)[:limit]
     vlm = load_answerer(answerer, base_url=base_url, device=device)
     summary = run_evaluation(qs, method, _int_list(ks), setting, frames_root, vlm, out, _shard(shard), strict,
-                             cache, device, show_progress=not quiet and sys.stderr.isatty(),
+                             cache, device, show_progress=not quiet and sys.stderr.isatty(), keep=keep,
+                             interpolation=interpolation,
                              report=lambda m: err.print(f"[yellow]{m}[/]", highlight=False))
     missing = sum(summary.missing_episodes.values())
     typer.echo(f"{summary.written} predictions written, {summary.skipped} already done, "

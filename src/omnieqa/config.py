@@ -40,6 +40,8 @@ class MethodConfig(BaseModel):
     description: str = ""
     candidates: Literal["cube", "frames"] = "cube"
     face_size: int | None = Field(None, ge=1, description="cube face px; None: a quarter of the frame width")
+    interpolation: Literal["nearest", "bilinear", "bicubic"] = Field("bilinear", description="how faces sample "
+                                                                     "the panorama (part of the memory key)")
     model: str | None = Field(None, description="relevance model spec; None for selectors that need none")
     fine_tuned: bool = Field(False, description="the paper runs it with the fine-tuned BLIP-2 adapter")
     selector: SelectorConfig

@@ -3,13 +3,16 @@
 Layout under the cache folder (content-addressed, so frames shared by episodes or re-recorded unchanged are
 encoded once):
 
-    <cache>/<settings key>/settings.json                 model spec, fingerprint, projection settings, keep
+    <cache>/<settings key>/settings.json                 model spec and description, projection settings, keep
     <cache>/<settings key>/frames/<frame hash>.safetensors one file per frame: its views' features
-    <cache>/<settings key>/episodes/<episode id>.json      the manifest: frames in order with their hashes
+    <cache>/<settings key>/episodes/<episode id>.json      the manifest: frames in order with their hash records
 
-The settings key hashes the model's fingerprint (weights and adapter), the projection settings and what is kept;
-a frame's hash is its file content's. So a changed frame re-encodes that frame only, added frames encode only the
-new ones, and a changed model, adapter or face size uses another key, i.e. rebuilds. Every file is written to a
+The settings key hashes the model's description (`RelevanceModel.describe`: weights and adapter by content or hub
+commit, the dtype and device type it encodes with, its feature-format version), the projection settings and what
+is kept; a frame's hash is its file content's, re-read unless `omnieqa.hashing`'s rule shows the file cannot have
+changed since the manifest recorded it (a rewrite that restores size and mtime, as `cp -p` does, is re-read). So a
+changed frame re-encodes that frame only, added frames encode only the new ones, and a changed model, adapter,
+dtype, device type or face size uses another key, i.e. rebuilds. Every file is written to a
 temporary name and renamed into place, so a killed build leaves no corrupt file and the next build resumes from
 the frames already written. Each frame file carries a checksum of its tensors: a corrupt file is detected when
 read and re-encoded. With keep="embeddings" (a disk budget) the heavy `state_keys` of the model (BLIP-2's vision
@@ -21,8 +24,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, Sequence
@@ -35,12 +36,13 @@ from safetensors.torch import save as save_safetensors
 
 from .episode import Episode, Frame
 from .errors import EpisodeError, OmniEQAError
-from .models.base import Features, RelevanceModel, Scores, concat_features
+from .hashing import atomic_write, default_cache_dir, hash_recorded
+from .models.base import Features, RelevanceModel, Scores, concat_features, description_key
 from .progress import progress_bar
 from .projection import FACES
 from .views import CandidateView, auto_face_size, candidate_views, materialize
 
-FORMAT = "omnieqa-memory-1"
+FORMAT = "omnieqa-memory-2"
 Keep = Literal["all", "embeddings"]
 
 
@@ -62,22 +64,6 @@ class ProjectionSettings:
         return ProjectionSettings("cube", self.face_size or auto_face_size(episode), self.interpolation)
 
 
-def default_cache_dir() -> Path:
-    """$OMNIEQA_CACHE, else $XDG_CACHE_HOME/omnieqa, else ~/.cache/omnieqa."""
-    if os.environ.get("OMNIEQA_CACHE"):
-        return Path(os.environ["OMNIEQA_CACHE"])
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "omnieqa"
-
-
-def file_hash(path: Path) -> str:
-    """blake2b-128 of a file's bytes, hex."""
-    h = hashlib.blake2b(digest_size=16)
-    with Path(path).open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _tensor_checksum(tensors: dict[str, torch.Tensor]) -> str:
     h = hashlib.blake2b(digest_size=16)
     for key in sorted(tensors):
@@ -85,20 +71,6 @@ def _tensor_checksum(tensors: dict[str, torch.Tensor]) -> str:
         h.update(f"{key}:{t.dtype}:{tuple(t.shape)}".encode())
         h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
     return h.hexdigest()
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _frame_views(frame: Frame, settings: ProjectionSettings) -> list[CandidateView]:
@@ -120,7 +92,7 @@ class FrameStore:
         tensors = {k: v.contiguous() for k, v in features.items()}
         metadata = {"format": FORMAT, "settings_key": settings_key, "frame_hash": frame_hash,
                     "checksum": _tensor_checksum(tensors)}
-        _atomic_write(self.path(frame_hash), save_safetensors(tensors, metadata=metadata))
+        atomic_write(self.path(frame_hash), save_safetensors(tensors, metadata=metadata))
 
     def read(self, frame_hash: str, settings_key: str, keys: Sequence[str]) -> Features | None:
         """The frame's features, or None when the file is missing, unreadable, foreign or fails its checksum."""
@@ -183,6 +155,12 @@ class EpisodeMemory:
         """Identifies these exact views under these settings: the settings key and every frame's hash, in order
         (the same episode in another observation setting has another content key)."""
         return hashlib.sha256(":".join([self.key, *self.frame_hashes]).encode()).hexdigest()[:24]
+
+    @property
+    def score_key(self) -> str:
+        """Identifies the scores of these views: the content key and what affects scoring only (e.g. BLIP-2's
+        matmul precision), from the same model description as the settings key."""
+        return description_key({"content": self.content_key, "scoring": self.model.describe().get("scoring")})
 
     @property
     def stored_keys(self) -> tuple[str, ...]:
@@ -249,25 +227,24 @@ def _encode_frames(model: RelevanceModel, episode: Episode, frames: Sequence[Fra
     return [{k: encoded[k][i * per_frame:(i + 1) * per_frame].clone() for k in keys} for i in range(len(frames))]
 
 
+def _model_description(model: RelevanceModel) -> dict:
+    """What the features depend on: the model's description without its scoring-only part."""
+    return {k: v for k, v in model.describe().items() if k != "scoring"}
+
+
 def settings_key(model: RelevanceModel, settings: ProjectionSettings, keep: Keep) -> str:
-    payload = {"format": FORMAT, "model": model.spec.split(":", 1)[0], "fingerprint": model.fingerprint,
-               "projection": asdict(settings), "keep": keep}
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+    return description_key({"format": FORMAT, "model": _model_description(model), "projection": asdict(settings),
+                            "keep": keep})
 
 
-def _stat_key(path: Path) -> str:
-    stat = path.stat()
-    return f"{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
-
-
-def _known_hashes(manifest_path: Path, key: str) -> dict[str, str]:
-    """Content hashes recorded by an earlier build, by (path, size, mtime): they spare re-reading unchanged
-    frames. A manifest that is unreadable or of other settings is ignored, so everything is hashed anew."""
+def _known_hashes(manifest_path: Path, key: str) -> dict[str, dict]:
+    """Hash records of an earlier build by resolved frame path (`omnieqa.hashing` says when one is trusted). A
+    manifest that is unreadable or of other settings is ignored, so everything is hashed anew."""
     try:
         manifest = json.loads(manifest_path.read_text())
         if manifest.get("format") != FORMAT or manifest.get("settings_key") != key:
             return {}
-        return {f["stat"]: f["hash"] for f in manifest["frames"]}
+        return {f["resolved"]: f for f in manifest["frames"]}
     except (OSError, ValueError, KeyError, TypeError):
         return {}
 
@@ -290,8 +267,11 @@ def existing_memories(episode: Episode, cache_dir: str | Path | None = None) -> 
 
 def _describe(settings: dict) -> str:
     projection = settings.get("projection", {})
-    where = f"{projection.get('face_size')}px faces" if projection.get("candidates") == "cube" else "whole frames"
-    return f"{settings.get('model')} ({where}, keep {settings.get('keep')})"
+    where = (f"{projection.get('face_size')}px {projection.get('interpolation')} faces"
+             if projection.get("candidates") == "cube" else "whole frames")
+    model = settings.get("description", {})
+    return (f"{settings.get('model')} ({where}, keep {settings.get('keep')}, "
+            f"{model.get('dtype')} on {model.get('device')})")
 
 
 def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path | None = None,
@@ -314,18 +294,22 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     store = FrameStore(root)
     manifest_path = root / "episodes" / f"{_episode_id(episode)}.json"
     known = _known_hashes(manifest_path, key)
-    hashes = [known.get(_stat_key(f.path)) or file_hash(f.path)
-              for f in progress_bar(episode.frames, len(episode), "hashing frames", enabled=show_progress)]
+    resolved = [str(f.path.resolve()) for f in episode.frames]
+    records = [hash_recorded(f.path, known.get(r)) for f, r in
+               zip(progress_bar(episode.frames, len(episode), "hashing frames", enabled=show_progress), resolved)]
+    hashes = [r["hash"] for r in records]
     todo = [(f, h) for f, h in zip(episode.frames, hashes) if not store.looks_complete(h, key)]
     if must_exist and todo:
         others = [_describe(m) for m in existing_memories(episode, cache_dir) if m.get("fingerprint")]
-        wanted = _describe({"model": model.spec, "projection": asdict(settings), "keep": keep})
+        wanted = _describe({"model": model.spec, "description": model.describe(), "projection": asdict(settings),
+                            "keep": keep})
         have = "; it has " + ", ".join(others) if others else "; it has none for this episode"
         raise MemoryNotFoundError(f"no complete memory of {episode.root} for {wanted} in {root.parent}{have}. "
                                   f"Run `omnieqa ingest {episode.root} --model {model.spec}` with these settings, "
                                   "or allow building")
-    _atomic_write(root / "settings.json", json.dumps(
-        {"format": FORMAT, "model": model.spec, "fingerprint": model.fingerprint, "projection": asdict(settings),
+    atomic_write(root / "settings.json", json.dumps(
+        {"format": FORMAT, "model": model.spec, "fingerprint": description_key(_model_description(model)),
+         "description": model.describe(), "projection": asdict(settings),
          "keep": keep, "stored_keys": list(_stored_keys(model, keep))}, indent=2).encode())
     unique = list({h: f for f, h in todo}.items())  # identical frames are encoded once
     chunks = list(_batched_frames([f for _, f in unique], batch_frames))
@@ -336,8 +320,8 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
             store.write(hash_of[id(frame)], features, key)
     views = candidate_views(episode, settings.candidates)
     manifest = {"format": FORMAT, "settings_key": key, "episode": episode.name, "root": str(episode.root),
-                "frames": [{"index": f.index, "path": str(f.path), "stat": _stat_key(f.path), "hash": h}
-                           for f, h in zip(episode.frames, hashes)],
+                "frames": [{**record, "index": f.index, "path": str(f.path), "resolved": r}
+                           for f, r, record in zip(episode.frames, resolved, records)],
                 "views": [v.id for v in views]}
-    _atomic_write(manifest_path, json.dumps(manifest, indent=1).encode())
+    atomic_write(manifest_path, json.dumps(manifest, indent=1).encode())
     return EpisodeMemory(episode, model, settings, keep, key, root, views, hashes)

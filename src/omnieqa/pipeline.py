@@ -127,7 +127,8 @@ class Pipeline:
         return self.config.candidates if episode.kind == "equirect" else "frames"
 
     def settings(self, episode: Episode) -> ProjectionSettings:
-        return ProjectionSettings(self.candidate_kind(episode), self.config.face_size).resolved(episode)
+        return ProjectionSettings(self.candidate_kind(episode), self.config.face_size,
+                                  self.config.interpolation).resolved(episode)
 
     def memory(self, episode: Episode) -> EpisodeMemory | None:
         """The episode's memory, built on first use and kept."""
@@ -189,21 +190,21 @@ class Pipeline:
     def _scores(self, memory: EpisodeMemory, questions: list[str], cache) -> Scores:
         if cache is None:
             return memory.score(questions)
-        cached = [cache.get(memory.content_key, q) for q in questions]
+        cached = [cache.get(memory.score_key, q) for q in questions]
         todo = [q for q, c in zip(questions, cached) if c is None]
         fresh = iter(memory.score(todo).split()) if todo else iter(())
         rows = []
         for question, hit in zip(questions, cached):
             if hit is None:
                 hit = next(fresh)
-                cache.put(memory.content_key, question, hit)
+                cache.put(memory.score_key, question, hit)
             rows.append(hit)
         return Scores.stack(rows)
 
     def materialize(self, episode: Episode, result: SelectionResult) -> list[np.ndarray]:
-        """The selected views' pixels, in selection order, at answer resolution (faces of the configured size,
-        or whole frames)."""
+        """The selected views' pixels, in selection order, at answer resolution (faces of the configured size and
+        interpolation, or whole frames)."""
         start = time.perf_counter()
-        pixels = materialize(episode, result.selected, self.face_size(episode))
+        pixels = materialize(episode, result.selected, self.face_size(episode), self.config.interpolation)
         result.seconds["materialization"] = time.perf_counter() - start
         return pixels

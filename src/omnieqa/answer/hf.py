@@ -96,7 +96,7 @@ class HFAnswerer(PromptedAnswerer):
         model = load_pretrained(transformers.AutoModelForImageTextToText, source, dtype=self.dtype, **kwargs)
         self.model = (model if device_map else model.to(self.device)).eval()
         self.processor = load_processor(source, config.model_type, min_pixels, max_pixels)
-        self.fingerprint = fingerprint_of(source)
+        self.fingerprint = fingerprint_of(source, getattr(config, "_commit_hash", None))
 
     def inputs(self, parts: Sequence[Part]):
         """The processor's model inputs for the prompt parts (one user turn)."""

@@ -2,7 +2,8 @@
 
 Work is grouped by episode, so each episode's memory is built once and serves all its questions, methods of the
 same relevance model and every K; relevance is scored once per (question, model, setting) and stored beside the
-memories (`<cache>/scores/<memory key>.json`), so method variants (`ours:tau=0.9`) re-select from stored scores and embeddings without recomputing
+memories (`<cache>/scores/<score key>.json`, `EpisodeMemory.score_key`: the memory's content and the model's
+scoring settings, from the model's one description), so method variants (`ours:tau=0.9`) re-select from stored scores and embeddings without recomputing
 any relevance. Every prediction is appended to a JSONL file as soon as it exists (flushed and fsynced), keyed by
 (question_id, method, k, setting): re-running the same command skips what is done, and a run killed at any
 moment, SIGKILL included, resumes with nothing lost or duplicated (a torn last line is cut off and redone).
@@ -141,13 +142,15 @@ def shard_episodes(episodes: Sequence[str], shard: tuple[int, int]) -> list[str]
 def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Sequence[int],
                    settings: Sequence[str], frames_root: str | Path, answerer: Answerer, out: str | Path,
                    shard: tuple[int, int] = (0, 1), strict: bool = False, cache_dir: str | Path | None = None,
-                   device: str | None = None, show_progress: bool = True, report=print) -> RunSummary:
+                   device: str | None = None, show_progress: bool = True, report=print, keep: str = "all",
+                   interpolation: str | None = None) -> RunSummary:
     """Run (or resume) an evaluation; see the module docstring. `report(message)` receives warnings such as a
-    missing episode folder (once per episode, with the number of questions it affects)."""
+    missing episode folder (once per episode, with the number of questions it affects). `keep` and
+    `interpolation` (None: each method's own) are the memory settings of `omnieqa.memory.build_memory`."""
     for setting in settings:
         if setting not in SETTINGS:
             raise ValueError(f"setting must be one of {SETTINGS}, not {setting!r}")
-    configs = [parse_method(m) for m in methods]
+    configs = [parse_method(m).override(interpolation=interpolation) for m in methods]
     models: dict[str, object] = {}
     pool = MemoryPool(size=2 * len(settings))  # one episode's memories in every setting, shared by the methods
     pipelines = []
@@ -155,7 +158,7 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
         if config.model is not None and config.model not in models:
             models[config.model] = load_model(config.model, device=device)
         pipelines.append(Pipeline(config, model=models.get(config.model), device=device, cache_dir=cache_dir,
-                                  show_progress=False, memories=pool))
+                                  keep=keep, show_progress=False, memories=pool))
     log = PredictionLog(out)
     scores = ScoreStore(Path(cache_dir or default_cache_dir()) / "scores")
     _write_manifest(Path(str(out) + ".run.json"), questions, methods, ks, settings, shard)

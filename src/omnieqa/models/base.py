@@ -12,6 +12,8 @@ vision states); a memory with a disk budget keeps only `embedding_key` and re-en
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass
 from typing import Protocol, Sequence, runtime_checkable
 
@@ -61,9 +63,12 @@ class RelevanceModel(Protocol):
     embedding_key: str
     has_probability: bool
 
-    @property
-    def fingerprint(self) -> str:
-        """Identifies the weights (and adapter): part of every memory key."""
+    def describe(self) -> dict:
+        """The one canonical, JSON-able description of what produces this model's features and scores, from which
+        every cache key derives (`description_key`): "kind", "weights" (content hashes or hub commit, adapter
+        included), "dtype" and "device" (the type: cpu, cuda) the features are encoded with, "feature_format" (the
+        code's version of what `encode` returns), any setting of the model that changes features, and under
+        "scoring" what changes only `score` (it keys stored scores, not the memory)."""
 
     def encode(self, views: Sequence[np.ndarray]) -> Features:
         """Question-independent features of uint8 (H, W, 3) RGB views."""
@@ -76,6 +81,11 @@ class RelevanceModel(Protocol):
 
     def embed(self, features: Features) -> np.ndarray:
         """(N, D) float32 L2-normalised view embeddings."""
+
+
+def description_key(description: dict) -> str:
+    """16 hex digits of the sha256 of a description's canonical JSON (sorted keys): equal descriptions, equal key."""
+    return hashlib.sha256(json.dumps(description, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
 
 
 def concat_features(parts: Sequence[Features]) -> Features:

@@ -3,8 +3,10 @@
 Split so the vision encoder runs once per view:
 - `encode`: pixels -> ViT-g vision states (N, 677, 1408) at 364 px, kept in fp16 on a GPU; plus the view embedding,
   the mean of the 32 query outputs of an image-only Q-Former pass (N, 768), as the paper's diversity embedding;
-- `score`: per question only the Q-Former (fp32, as transformers keeps it) and the ITM head run over the kept
-  states, in chunks of views. ITM logits are the mean of the ITM head over the 32 query outputs; the score is
+- `score`: per question only the Q-Former and the ITM head run over the kept states, in chunks of views.
+Only the vision encoder runs in the vision dtype (fp16 on a GPU, as LAVIS runs it): everything after it (query
+tokens, Q-Former, text embeddings, layer norms, ITM head, projections) is loaded and kept in fp32, and the vision
+states are cast up before they enter the Q-Former, so `matmul_precision="highest"` is LAVIS's exact fp32. ITM logits are the mean of the ITM head over the 32 query outputs; the score is
   l_match - l_mismatch and the probability softmax(l)[match].
 
 Text follows LAVIS's caption processor: lower case, `.!"()*#:;~` replaced by spaces, white space collapsed,
@@ -24,10 +26,11 @@ import numpy as np
 import torch
 
 from .base import Features, Scores, batches, l2_normalise, pick_device
-from .hub import ModelLoadError, fingerprint_of, load_pretrained
+from .hub import ModelLoadError, adapter_identity, checkpoint_identity, load_pretrained
 from .preprocess import ImageTransform
 
 DEFAULT_CHECKPOINT = "Salesforce/blip2-itm-vit-g-coco"
+FEATURE_FORMAT = 1  # the version of what `encode` returns; bump it when that changes, so old memories rebuild
 MAX_TEXT_TOKENS = 32
 MAX_WORDS = 50
 _STRIP = re.compile(r"([.!\"()*#:;~])")
@@ -95,11 +98,13 @@ class Blip2Relevance:
 
         self.device = pick_device(device)
         on_gpu = self.device.type == "cuda"
-        # fp16 vision on a GPU as LAVIS runs it; transformers keeps the Q-Former and query tokens in fp32.
+        # `dtype` is the vision encoder's (fp16 on a GPU as LAVIS runs it); the rest stays fp32 (module docstring).
         self.dtype = dtype or (torch.float16 if on_gpu else torch.float32)
         self.source, self.adapter = source, adapter
         self.spec = f"blip2:{source}" + (f"+{adapter}" if adapter else "")
-        model = load_pretrained(Blip2ForImageTextRetrieval, source, dtype=self.dtype)
+        # Loaded in fp32 and only the vision encoder cast: loading in fp16 would round the fp32 parts' weights.
+        model = load_pretrained(Blip2ForImageTextRetrieval, source, dtype=torch.float32)
+        model.vision_model.to(self.dtype)
         if adapter:
             from peft import PeftModel
 
@@ -115,11 +120,13 @@ class Blip2Relevance:
         # "high" lets the fp32 Q-Former's matmuls use TF32 tensor cores on a GPU: several times faster per
         # question, scores within ~1e-3 of full fp32; "highest" is LAVIS's exact fp32.
         self.matmul_precision = matmul_precision or ("high" if on_gpu else "highest")
-        self._fingerprint = fingerprint_of(source, adapter)
+        self._weights = {**checkpoint_identity(source, getattr(model.config, "_commit_hash", None)),
+                         "adapter": adapter_identity(adapter)}
 
-    @property
-    def fingerprint(self) -> str:
-        return self._fingerprint
+    def describe(self) -> dict:
+        return {"kind": "blip2", "weights": self._weights, "dtype": str(self.dtype).removeprefix("torch."),
+                "device": self.device.type, "feature_format": FEATURE_FORMAT,
+                "scoring": {"matmul_precision": self.matmul_precision}}
 
     def _score_batch_for_memory(self) -> int:
         """Views per Q-Former chunk: on a GPU, what a quarter of the free memory holds at about 16 MB of fp32

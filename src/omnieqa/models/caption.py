@@ -8,16 +8,40 @@ do not depend on the question, so they are features of the episodic memory: comp
 
 from __future__ import annotations
 
-import hashlib
 from typing import Sequence
 
 import numpy as np
 import torch
 
+from ..hashing import HashLedger
 from .base import Features, Scores, l2_normalise
 from .minilm import MiniLM
 
 CAPTION_PROMPT = "Describe this image in detail."
+FEATURE_FORMAT = 1  # the version of what `encode` returns; bump it when that changes, so old memories rebuild
+# What makes one answerer's captions differ from another's, where it has them.
+_ANSWERER_FIELDS = ("spec", "base_url", "model", "temperature", "seed", "fingerprint", "dtype", "device")
+
+
+def answerer_description(answerer) -> dict:
+    """{field: value} of the answerer's `_ANSWERER_FIELDS` (a blind answerer's inner one under "inner")."""
+    out = {}
+    for name in _ANSWERER_FIELDS:
+        value = getattr(answerer, name, None)
+        if isinstance(value, torch.device):
+            value = value.type
+        elif isinstance(value, torch.dtype):
+            value = str(value).removeprefix("torch.")
+        if value is None or isinstance(value, (str, int, float, bool)):
+            out[name] = value
+    if hasattr(answerer, "inner"):
+        out["inner"] = answerer_description(answerer.inner)
+    return out
+
+
+def minilm_identity(minilm: MiniLM) -> dict[str, str]:
+    """{file name: content hash} of the packaged sentence embedder."""
+    return dict(zip((str(p.relative_to(minilm.path)) for p in minilm.files), HashLedger().hashes(minilm.files)))
 
 
 def captions_to_tensor(captions: Sequence[str]) -> torch.Tensor:
@@ -48,12 +72,14 @@ class CaptionRelevance:
         self.answerer = load_answerer(answerer, device=device, **answerer_kwargs)
         self.spec = f"caption:{answerer}"
         self.minilm = MiniLM("cpu")
-        h = hashlib.sha256(f"{self.spec}|{CAPTION_PROMPT}|{getattr(self.answerer, 'fingerprint', '')}".encode())
-        self._fingerprint = h.hexdigest()[:16]
+        self._embedder = minilm_identity(self.minilm)
 
-    @property
-    def fingerprint(self) -> str:
-        return self._fingerprint
+    def describe(self) -> dict:
+        """The captioner (spec, endpoint, model, sampling, weights, dtype and device: whatever it has of these),
+        the prompt and the sentence embedder."""
+        return {"kind": "caption", "answerer": answerer_description(self.answerer), "prompt": CAPTION_PROMPT,
+                "embedder": self._embedder, "dtype": "float32", "device": "cpu",
+                "feature_format": FEATURE_FORMAT}
 
     def caption(self, view: np.ndarray) -> str:
         return self.answerer.complete([view, CAPTION_PROMPT]).text

@@ -13,7 +13,9 @@ import numpy as np
 import torch
 
 from .base import Features, Scores, batches, l2_normalise, pick_device
-from .hub import fingerprint_of, load_pretrained
+from .hub import checkpoint_identity, load_pretrained
+
+FEATURE_FORMAT = 1  # the version of what `encode` returns; bump it when that changes, so old memories rebuild
 from .preprocess import ImageTransform
 
 
@@ -42,11 +44,11 @@ class _DualEncoderRelevance:
         self.tokenizer = load_pretrained(transformers.AutoTokenizer, source)
         self.transform = ImageTransform.from_processor(load_pretrained(transformers.AutoImageProcessor, source))
         self.encode_batch = encode_batch or (128 if self.device.type == "cuda" else 32)
-        self._fingerprint = fingerprint_of(source)
+        self._weights = checkpoint_identity(source, getattr(self.model.config, "_commit_hash", None))
 
-    @property
-    def fingerprint(self) -> str:
-        return self._fingerprint
+    def describe(self) -> dict:
+        return {"kind": self.kind, "weights": self._weights, "dtype": str(self.dtype).removeprefix("torch."),
+                "device": self.device.type, "feature_format": FEATURE_FORMAT}
 
     @torch.inference_mode()
     def encode(self, views: Sequence[np.ndarray]) -> Features:

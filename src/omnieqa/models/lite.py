@@ -86,6 +86,11 @@ class LiteRelevance:
     def fingerprint(self) -> str:
         return self._fingerprint
 
+    def describe(self) -> dict:
+        """`RelevanceModel.describe`: the packaged weights as identified above, fp32 on this device type."""
+        return {"kind": "lite", "weights": self._fingerprint, "dtype": "float32", "device": self.device.type,
+                "feature_format": 1}
+
     def embed_text(self, texts: Sequence[str]) -> torch.Tensor:
         """(T, 384) L2-normalised MiniLM sentence embeddings."""
         return self.minilm.embed(texts)

@@ -1,0 +1,106 @@
+"""Content hashes of files, and when a hash recorded earlier may be trusted instead of reading the file again.
+
+A file's content hash is only reused when nothing about the file can have changed since it was hashed:
+- its device, inode, size, mtime and ctime are those recorded. Rewriting a file and restoring its mtime (`cp -p`,
+  `rsync -a`, `touch -r`) still moves its ctime (which no user tool can set) or its inode;
+- it was last changed (ctime) more than `RESOLUTION_NS` before the record was taken, so a write in the same
+  timestamp tick as the hashing, which leaves every timestamp as recorded, cannot go unseen. 2 s is the coarsest
+  common file-timestamp granularity (FAT); ext4, XFS, btrfs and tmpfs tick every few milliseconds.
+Anything else is read and hashed again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+RESOLUTION_NS = 2_000_000_000
+
+
+def default_cache_dir() -> Path:
+    """$OMNIEQA_CACHE, else $XDG_CACHE_HOME/omnieqa, else ~/.cache/omnieqa."""
+    if os.environ.get("OMNIEQA_CACHE"):
+        return Path(os.environ["OMNIEQA_CACHE"])
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "omnieqa"
+
+
+def file_hash(path: str | Path) -> str:
+    """blake2b-128 of a file's bytes, hex."""
+    h = hashlib.blake2b(digest_size=16)
+    with Path(path).open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write to a temporary name and rename into place: a killed writer leaves no torn file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _signature(stat: os.stat_result) -> str:
+    return f"{stat.st_dev}:{stat.st_ino}:{stat.st_size}:{stat.st_mtime_ns}:{stat.st_ctime_ns}"
+
+
+def trusted_hash(path: str | Path, record: dict | None) -> str | None:
+    """The recorded hash of `path` when the rule of the module docstring allows it, else None.
+    `record`: {"stat": signature, "checked": ns when the stat was taken, "hash": hex}, as `hash_recorded` returns."""
+    if not record:
+        return None
+    try:
+        stat = Path(path).stat()
+        if record["stat"] == _signature(stat) and int(record["checked"]) - stat.st_ctime_ns > RESOLUTION_NS:
+            return str(record["hash"])
+    except (OSError, KeyError, TypeError, ValueError):
+        pass
+    return None
+
+
+def hash_recorded(path: str | Path, record: dict | None = None) -> dict:
+    """{"stat", "checked", "hash"} of `path`: `record` itself when it may be trusted, else a new record whose stat
+    is taken before the bytes are read (so a write during hashing shows as a changed ctime next time)."""
+    if trusted_hash(path, record) is not None:
+        return record
+    checked = time.time_ns()
+    stat = Path(path).stat()
+    return {"stat": _signature(stat), "checked": checked, "hash": file_hash(path)}
+
+
+class HashLedger:
+    """Recorded content hashes of files by resolved path, kept in one JSON file (e.g. a checkpoint folder's
+    weights, gigabytes that would otherwise be read on every load). An unreadable or unwritable ledger only costs
+    re-hashing."""
+
+    def __init__(self, path: str | Path | None = None):
+        self.path = Path(path) if path else default_cache_dir() / "file-hashes.json"
+
+    def hashes(self, files: list[Path]) -> list[str]:
+        """The content hash of each file, re-read only where the ledger's record cannot be trusted."""
+        try:
+            records = json.loads(self.path.read_text())
+            if not isinstance(records, dict):
+                records = {}
+        except (OSError, ValueError):
+            records = {}
+        keys = [str(Path(f).resolve()) for f in files]
+        fresh = {key: hash_recorded(f, records.get(key)) for key, f in zip(keys, files)}
+        if any(records.get(key) is not record for key, record in fresh.items()):
+            try:
+                atomic_write(self.path, json.dumps({**records, **fresh}).encode())
+            except OSError:
+                pass
+        return [fresh[key]["hash"] for key in keys]
