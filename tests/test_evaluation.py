@@ -301,3 +301,16 @@ def test_methods_of_one_model_share_one_memory(sample_episode_dir, tiny_blip2, t
         config = load_preset(name).override(model=f"blip2:{tiny_blip2}", face_size=32)
         Pipeline(config, model=model, cache_dir=tmp_path, memories=pool, show_progress=False).select(episode, "bed?")
     assert len(builds) == 1
+
+
+def test_eval_run_sets_the_memory_settings(openeqa, tiny_blip2, qwen_path, tmp_path):
+    cache = tmp_path / "cache"
+    args = ["eval", "run", "--frames-root", str(openeqa / "frames"), "--questions", str(openeqa / "questions.json"),
+            "--answerer", f"hf:{qwen_path}", "--out", str(tmp_path / "preds.jsonl"), "--k", "1", "--limit", "1",
+            "--method", f"ours:model=blip2:{tiny_blip2},face_size=32", "--cache", str(cache), "--device", "cpu",
+            "--interpolation", "bicubic", "--keep", "embeddings", "-q"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    (settings,) = [json.loads(p.read_text()) for p in cache.glob("*/settings.json")]
+    assert settings["projection"] == {"candidates": "cube", "face_size": 32, "interpolation": "bicubic"}
+    assert settings["keep"] == "embeddings" and settings["stored_keys"] == ["embedding"]

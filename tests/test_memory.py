@@ -1,8 +1,10 @@
-"""The episodic memory: built once, served from disk, updated minimally, rebuilt when it must be, never stale."""
+"""The episodic memory: built once, served from disk, updated minimally, rebuilt when it must be: a changed frame
+(even one rewritten with its size and mtime restored), model, adapter, setting or dtype gives new features."""
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 
 import numpy as np
@@ -172,3 +174,67 @@ def test_perspective_frames_as_candidates(blip2, tmp_path):
 
     with pytest.raises(EpisodeError, match="perspective"):
         build_memory(episode, blip2, tmp_path / "cache", ProjectionSettings("cube"), show_progress=False)
+
+
+def _uncompressed_png_episode(folder, n=3, seed=0):
+    """Frames as PNGs without compression: any pixels of the same shape give a file of the same size."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True)
+    for i in range(n):
+        cv2.imwrite(str(folder / f"{i}.png"), rng.integers(0, 256, (64, 128, 3), dtype=np.uint8),
+                    [cv2.IMWRITE_PNG_COMPRESSION, 0])
+    return folder
+
+
+def _rewrite_keeping_size_and_mtime(path, seed):
+    """Other pixels, the same byte count, and the old mtime put back (what `cp -p` or `rsync -a` leave)."""
+    import cv2
+
+    stat = path.stat()
+    pixels = np.random.default_rng(seed).integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    cv2.imwrite(str(path), pixels, [cv2.IMWRITE_PNG_COMPRESSION, 0])
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert (path.stat().st_size, path.stat().st_mtime_ns) == (stat.st_size, stat.st_mtime_ns)
+
+
+@pytest.mark.parametrize("resolution_ns", [None, 0], ids=["default-rule", "records-trusted-at-once"])
+def test_rewrite_restoring_size_and_mtime_is_re_encoded(blip2, tmp_path, monkeypatch, resolution_ns):
+    # With resolution 0 every record is trusted as soon as it is written: only the inode and ctime can then tell.
+    from omnieqa import hashing
+
+    if resolution_ns is not None:
+        monkeypatch.setattr(hashing, "RESOLUTION_NS", resolution_ns)
+    folder = _uncompressed_png_episode(tmp_path / "ep")
+    settings = ProjectionSettings(face_size=32)
+    before = build_memory(load_episode(folder), blip2, tmp_path / "cache", settings, show_progress=False)
+    old_vision = before.features()["vision"][6:12].clone()
+    _rewrite_keeping_size_and_mtime(folder / "1.png", seed=99)
+    counting = CountingModel(blip2)
+    after = build_memory(load_episode(folder), counting, tmp_path / "cache", settings, show_progress=False)
+    assert counting.encoded == 6, "the rewritten frame, and only it, is encoded again"
+    assert after.frame_hashes[1] != before.frame_hashes[1] and after.frame_hashes[0] == before.frame_hashes[0]
+    new_vision = after.features()["vision"][6:12]
+    assert not torch.allclose(new_vision, old_vision)
+    direct = blip2.encode(materialize(after.episode, after.views[6:12], 32))["vision"]
+    torch.testing.assert_close(new_vision, direct)
+
+
+def test_trusted_records_spare_rereading_unchanged_frames(blip2, tmp_path, monkeypatch):
+    from omnieqa import hashing
+
+    monkeypatch.setattr(hashing, "RESOLUTION_NS", 0)
+    folder = _uncompressed_png_episode(tmp_path / "ep")
+    build_memory(load_episode(folder), blip2, tmp_path / "cache", ProjectionSettings(face_size=32),
+                 show_progress=False)
+    reads = []
+    original = hashing.file_hash
+    monkeypatch.setattr(hashing, "file_hash", lambda path: reads.append(path) or original(path))
+    build_memory(load_episode(folder), blip2, tmp_path / "cache", ProjectionSettings(face_size=32),
+                 show_progress=False)
+    assert reads == []
+    (folder / "2.png").touch()  # a new ctime: that frame alone is read again
+    build_memory(load_episode(folder), blip2, tmp_path / "cache", ProjectionSettings(face_size=32),
+                 show_progress=False)
+    assert [p.name for p in reads] == ["2.png"]

@@ -182,3 +182,28 @@ def test_missing_checkpoint_names_it(tmp_path):
 
     with pytest.raises(ModelLoadError, match="empty"):
         load_model(f"blip2:{tmp_path / 'empty'}", device="cpu")
+
+
+def test_blip2_fp16_vision_leaves_everything_after_it_fp32(tiny_blip2, views):
+    # The GPU code path (fp16 vision), forced on the CPU. Its scores must equal full fp32 scoring of the same fp16
+    # vision states cast up, i.e. LAVIS's exact fp32 after the vision encoder.
+    half = load_model(f"blip2:{tiny_blip2}", device="cpu", dtype=torch.float16)
+    full = load_model(f"blip2:{tiny_blip2}", device="cpu")
+    assert half.model.vision_model.embeddings.patch_embedding.weight.dtype == torch.float16
+    for name, module in [("query_tokens", half.model), ("qformer", half.model.qformer),
+                         ("embeddings", half.model.embeddings), ("itm_head", half.model.itm_head),
+                         ("vision_projection", half.model.vision_projection),
+                         ("text_projection", half.model.text_projection)]:
+        params = [module.query_tokens] if name == "query_tokens" else list(module.parameters())
+        assert all(p.dtype == torch.float32 for p in params), name
+    features = half.encode(views)
+    assert features["vision"].dtype == torch.float16
+    upcast = {**features, "vision": features["vision"].float()}
+    got, reference = half.score(features, QUESTIONS), full.score(upcast, QUESTIONS)
+    np.testing.assert_allclose(got.score, reference.score, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(got.probability, reference.probability, atol=1e-6, rtol=0)
+    with torch.no_grad():
+        fp32_queries = full.model.qformer(query_embeds=full.model.query_tokens.expand(len(views), -1, -1),
+                                          encoder_hidden_states=upcast["vision"]).last_hidden_state
+    np.testing.assert_allclose(half.embed(features), full.embed({"embedding": fp32_queries.mean(dim=1)}),
+                               atol=1e-6)

@@ -134,3 +134,23 @@ def test_perspective_episode_selects_whole_frames(tmp_path):
     assert result.exit_code == 0, result.output
     data = json.loads(result.stdout)
     assert all(row["face"] is None and re.fullmatch(r"\d{6}", row["view"]) for row in data["selected"])
+
+
+def test_every_memory_setting_of_ingest_reaches_select(sample_episode_dir, tiny_blip2, tmp_path):
+    cache = tmp_path / "cache"
+    ingest = runner.invoke(app, ["ingest", str(sample_episode_dir), "--model", f"blip2:{tiny_blip2}", "--cache",
+                                 str(cache), "--face-size", "32", "--interpolation", "bicubic", "--keep",
+                                 "embeddings", "--out", str(tmp_path / "ingest"), "-q"])
+    assert ingest.exit_code == 0, ingest.output
+    args = ["select", str(sample_episode_dir), QUESTION, "--model", f"blip2:{tiny_blip2}", "--cache", str(cache),
+            "--face-size", "32", "--no-ingest", "-q"]
+    same = runner.invoke(app, [*args, "--interpolation", "bicubic", "--keep", "embeddings", "--json"])
+    assert same.exit_code == 0, same.output
+    assert len(json.loads(same.stdout)["selected"]) == 5
+    for other in (["--keep", "embeddings"], ["--interpolation", "bicubic"]):
+        result = runner.invoke(app, [*args, *other])
+        assert result.exit_code == 2, result.output
+        assert "no complete memory" in result.output and "32px bicubic faces, keep embeddings" in result.output
+        assert "Traceback" not in result.output and result.output.count("error:") == 1
+    bad = runner.invoke(app, [*args, "--interpolation", "cubic"])
+    assert bad.exit_code == 2 and "interpolation" in bad.output

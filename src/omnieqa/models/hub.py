@@ -57,12 +57,17 @@ def _endpoint() -> str:
     return (os.environ.get("HF_ENDPOINT") or constants.ENDPOINT).rstrip("/")
 
 
-@functools.lru_cache(maxsize=64)
-def _hub_unreachable(endpoint: str, repo_id: str) -> str | None:
-    """Why the hub cannot serve `repo_id` (offline mode, a connection error), or None when it answers: one
-    metadata request with a short timeout and no retries. An HTTP error (gated, not found) is an answer."""
+def _hub_unreachable(repo_id: str) -> str | None:
+    """Why the hub cannot serve `repo_id` (offline mode, a connection error), or None when it answers."""
     if _offline_requested():
         return "offline mode is set (HF_HUB_OFFLINE or TRANSFORMERS_OFFLINE)"
+    return _probe(_endpoint(), repo_id)
+
+
+@functools.lru_cache(maxsize=64)
+def _probe(endpoint: str, repo_id: str) -> str | None:
+    """One metadata request with a short timeout and no retries, once per process (a model loads its weights,
+    tokenizer and processor). An HTTP error (gated, not found) is an answer: transformers then says what it is."""
     from huggingface_hub import get_hf_file_metadata, hf_hub_url
     from huggingface_hub.errors import HfHubHTTPError
 
@@ -89,7 +94,7 @@ def _cached_file(repo_id: str, filename: str = "config.json") -> str | None:
 def _hub_kwargs(cls, source: str) -> dict:
     """from_pretrained's keywords for hub id `source`: none when the hub answers; local_files_only when it does not
     and the checkpoint is cached; a ModelLoadError when it is neither."""
-    why = _hub_unreachable(_endpoint(), source)
+    why = _hub_unreachable(source)
     if why is None:
         return {}
     if _cached_file(source) is not None:
