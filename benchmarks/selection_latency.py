@@ -6,7 +6,8 @@
 Sections:
 1. a 170-frame synthetic episode (1020 cube faces) and the tiny BLIP-2 of the test suite: time per question with
    the memory (Q-Former + ITM over kept vision states) and recomputing everything per question (decode, project,
-   preprocess, vision encoder, Q-Former), and their ratio;
+   preprocess, vision encoder, Q-Former), and their ratio; and the time to re-open the complete memory when the
+   manifest's hash records are trusted (`omnieqa.hashing`'s rule) against hashing every frame again;
 2. peak RSS of ingest (a fresh process each) for 170 and 340 frames: streaming keeps it flat;
 3. the memory's size on disk, and what the real model keeps per view (677 x 1408 fp16 + a 768-d embedding);
 4. FLOPs per view (vision encoder) and per view-question pair (Q-Former + ITM) of the real-size
@@ -131,6 +132,7 @@ def tiny_section(tmp: Path, frames: int, face: int) -> None:
     print(f"   {'per question, with the memory':44s} {with_memory * 1000:10.1f} ms")
     print(f"   {'ratio':44s} {recompute_s / with_memory:10.1f} x")
     print(f"   building the memory once: {build_s:.1f} s")
+    reopen_section(episode, model, tmp / "cache", settings, memory.key)
     rss = {k: peak_rss_mb(synthetic_episode(tmp / f"rss{k}", k), model_dir, tmp / f"cache{k}", face)
            for k in (frames, 2 * frames)}
     print(f"\n2. peak RSS of ingest (fresh process): {frames} frames {rss[frames]:.0f} MB, "
@@ -140,6 +142,29 @@ def tiny_section(tmp: Path, frames: int, face: int) -> None:
     print(f"\n3. memory on disk: {disk / 1e6:.2f} MB for {n} views of the tiny model ({disk / n / 1e3:.1f} kB/view);"
           f" the real model keeps 677 x 1408 fp16 + 768 fp32 = {real_view / 1e6:.2f} MB/view, "
           f"{real_view * n / 1e9:.2f} GB for {n} views")
+
+
+def reopen_section(episode, model, cache: Path, settings, key: str) -> None:
+    from omnieqa.memory import build_memory
+
+    manifest = next((cache / key / "episodes").glob("*.json"))
+
+    def reopen() -> None:
+        build_memory(episode, model, cache, settings, show_progress=False)
+
+    def rehash_all() -> None:
+        manifest.unlink()  # no records: every frame is read and hashed
+        reopen()
+
+    time.sleep(2.5)  # records are trusted from one timestamp resolution after the frames were last changed
+    reopen()  # re-records the frames hashed within that resolution of their writing
+    trusted_s = median_seconds(reopen, 5)
+    rehash_s = median_seconds(rehash_all, 5)
+    size = sum(f.path.stat().st_size for f in episode.frames)
+    print(f"   re-opening the complete memory ({len(episode)} frames, {size / 1e6:.1f} MB of JPEG):")
+    print(f"   {'  hash records trusted by the stat rule':44s} {trusted_s * 1000:10.1f} ms")
+    print(f"   {'  every frame hashed again':44s} {rehash_s * 1000:10.1f} ms")
+    print(f"   {'  ratio':44s} {rehash_s / trusted_s:10.1f} x")
 
 
 def flops_section() -> None:

@@ -4,6 +4,7 @@ formula, py360convert, the labelled panorama, bright dots in known directions, a
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import py360convert
@@ -15,7 +16,7 @@ from omnieqa.images import read_image
 from omnieqa.projection import (FACE_ANGLES, FACES, cubemap_map, cubemap_to_equirect, equirect_to_cubemap,
                                 equirect_to_perspective)
 
-from conftest import real_photo_panoramas, sample_photo
+from conftest import REPO, real_photo_panoramas, sample_photo
 
 # Face bases written out from DESIGN.md, independently of the package: (right, up, forward) of each face camera.
 BASES = {
@@ -90,16 +91,27 @@ def test_faces_agree_with_py360convert(photo, photo_path):
             assert dists[face] < 2.0, f"{face}: {dists[face]:.2f} grey levels from py360convert"
 
 
-def test_py360convert_grid_is_reproduced_exactly(photo):
+@pytest.mark.parametrize("path", real_photo_panoramas() + [pytest.param(sample_photo(name), id=name) for name in
+                                                            ("00_living_room.jpg", "02_bedroom_suite.jpg")])
+def test_py360convert_grid_is_reproduced_to_opencv_rounding(path):
     # py360convert samples tangents -1..1 at the first and last pixel centres: a field of view with
-    # tan(fov / 2) = n / (n - 1). Through that grid our sampling must agree with it outright.
+    # tan(fov / 2) = n / (n - 1). Through that grid our sampling agrees with it except where OpenCV's remap
+    # rounds (sample positions in 1/32 px steps, fixed-point weights): measured on these panoramas, at most
+    # 0.021% of the pixels (0.049% of one face) differ, by 1-2 grey levels, up to 7 on foliage.
+    photo = read_image(path)
     n = photo.shape[1] // 4
     theirs = py360convert.e2c(photo, face_w=n, mode="bilinear", cube_format="dict")
     fov = math.degrees(2 * math.atan(n / (n - 1)))
+    differing = 0
     for face, (yaw, pitch) in FACE_ANGLES.items():
         view = equirect_to_perspective(photo, yaw, pitch, fov, n)
-        diff = np.abs(view.astype(np.float64) - theirs[PY360_KEYS[face]]).mean()
-        assert diff < 0.1, f"{face}: {diff:.3f} grey levels from py360convert on its own grid"
+        diff = np.abs(view.astype(np.int64) - theirs[PY360_KEYS[face]]).max(axis=-1)
+        assert diff.mean() < 0.01, f"{face}: {diff.mean():.4f} grey levels from py360convert on its own grid"
+        assert (diff > 0).mean() < 0.001 and diff.max() <= 8, f"{face}: {(diff > 0).mean():.5f}, {diff.max()}"
+        differing += int((diff > 0).sum())
+    stated = re.search(r"at\s+most\s+([\d.]+)%\s+of\s+pixels\s+differ", (REPO / "README.md").read_text())
+    assert stated, "README states the share of pixels that differ from py360convert"
+    assert differing / (6 * n * n) <= float(stated.group(1)) / 100, f"{differing / (6 * n * n):.5%} differ"
 
 
 LABEL_COLOURS = {  # the flat colour of each face of the labelled panorama (read off the image)
