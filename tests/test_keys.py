@@ -158,3 +158,23 @@ def test_unreachable_hub_and_uncached_checkpoint_fail_at_once(tmp_path, monkeypa
 def test_a_missing_folder_is_named_as_a_folder(spec):
     with pytest.raises(ModelLoadError, match=f"checkpoint folder '{spec}' does not exist"):
         load_model(f"blip2:{spec}", device="cpu")
+
+
+def test_unreachable_hub_loads_a_cached_checkpoint_and_keys_its_commit(tiny_blip2, base_key, tmp_path, monkeypatch):
+    from huggingface_hub import constants
+
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    cache = tmp_path / "hub"
+    repo = cache / "models--org--tiny-blip2"
+    shutil.copytree(tiny_blip2, repo / "snapshots" / commit)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(commit)
+    port = _closed_port()
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    monkeypatch.delenv("TRANSFORMERS_OFFLINE", raising=False)
+    monkeypatch.setenv("HF_ENDPOINT", f"http://127.0.0.1:{port}")
+    monkeypatch.setattr(constants, "ENDPOINT", f"http://127.0.0.1:{port}")
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(cache))
+    model = load_model("blip2:org/tiny-blip2", device="cpu")
+    assert model.describe()["weights"] == {"hub": "org/tiny-blip2", "commit": commit, "adapter": None}
+    assert _key(model) != base_key
