@@ -13,7 +13,7 @@ import torch
 from omnieqa.episode import load_episode
 from omnieqa.memory import ProjectionSettings, build_memory, settings_key
 from omnieqa.models import load_model
-from omnieqa.models.hub import ModelLoadError, checkpoint_identity
+from omnieqa.models.hub import ModelLoadError
 
 SMALL = ProjectionSettings("cube", 32, "bilinear")
 
@@ -111,6 +111,8 @@ def _fake_hub_cache(root, repo_id, snapshots, ref=None):
 @pytest.mark.parametrize("case", ["ref", "one snapshot", "two snapshots, no ref", "nothing cached"])
 def test_hub_commit_is_resolved_or_refused(tmp_path, monkeypatch, case):
     from huggingface_hub import constants
+
+    from omnieqa.models.hub import checkpoint_identity
 
     a, b = "a" * 40, "b" * 40
     layout = {"ref": ([a, b], b), "one snapshot": ([a], None), "two snapshots, no ref": ([a, b], None),

@@ -202,9 +202,9 @@ def _rewrite_keeping_size_and_mtime(path, seed):
 @pytest.mark.parametrize("resolution_ns", [None, 0], ids=["default-rule", "records-trusted-at-once"])
 def test_rewrite_restoring_size_and_mtime_is_re_encoded(blip2, tmp_path, monkeypatch, resolution_ns):
     # With resolution 0 every record is trusted as soon as it is written: only the inode and ctime can then tell.
-    from omnieqa import hashing
-
     if resolution_ns is not None:
+        from omnieqa import hashing
+
         monkeypatch.setattr(hashing, "RESOLUTION_NS", resolution_ns)
     folder = _uncompressed_png_episode(tmp_path / "ep")
     settings = ProjectionSettings(face_size=32)
