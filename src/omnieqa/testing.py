@@ -259,9 +259,10 @@ VQA_COLOURS = {"red": (220, 30, 30), "green": (30, 200, 40), "blue": (30, 60, 23
 
 
 def make_vqav2(root: Path, split: str = "train", n_images: int = 48, seed: int = 0) -> Path:
-    """A VQAv2-format dataset of coloured shapes: each image is asked which colour its shape is and whether there
-    is a <colour> shape, the latter question repeated across every image of that colour, as VQAv2 repeats
-    questions; plus one generic question. Files named and laid out as the official ones."""
+    """A VQAv2-format dataset of coloured shapes (a circle or a square) with VQAv2's structure: five questions per
+    image, question texts shared across images ("is there a red shape?" is asked of every red image, "what colour
+    is the circle?" of every circle), one of them generic ("what is in the picture?"). Files named and laid out
+    as the official ones."""
     import json
 
     import cv2
@@ -275,6 +276,8 @@ def make_vqav2(root: Path, split: str = "train", n_images: int = 48, seed: int =
         colour = names[(image_id - 1) % len(names)]
         canvas = np.full((48, 48, 3), 245, np.uint8)
         centre = tuple(int(v) for v in rng.integers(14, 34, 2))
+        shape = "circle" if image_id % 2 else "square"
+        side = "left" if centre[0] < 24 else "right"
         if image_id % 2:
             cv2.circle(canvas, centre, int(rng.integers(9, 14)), VQA_COLOURS[colour], -1)
         else:
@@ -283,6 +286,9 @@ def make_vqav2(root: Path, split: str = "train", n_images: int = 48, seed: int =
                           VQA_COLOURS[colour], -1)
         cv2.imwrite(str(images / f"COCO_{split}2014_{image_id:012d}.jpg"), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
         for k, (text, answer) in enumerate([(f"is there a {colour} shape?", "yes"),
+                                            (f"what colour is the {shape}?", colour),
+                                            (f"is the {shape} {colour}?", "yes"),
+                                            (f"is the {colour} {shape} on the {side}?", "yes"),
                                             ("what is in the picture?", "a shape")]):
             qid = image_id * 10 + k
             questions.append({"image_id": image_id, "question": text, "question_id": qid})

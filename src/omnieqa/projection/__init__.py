@@ -4,6 +4,7 @@ The NumPy/OpenCV functions are imported here; the torch batch path (`project_cub
 `omnieqa.projection.batch` and is loaded on first use so that CPU-only callers never pay torch's import time.
 """
 
+from .._exports import lazy_getattr
 from .equirect import cubemap_to_equirect, equirect_to_cubemap, equirect_to_perspective
 from .geometry import FACE_ANGLES, FACES
 from .maps import INTERPOLATIONS, cubemap_map, perspective_map
@@ -11,10 +12,4 @@ from .maps import INTERPOLATIONS, cubemap_map, perspective_map
 __all__ = ["FACES", "FACE_ANGLES", "INTERPOLATIONS", "cubemap_map", "cubemap_to_equirect", "equirect_to_cubemap",
            "equirect_to_perspective", "perspective_map", "project_cubemap_batch"]
 
-
-def __getattr__(name: str):
-    if name == "project_cubemap_batch":
-        from .batch import project_cubemap_batch
-
-        return project_cubemap_batch
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, {"project_cubemap_batch": ".batch"})

@@ -6,11 +6,16 @@ gradient carried back chunk by chunk: a first pass without gradients gives the s
 second pass per chunk backpropagates exactly that gradient (the same dropout masks are drawn in both passes).
 LoRA (r 16, alpha 32) sits on every Q-Former attention and feed-forward linear; the ITM head is trained fully;
 vision encoder and query tokens stay frozen. AdamW 1e-4, batch 16, 10 epochs, 10% linear warm-up then cosine,
-bf16 autocast on a GPU, gradient accumulation, a fixed seed.
+bf16 autocast on a GPU (the frozen vision encoder runs under it too, as LAVIS runs a frozen ViT-g in half
+precision: it is the heaviest part, and no gradient passes through it), gradient accumulation, a fixed seed.
+An epoch is `len(train) // (batch_size * grad_accum)` optimizer steps; fewer training pairs than one step
+(batch_size * grad_accum) is an error, never a silently untrained adapter.
 
 Written as it goes into the output folder: `metrics.jsonl` (loss and learning rate per step, validation per
 epoch: recall@1 of the right image among the batch and the mean match probability of positive and negative
-pairs), `checkpoints/step-NNNNNN/` every `checkpoint_every` steps (adapter, optimizer, scheduler, position in
+pairs, where a question's positives are the pairs of its own image and those with the same question text, as in
+the loss, and its negatives the pairs of other images with other questions; VQAv2 asks about five questions
+of each image, so a validation batch repeats images), `checkpoints/step-NNNNNN/` every `checkpoint_every` steps (adapter, optimizer, scheduler, position in
 the data order), from which a restart resumes exactly, and finally `adapter/`, which
 `blip2:<base>+<out>/adapter` loads for selection.
 """
@@ -29,6 +34,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..errors import OmniEQAError
 from ..images import read_image
 from ..jsonl import append_jsonl
 from ..models.base import batches, pick_device
@@ -38,6 +44,10 @@ from ..models.preprocess import ImageTransform
 from ..progress import progress_bar
 from .lora import lora_config
 from .loss import positives, supcon_itm_loss
+
+
+class TrainingError(OmniEQAError, ValueError):
+    """Training data or settings that cannot make a single optimizer step."""
 
 
 class TrainConfig(BaseModel):
@@ -71,6 +81,26 @@ def split_by_image(examples: Sequence[Example], fraction: float, seed: int) -> t
     return [e for e in examples if str(e.image) not in held], [e for e in examples if str(e.image) in held]
 
 
+def validation_positives(images: Sequence[str], questions: Sequence[str]) -> torch.Tensor:
+    """(B, B) bool: pairs i and j show the same image or ask the same question text (the loss' positives)."""
+    ids = {image: i for i, image in enumerate(dict.fromkeys(images))}
+    codes = torch.tensor([ids[image] for image in images])
+    return (codes[:, None] == codes[None, :]) | positives(questions)
+
+
+def validation_counts(logits: torch.Tensor, images: Sequence[str], questions: Sequence[str]
+                      ) -> tuple[int, torch.Tensor, torch.Tensor]:
+    """One validation batch from its (B, B, 2) ITM logits (rows images, columns questions): the number of
+    questions whose top-scoring row is a positive (recall@1 hits; rows of one image tie, and any of them is
+    right), and the match probabilities of the positive and of the negative pairs (1-d)."""
+    scores = logits[..., 1] - logits[..., 0]
+    probability = logits.softmax(-1)[..., 1]
+    m = validation_positives(images, questions).to(logits.device)
+    best = scores.argmax(dim=0)  # for each question (column), the top image
+    hits = int(m[best, torch.arange(len(questions), device=logits.device)].sum())
+    return hits, probability[m], probability[~m]
+
+
 def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
     """The data order of an epoch: a permutation fixed by (seed, epoch), so a restart sees the same order."""
     return torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1000 + epoch)).tolist()
@@ -100,8 +130,11 @@ class Trainer:
         self.tokenizer = load_pretrained(AutoTokenizer, config.base)
         self.transform = ImageTransform.from_processor(load_pretrained(AutoImageProcessor, config.base))
         self.train_set, self.val_set = split_by_image(list(examples), config.val_fraction, config.seed)
-        if len(self.train_set) < config.batch_size:
-            raise ValueError(f"{len(self.train_set)} training pairs are fewer than one batch of {config.batch_size}")
+        per_step = config.batch_size * config.grad_accum
+        if len(self.train_set) < per_step:
+            raise TrainingError(f"{len(self.train_set)} training pairs are fewer than one optimizer step of "
+                                f"batch_size x grad_accum = {config.batch_size} x {config.grad_accum} = {per_step}; "
+                                "lower --batch-size or --grad-accum, or give more data")
         self.steps_per_epoch = len(self.train_set) // (config.batch_size * config.grad_accum)
         self.total_steps = self.steps_per_epoch * config.epochs
         if config.max_steps:
@@ -119,6 +152,11 @@ class Trainer:
     # -- data ------------------------------------------------------------------------------------------------
     def _pixels(self, batch: Sequence[Example]) -> torch.Tensor:
         return self.transform([read_image(e.image) for e in batch], self.device)
+
+    def _vision(self, batch: Sequence[Example]) -> torch.Tensor:
+        """The frozen vision encoder's states of a batch, without gradients, under the training autocast."""
+        with torch.no_grad(), self.autocast:
+            return self.inner.vision_model(pixel_values=self._pixels(batch)).last_hidden_state
 
     def _tokens(self, batch: Sequence[Example]):
         tokens = self.tokenizer([lavis_text(e.question) for e in batch], padding="longest", truncation=True,
@@ -149,8 +187,7 @@ class Trainer:
 
     def train_batch(self, batch: Sequence[Example], seed: int, scale: float) -> float:
         """Accumulate the gradient of one batch's loss (times `scale`); returns the loss."""
-        with torch.no_grad():
-            vision = self.inner.vision_model(pixel_values=self._pixels(batch)).last_hidden_state
+        vision = self._vision(batch)
         ids, mask = self._tokens(batch)
         logits = self.logits_matrix(vision, ids, mask, seed)
         scores = (logits[..., 1] - logits[..., 0]).requires_grad_(True)
@@ -202,7 +239,7 @@ class Trainer:
     @torch.no_grad()
     def validate(self) -> dict:
         """Recall@1 of the right image for each question among its batch, and mean match probability of positive
-        and negative pairs, over the held-out images."""
+        and negative pairs, over the held-out images (see `validation_counts`)."""
         if len(self.val_set) < 2:
             return {}
         self.model.eval()
@@ -213,18 +250,13 @@ class Trainer:
             batch = self.val_set[start:start + size]
             if len(batch) < 2:
                 break
-            vision = self.inner.vision_model(pixel_values=self._pixels(batch)).last_hidden_state
-            ids, mask = self._tokens(batch)
-            b = len(batch)
-            logits = self.logits_matrix(vision, ids, mask, seed=0)
-            scores = logits[..., 1] - logits[..., 0]
-            probability = logits.softmax(-1)[..., 1]
-            m = positives([e.question for e in batch]).to(self.device)
-            best = scores.argmax(dim=0)  # for each question (column), the top image
-            hits += int(m[best, torch.arange(b, device=self.device)].sum())
-            total += b
-            pos.append(probability[m])
-            neg.append(probability[~m])
+            logits = self.logits_matrix(self._vision(batch), *self._tokens(batch), seed=0)
+            batch_hits, batch_pos, batch_neg = validation_counts(logits, [str(e.image) for e in batch],
+                                                                 [e.question for e in batch])
+            hits += batch_hits
+            total += len(batch)
+            pos.append(batch_pos)
+            neg.append(batch_neg)
         self.model.train()
         negatives = torch.cat(neg)
         return {"val_recall@1": hits / total, "val_p_positive": float(torch.cat(pos).mean()),
