@@ -301,3 +301,22 @@ def test_methods_of_one_model_share_one_memory(sample_episode_dir, tiny_blip2, t
         config = load_preset(name).override(model=f"blip2:{tiny_blip2}", face_size=32)
         Pipeline(config, model=model, cache_dir=tmp_path, memories=pool, show_progress=False).select(episode, "bed?")
     assert len(builds) == 1
+
+
+@pytest.mark.parametrize("with_categories", [True, False], ids=["manifest-categories", "shipped-categories"])
+def test_table4_counts_a_missing_prediction_as_0_in_its_category(tmp_path, with_categories):
+    shipped = load_questions("hm3d")
+    recog = [q for q in shipped if q.category == "object recognition"][:2]
+    attrib = next(q for q in shipped if q.category == "attribute recognition")
+    records = [{"question_id": q.question_id, "method": "ours", "k": 5, "setting": "original",
+                "category": q.category, "mark": mark, "selection": {"fallback": None}, "seconds": {}}
+               for q, mark in ((recog[0], 5), (attrib, 3))]  # recog[1]'s prediction is missing
+    manifest = {"questions": [q.question_id for q in (*recog, attrib)], "methods": ["ours"], "ks": [5],
+                "settings": ["original"], "shard": [0, 1]}
+    if with_categories:
+        manifest["categories"] = {q.question_id: q.category for q in (*recog, attrib)}
+    (tmp_path / "p.jsonl.run.json").write_text(json.dumps(manifest))
+    t4 = write_report(records, tmp_path / "report", k=5, manifests=[tmp_path / "p.jsonl.run.json"])["tables"]["table4"]
+    row = dict(zip(t4.headers, t4.rows[0]))
+    assert row["OR"] == pytest.approx(50.0) and row["AR"] == pytest.approx(50.0)
+    assert row["all"] == pytest.approx(50.0)

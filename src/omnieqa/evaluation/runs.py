@@ -216,5 +216,6 @@ def _record(q: Question, config: MethodConfig, setting: str, episode, result, re
 
 def _write_manifest(path: Path, questions, methods, ks, settings, shard) -> None:
     manifest = {"questions": [q.question_id for q in questions], "methods": list(methods), "ks": list(ks),
-                "settings": list(settings), "shard": list(shard)}
+                "settings": list(settings), "shard": list(shard),
+                "categories": {q.question_id: q.category for q in questions}}
     path.write_text(json.dumps(manifest))

@@ -8,7 +8,9 @@
 - llm_match_vs_k.png: LLM-Match against K for every method and setting.
 
 Expected predictions come from the runs' manifests (`<predictions>.run.json`); one that is missing counts as 0 and
-is listed in `missing.txt`; a judge failure is left out of the mean and counted in the summary.
+is listed in `missing.txt`, in "all" and in its category's column alike (the category comes from the manifest, or
+for manifests that predate it from the shipped question set), so every column counts the same questions; a judge
+failure is left out of the mean and counted in the summary.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from typing import Iterable, Sequence
 
 from ..selection import FALLBACKS
 from .judge import llm_match
-from .openeqa import CATEGORIES
+from .openeqa import CATEGORIES, load_questions
 from .runs import Key, record_key
 
 STAGES = ("ingest", "scoring", "selection", "materialization", "answer")
@@ -53,10 +55,13 @@ class Table:
 class Results:
     """Judged records indexed by key, with the keys the runs expected."""
 
-    def __init__(self, records: Iterable[dict], expected: Iterable[Key] = ()):
+    def __init__(self, records: Iterable[dict], expected: Iterable[Key] = (), categories: dict[str, str] | None = None):
         self.by_key: dict[Key, dict] = {record_key(r): r for r in records}
         self.expected = set(expected) | set(self.by_key)
-        self.categories = {r["question_id"]: r["category"] for r in self.by_key.values()}
+        self.categories = {**(categories or {}), **{r["question_id"]: r["category"] for r in self.by_key.values()}}
+        if any(q not in self.categories for q, _, _, _ in self.expected):
+            shipped = {q.question_id: q.category for q in load_questions("all")}
+            self.categories = {**shipped, **self.categories}
 
     @property
     def missing(self) -> list[Key]:
@@ -159,22 +164,25 @@ def figure_vs_k(res: Results, path: Path) -> Path:
     return path
 
 
-def expected_keys(manifests: Sequence[Path]) -> set[Key]:
-    """Every key the runs of these manifests set out to predict (a file holds one manifest or a list)."""
+def read_manifests(manifests: Sequence[Path]) -> tuple[set[Key], dict[str, str]]:
+    """Every key the runs of these manifests set out to predict (a file holds one manifest or a list), and the
+    category of each question they name (where the manifest records it)."""
     keys: set[Key] = set()
+    categories: dict[str, str] = {}
     for path in manifests:
         loaded = json.loads(Path(path).read_text())
         for m in loaded if isinstance(loaded, list) else [loaded]:
             keys |= {(q, meth, k, s) for q in m["questions"] for meth in m["methods"] for k in m["ks"]
                      for s in m["settings"]}
-    return keys
+            categories.update(m.get("categories", {}))
+    return keys, categories
 
 
 def write_report(records: Sequence[dict], out: str | Path, k: int = 5, manifests: Sequence[Path] = ()) -> dict:
     """Write every table (Markdown and CSV), the figure and missing.txt into `out`; returns a summary."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    res = Results(records, expected_keys(manifests))
+    res = Results(records, *read_manifests(manifests))
     tables = {"table2": table2(res), "table3": table3(res), "table4": table4(res, k), "table_s3": table_s3(res, k),
               "table_s4": table_s4(res, k)}
     markdown = []
