@@ -20,6 +20,9 @@ from omnieqa.evaluation.judge import LLMMatchJudge, judge_predictions, llm_match
 from omnieqa.evaluation.openeqa import by_episode, category_counts, load_questions
 from omnieqa.evaluation.runs import PredictionLog, parse_method, read_predictions, record_key
 from omnieqa.evaluation.tables import write_report
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from omnieqa.images import read_image, write_image
 
 from conftest import SAMPLE_EPISODE
@@ -107,7 +110,10 @@ def test_run_writes_every_prediction_once_and_reports_the_missing_episode(full_r
     assert output.count("002-hm3d-MISSING") == 1 and "2 questions skipped" in output
     r = next(r for r in records if r["setting"] == "no-rotation")
     assert r["frames"] == 3 and r["candidates"] == 18  # turns in place dropped: 5 frames -> 3
-    assert r["question"] == r["question"].strip() and r["answer"] == r["answer"].strip()
+    raw = {q["question_id"]: q for q in json.loads((openeqa / "questions.json").read_text())}[r["question_id"]]
+    assert (r["question"], r["answer"], r["extra_answers"]) == (raw["question"], raw["answer"],
+                                                                raw.get("extra_answers"))
+    assert r["question"] != r["question"].strip(), "the judge gets the text as OpenEQA's file holds it"
     assert set(r["seconds"]) == {"ingest", "scoring", "selection", "materialization", "answer"}
     assert len(r["selection"]["views"]) == r["k"]
     again = runner.invoke(app, _run_args(openeqa, tiny_blip2, qwen_path, out))
@@ -234,13 +240,46 @@ def test_tables_equal_a_direct_computation(tmp_path):
     assert s4.rows[0][2:] == [0.0, 0.5, 0.0, 0.0, 1.0, 1.5]
 
 
-@pytest.mark.parametrize("reply,mark", [("4", 4), (" 5\n", 5), ("Your mark: 4", 4), ("your mark: 2 - close", 2),
-                                        ("The response matches. Your mark: 5.", 5), ("7", None),
-                                        ("4. The response is close to the answer.", 4), ("2 because", 2),
-                                        ("3.5", None), ("Mark -1", None),
-                                        ("Your mark: 0", None), ("I cannot judge this.", None), ("", None)])
+@pytest.mark.parametrize("reply,mark", [
+    ("4", 4), (" 5\n", 5), ("Your mark: 4", 4), ("your mark: 2 - close", 2),
+    ("The response matches. Your mark: 5.", 5), ("4. The response is close to the answer.", 4), ("2 because", 2),
+    ("**Your mark:** 4", 4), ("**Your mark: 3**", 3), ("Your mark: **2**", 2), ("**5**", 5), ("`1`", 1),
+    ("### Your mark: 4", 4), ("> Your mark: 4", 4), ("*Your mark:* 5\n\nThe answer names the same object.", 5),
+    ("Your mark: 3 (out of 5)", 3), ("Your mark: 4\nYour mark: 4", 4),
+    ("7", 7), ("Your mark: 0", 0), ("Your mark: -1", -1),  # integers outside 1-5: the judge's mode decides
+    ("Your mark: 4.5", None), ("4,5", None), ("4, 5", None), ("1-5: 3", None), ("4/5", None), ("3.5", None),
+    ("Your mark: 4/5", None), ("Your mark: 3 or 4", None), ("Your mark: 3 to 4", None), ("Your mark: 2-3", None),
+    ("Your mark: 3\nYour mark: 4", None), ("4\nYour mark: four", None), ("4 5", None), ("Mark -1", None),
+    ("Mark: 4", None), ("I cannot judge this.", None), ("", None), ("**Your mark:**", None)])
 def test_parse_mark(reply, mark):
     assert parse_mark(reply) == mark
+
+
+_WRAPS = ["{}", "**{}**", "*{}*", "`{}`", "__{}__"]
+_TEXTS = ["", ".", " because it matches", ". The response is close to the answer.", "\n\nIt names the sofa.",
+          " (out of 5)", ": exact match"]
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(1, 5), st.sampled_from(_WRAPS), st.sampled_from(_WRAPS), st.sampled_from(_TEXTS),
+       st.sampled_from(["", "The response matches. ", "### ", "> "]), st.booleans(), st.booleans())
+def test_clean_markdown_marks_are_read(mark, wrap_tag, wrap_mark, text, lead, tagged, again):
+    body = wrap_mark.format(mark)
+    reply = (lead + wrap_tag.format("Your mark:") + " " + body if tagged else body) + text
+    if again and tagged:
+        reply += "\nYour mark: " + str(mark)
+    assert parse_mark(reply) == mark, reply
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(0, 9), st.integers(0, 9), st.sampled_from([".", ",", ", ", "/", "-", " - ", " or ", " to ", " "]),
+       st.sampled_from(_WRAPS), st.sampled_from(["", "Your mark: ", "**Your mark:** ", "1-5: "]),
+       st.sampled_from(_TEXTS))
+def test_ambiguous_marks_are_not_read(a, b, joint, wrap, lead, text):
+    reply = lead + wrap.format(f"{a}{joint}{b}") + text
+    assert parse_mark(reply) is None, reply
+    two = f"Your mark: {a}\nYour mark: {b}"
+    assert parse_mark(two) == (a if a == b else None)
 
 
 def test_score_formula_and_truncation():
@@ -261,8 +300,8 @@ def test_judge_retries_garbage_then_records_a_failure(tmp_path):
         assert json.loads((tmp_path / "out.jsonl").read_text())["mark"] is None
         counts = judge_predictions([record], judge, tmp_path / "out.jsonl", show_progress=False)
         assert counts["judged"] == 1, "failures are not cached: they are asked again"
-        text = server.requests[0]["body"]["messages"][0]["content"][0]["text"]
-        assert "Question: Where?" in text and "Answer: here" in text and text.rstrip().endswith("Response: there")
+        text = server.requests[0]["body"]["messages"][0]["content"]
+        assert "Question: Where?" in text and "Answer: here" in text and text.endswith("Response: there")
 
 
 def test_extra_answers_prompt_and_log_tolerates_torn_lines(tmp_path):
@@ -320,3 +359,90 @@ def test_table4_counts_a_missing_prediction_as_0_in_its_category(tmp_path, with_
     row = dict(zip(t4.headers, t4.rows[0]))
     assert row["OR"] == pytest.approx(50.0) and row["AR"] == pytest.approx(50.0)
     assert row["all"] == pytest.approx(50.0)
+
+
+# OpenEQA's judge, transcribed from facebookresearch/open-eqa (openeqa/evaluation/llm_match.py,
+# openeqa/utils/prompt_utils.py, evaluate-predictions.py) and written out here, not imported.
+OPENEQA_PROMPT_SHA256 = {"mmbench": "a63274694c309114cbd5176d2f9b94b62cf1f5148027f0020b30c1c18003d2b2",
+                         "mmbench-extra": "fd48618d80170815174387ae64592038cba3e412a8de0cea16b3e35064cab71c"}
+
+
+def _openeqa_prompt_file(name):
+    from importlib import resources
+
+    return resources.files("omnieqa.evaluation").joinpath(f"data/{name}.txt")
+
+
+def openeqa_llm_match_prompt(item, prediction):
+    extra_answers = item["extra_answers"] if "extra_answers" in item else None  # evaluate-predictions.py
+    prompt_name = "mmbench" if extra_answers is None else "mmbench-extra"  # get_llm_match_score
+    with _openeqa_prompt_file(prompt_name).open("r") as f:  # load_prompt
+        prompt = f.read().strip()
+    return prompt.format(question=item["question"], answer=item["answer"], prediction=prediction,
+                         extra_answers=extra_answers)
+
+
+def openeqa_final_score(scores):
+    scores = np.array(scores)
+    scores = 100.0 * (np.clip(scores, 1, 5) - 1) / 4
+    return np.mean(scores)
+
+
+def test_shipped_prompts_are_openeqas_files():
+    import hashlib
+
+    for name, digest in OPENEQA_PROMPT_SHA256.items():
+        assert hashlib.sha256(_openeqa_prompt_file(name).read_bytes()).hexdigest() == digest
+
+
+def test_judge_sends_openeqas_prompts_byte_for_byte_for_all_557_questions(tmp_path):
+    from importlib import resources
+
+    dataset = json.loads(resources.files("omnieqa.evaluation").joinpath("data/open-eqa-v0.json").read_text())
+    items = {item["question_id"]: item for item in dataset}
+    questions = load_questions("hm3d")
+    predictions = ["The {sofa} is  near the window ", "3.5 meters", "", "It is blue\n", "left of 'the' bed"]
+    records = [{"question_id": q.question_id, "method": "m", "k": 1, "setting": "original",
+                "prediction": predictions[i % len(predictions)], **q.verbatim} for i, q in enumerate(questions)]
+    with ChatServer([(200, completion("Your mark: 4"), 0)]) as server:
+        judge = LLMMatchJudge("judge-model", base_url=server.url, cache=None)
+        counts = judge_predictions(records, judge, tmp_path / "judged.jsonl", show_progress=False)
+    assert counts["judged"] == len(questions) == 557
+    expected = [openeqa_llm_match_prompt(items[r["question_id"]], r["prediction"]) for r in records]
+    sent = [request["body"]["messages"] for request in server.requests]
+    assert sent == [[{"role": "user", "content": text}] for text in dict.fromkeys(expected)]  # repeats: cached
+    assert sum("extra_answers" in items[q.question_id] for q in questions) == 103  # both prompts were checked
+    assert sum(items[q.question_id]["question"] != q.question for q in questions) > 0  # and unstripped text
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.integers(-3, 9), min_size=1, max_size=30))
+def test_score_formula_is_openeqas_with_clipping(marks):
+    assert llm_match(marks) == pytest.approx(openeqa_final_score(marks), abs=1e-9)
+
+
+def test_out_of_range_marks_are_clipped_by_default_and_retried_with_strict_marks(tmp_path):
+    record = {"question_id": "q", "method": "m", "k": 1, "setting": "original", "question": "Where?",
+              "answer": "here", "prediction": "there", "extra_answers": None}
+    with ChatServer([(200, completion("Your mark: 7"), 0)]) as server:
+        default = LLMMatchJudge("j", base_url=server.url, cache=tmp_path / "cache.jsonl")
+        judge_predictions([record], default, tmp_path / "default.jsonl", show_progress=False)
+        assert len(server.requests) == 1
+        strict = LLMMatchJudge("j", base_url=server.url, cache=tmp_path / "cache.jsonl", strict_marks=True)
+        counts = judge_predictions([record], strict, tmp_path / "strict.jsonl", show_progress=False)
+        assert counts == {"judged": 0, "failed": 1, "cached": 0} and len(server.requests) == 1 + 3
+    judged = json.loads((tmp_path / "default.jsonl").read_text())
+    assert judged["mark"] == 7 and write_report([{**judged, "category": CATS[0], "selection": {}, "seconds": {}}],
+                                                tmp_path / "r")["tables"]["table3"].rows[0][2] == 100.0
+    assert json.loads((tmp_path / "strict.jsonl").read_text())["mark"] is None
+
+
+def test_eval_judge_strict_marks_flag(full_run, tmp_path):
+    out, _ = full_run
+    with ChatServer([(200, completion("0"), 0)]) as server:
+        args = ["eval", "judge", str(out), "--judge", "openai:j", "--base-url", server.url, "-q", "--retries", "0"]
+        clipped = runner.invoke(app, [*args, "--out", str(tmp_path / "a.jsonl")])
+        assert clipped.exit_code == 0 and ", 0 failures" in clipped.output, clipped.output
+        strict = runner.invoke(app, [*args, "--out", str(tmp_path / "b.jsonl"), "--strict-marks"])
+        assert strict.exit_code == 0 and "0 judged" in strict.output, strict.output
+    assert "--strict-marks" in runner.invoke(app, ["eval", "judge", "--help"]).output

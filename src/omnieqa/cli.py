@@ -289,6 +289,8 @@ def eval_judge(
     retries: int = typer.Option(2, help="Asks again this often for an unusable reply."),
     openeqa_truncation: bool = typer.Option(False, "--openeqa-truncation", help="Cut predictions after their last "
                                             "period before judging, as OpenEQA's reference code does."),
+    strict_marks: bool = typer.Option(False, "--strict-marks", help="Ask again for a mark outside 1-5 (and record "
+                                      "a failure if it stays so) instead of clipping it into 1-5 as OpenEQA does."),
     quiet: bool = _QUIET,
 ):
     """Mark every prediction with LLM-Match."""
@@ -300,7 +302,7 @@ def eval_judge(
     model_name = _openai_model(judge, "judge")
     records = read_predictions(predictions)
     llm = LLMMatchJudge(model_name, base_url=base_url, cache=judge_cache or out.with_suffix(".cache.jsonl"),
-                        retries=retries, openeqa_truncation=openeqa_truncation)
+                        retries=retries, openeqa_truncation=openeqa_truncation, strict_marks=strict_marks)
     counts = judge_predictions(records, llm, out, show_progress=not quiet and sys.stderr.isatty())
     manifests = [json_lib.loads(Path(f"{p}.run.json").read_text()) for p in predictions
                  if Path(f"{p}.run.json").exists()]

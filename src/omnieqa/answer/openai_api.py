@@ -58,8 +58,12 @@ class OpenAIAnswerer(PromptedAnswerer):
         self.temperature, self.seed = temperature, seed
 
     def complete(self, parts: Sequence[Part], max_new_tokens: int = MAX_NEW_TOKENS) -> Answer:
-        body = {"model": self.model, "messages": [{"role": "user", "content": chat_content(parts)}],
-                "temperature": self.temperature, "max_tokens": max_new_tokens}
+        return self.chat([{"role": "user", "content": chat_content(parts)}], max_new_tokens)
+
+    def chat(self, messages: list[dict], max_new_tokens: int = MAX_NEW_TOKENS) -> Answer:
+        """One chat completion of `messages` as given (OpenAI's message format)."""
+        body = {"model": self.model, "messages": messages, "temperature": self.temperature,
+                "max_tokens": max_new_tokens}
         if self.seed is not None:
             body["seed"] = self.seed
         start = time.perf_counter()

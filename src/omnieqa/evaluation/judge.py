@@ -1,15 +1,24 @@
 """LLM-Match, OpenEQA's judge: an LLM marks each prediction 1-5 against the reference answer.
 
-OpenEQA's two prompts (`mmbench.txt`; `mmbench-extra.txt` when the record has extra answers), any `openai:` judge
-(the paper used gpt-4-turbo-2024-04-09, OpenEQA gpt-4-1106-preview; a local vLLM model works too), temperature
-0.2, seed 1234, 32 tokens. A reply is an integer (possibly followed by text) or holds `Your mark: N` anywhere;
-anything else, or a mark outside
-1-5, is asked again and, if still unusable, recorded as a failure and reported: never a crash, never a silent
-score. Predictions are judged as they are, unless `openeqa_truncation` asks for the reference code's cut after
-the last period (which turns "3.5 meters" into "3."). Judgements are cached by (judge model, prompt, question,
-answer, extra answers, prediction), so a second method with the same prediction costs nothing.
+By default exactly OpenEQA's `openeqa/evaluation/llm_match.py`: its two prompts (`mmbench.txt`; `mmbench-extra.txt`
+when the record has extra answers, `extra_answers is not None`), read and stripped as its `load_prompt` does and
+filled by `str.format` with the question, answer and extra answers as the question file holds them (unstripped;
+the extra answers as a Python list) and the prediction; sent as one user message with a plain string content,
+temperature 0.2, seed 1234, 32 tokens; any `openai:` judge (the paper used gpt-4-turbo-2024-04-09, OpenEQA
+gpt-4-1106-preview; a local vLLM model works too). A mark outside 1-5 is kept and clipped into 1-5 by the score,
+as OpenEQA's `evaluate-predictions.py` does; `strict_marks` instead asks again for such a reply.
 
-Score of a set: the mean of 100 * (mark - 1) / 4 over the judged questions; missing predictions count as 0.
+A reply is read only when it holds one unambiguous integer: the reply itself, or its leading integer followed by
+text ("4", "**4**", "4. close enough"), or the number after "Your mark:" ("**Your mark:** 4"; every "Your mark:"
+in the reply must agree). Markdown emphasis, code marks and heading or quote marks are ignored. A decimal, a list,
+a range or a fraction ("Your mark: 4.5", "4,5", "1-5: 3", "4/5") is ambiguous: it is asked again and, if still
+unusable, recorded as a failure and reported: never a crash, never a silent score. Predictions are judged as
+they are, unless `openeqa_truncation` asks for the reference code's cut after the last period (which turns
+"3.5 meters" into "3."). Judgements are cached by (judge model, prompt, question, answer, extra answers,
+prediction), so a second method with the same prediction costs nothing.
+
+Score of a set: the mean of 100 * (clip(mark, 1, 5) - 1) / 4 over the judged questions; missing predictions count
+as 0.
 """
 
 from __future__ import annotations
@@ -27,20 +36,33 @@ from ..answer.openai_api import OpenAIAnswerer
 from ..jsonl import append_jsonl, read_jsonl
 from ..progress import progress_bar
 
-_MARK = re.compile(r"your mark:\s*(-?\d+)", re.IGNORECASE)
-_LEADING = re.compile(r"^\s*(-?\d+)(?!\.?\d)")  # "4", "4. close enough", but not "3.5"
+_MARKUP = re.compile(r"[*_`]+|^[ \t]*(?:#+|>)", re.MULTILINE)  # emphasis, code, heading and quote marks
+_TAG = re.compile(r"your mark\s*:", re.IGNORECASE)
+_INTEGER = re.compile(r"\s*(-?\d+)")
+# What may not follow a mark: another number joined by a decimal point, comma, slash, colon, dash or word
+# ("4.5", "4,5", "4/5", "1-5: 3", "3 or 4"), or right after it ("4 5").
+_AMBIGUOUS = re.compile(r"(?:\s*[.,/:;]\s*|\s*[-\u2013\u2014~]\s*|\s+(?:to|or|and)\s+|\s*)\d", re.IGNORECASE)
+
+
+def _mark_at(text: str, position: int) -> int | None:
+    found = _INTEGER.match(text, position)
+    if found is None or _AMBIGUOUS.match(text, found.end()):
+        return None
+    return int(found.group(1))
 
 
 def parse_mark(reply: str) -> int | None:
-    """The 1-5 mark in a judge's reply, or None when there is none (or it is out of range)."""
-    found = _MARK.search(reply)
-    value = int(found.group(1)) if found else (int(m.group(1)) if (m := _LEADING.match(reply)) else None)
-    return value if value is not None and 1 <= value <= 5 else None
+    """The integer mark of a judge's reply (any value: the range is the caller's rule), or None when the reply
+    holds none or is ambiguous (see the module docstring)."""
+    text = _MARKUP.sub(" ", reply)
+    tags = list(_TAG.finditer(text))
+    marks = {_mark_at(text, t.end()) for t in tags} if tags else {_mark_at(text, 0)}
+    return marks.pop() if len(marks) == 1 else None
 
 
 def llm_match(marks: Iterable[int | None]) -> float:
-    """Mean of 100 * (mark - 1) / 4; None (a missing prediction) counts as 0."""
-    values = [0.0 if m is None else 100.0 * (m - 1) / 4.0 for m in marks]
+    """Mean of 100 * (clip(mark, 1, 5) - 1) / 4, OpenEQA's formula; None (a missing prediction) counts as 0."""
+    values = [0.0 if m is None else 100.0 * (min(max(m, 1), 5) - 1) / 4.0 for m in marks]
     return sum(values) / len(values) if values else float("nan")
 
 
@@ -50,14 +72,14 @@ def openeqa_truncate(prediction: str) -> str:
 
 
 def _prompt(name: str) -> str:
-    return resources.files("omnieqa.evaluation").joinpath(f"data/{name}.txt").read_text()
+    return resources.files("omnieqa.evaluation").joinpath(f"data/{name}.txt").read_text().strip()
 
 
 def judge_prompt(question: str, answer: str, prediction: str, extra_answers: Sequence[str] | None = None) -> str:
-    if extra_answers:
-        return _prompt("mmbench-extra").format(question=question, answer=answer, prediction=prediction,
-                                               extra_answers=list(extra_answers))
-    return _prompt("mmbench").format(question=question, answer=answer, prediction=prediction)
+    """OpenEQA's judge prompt, byte for byte: the template chosen by `extra_answers is None`, stripped, filled."""
+    name = "mmbench" if extra_answers is None else "mmbench-extra"
+    return _prompt(name).format(question=question, answer=answer, prediction=prediction,
+                                extra_answers=None if extra_answers is None else list(extra_answers))
 
 
 @dataclass(frozen=True)
@@ -72,9 +94,10 @@ class LLMMatchJudge:
     """An `openai:` judge with a JSONL cache of its judgements."""
 
     def __init__(self, model: str, base_url: str | None = None, cache: str | Path | None = None,
-                 retries: int = 2, openeqa_truncation: bool = False, **client_kwargs):
+                 retries: int = 2, openeqa_truncation: bool = False, strict_marks: bool = False, **client_kwargs):
         self.client = OpenAIAnswerer(model, base_url=base_url, temperature=0.2, seed=1234, **client_kwargs)
         self.model, self.retries, self.truncation = model, retries, openeqa_truncation
+        self.strict_marks = strict_marks
         self.cache_path = Path(cache) if cache else None
         self.cache = {e["key"]: e for e in read_jsonl(self.cache_path) if "key" in e} if self.cache_path else {}
 
@@ -89,17 +112,21 @@ class LLMMatchJudge:
             prediction = openeqa_truncate(prediction)
         prompt = judge_prompt(record["question"], record["answer"], prediction, record.get("extra_answers"))
         key = self._key(prompt, {**record, "prediction": prediction})
-        if key in self.cache:
+        if key in self.cache and self.usable(self.cache[key]["mark"]):
             entry = self.cache[key]
             return Judgement(entry["mark"], entry["reply"], 0, cached=True)
         reply = ""
         for attempt in range(1, self.retries + 2):
-            reply = self.client.complete([prompt], max_new_tokens=32).text
+            reply = self.client.chat([{"role": "user", "content": prompt}], max_new_tokens=32).text
             mark = parse_mark(reply)
-            if mark is not None:
+            if self.usable(mark):
                 self._remember(key, mark, reply)
                 return Judgement(mark, reply, attempt)
         return Judgement(None, reply, self.retries + 1)
+
+    def usable(self, mark: int | None) -> bool:
+        """A parsed mark is kept: any integer (the score clips it into 1-5), or with `strict_marks` only 1-5."""
+        return mark is not None and (not self.strict_marks or 1 <= mark <= 5)
 
     def _remember(self, key: str, mark: int, reply: str) -> None:
         entry = {"key": key, "mark": mark, "reply": reply}

@@ -14,7 +14,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Iterable, Literal
 
-from pydantic import BaseModel, ConfigDict, field_validator
+from pydantic import BaseModel, ConfigDict, PrivateAttr, field_validator, model_validator
 
 from ..episode import Episode, drop_rotation_frames, load_episode
 from ..errors import EpisodeError
@@ -29,7 +29,8 @@ CATEGORIES = {  # the paper's column codes, in its order
 
 
 class Question(BaseModel):
-    """One OpenEQA record; strings are stripped of stray white space on load."""
+    """One OpenEQA record; strings are stripped of stray white space on load (for selection), and `verbatim`
+    keeps the question, answer and extra answers as the file holds them (for the judge, as OpenEQA sends them)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     question_id: str
@@ -38,6 +39,24 @@ class Question(BaseModel):
     category: str
     episode_history: str
     extra_answers: tuple[str, ...] | None = None
+    _verbatim: dict = PrivateAttr(default_factory=dict)
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _keep_verbatim(cls, data, handler):
+        question = handler(data)
+        if isinstance(data, dict):
+            question._verbatim = {key: data[key] for key in ("question", "answer", "extra_answers") if key in data}
+        return question
+
+    @property
+    def verbatim(self) -> dict:
+        """{"question", "answer", "extra_answers"} as the question file holds them (extra_answers None where the
+        record has none)."""
+        return {"question": self._verbatim.get("question", self.question),
+                "answer": self._verbatim.get("answer", self.answer),
+                "extra_answers": self._verbatim.get("extra_answers", None if self.extra_answers is None
+                                                    else list(self.extra_answers))}
 
     @field_validator("question", "answer", "category", "episode_history", "question_id", mode="before")
     @classmethod

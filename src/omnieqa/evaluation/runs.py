@@ -200,8 +200,7 @@ def _record(q: Question, config: MethodConfig, setting: str, episode, result, re
     picked = list(result.selection.indices)
     return {
         "question_id": q.question_id, "method": config.name, "k": result.k, "setting": setting,
-        "episode": q.episode_history, "category": q.category, "question": q.question, "answer": q.answer,
-        "extra_answers": list(q.extra_answers) if q.extra_answers else None,
+        "episode": q.episode_history, "category": q.category, **q.verbatim,  # the judge sends them as they are
         "prediction": reply.text, "answerer": answerer, "model": config.model,
         "frames": len(episode), "candidates": len(result.views),
         "selection": {"views": [result.views[i].id for i in picked],
