@@ -16,6 +16,7 @@ from omnieqa.episode import load_episode
 from omnieqa.memory import ProjectionSettings, build_memory
 from omnieqa.models import load_model
 from omnieqa.selection import dags
+from omnieqa.views import view_layout
 
 runner = CliRunner()
 QUESTION = "Where is the red sofa?"
@@ -43,7 +44,7 @@ def test_json_schema_and_dags_agreement(base_args, sample_episode_dir, tiny_blip
     model = load_model(f"blip2:{tiny_blip2}", device="cpu")
     memory = build_memory(episode, model, tmp_path / "cache", ProjectionSettings(face_size=64), show_progress=False)
     probabilities = np.array([c["probability"] for c in data["candidates"]])
-    expected = dags(probabilities, memory.embeddings(), 5, gamma=0.5, tau=0.9)
+    expected = dags(probabilities, memory.embeddings(), 5, 0.5, 0.9, *view_layout(memory.views))
     assert [r["view"] for r in data["selected"]] == [data["candidates"][i]["view"] for i in expected.indices]
     assert data["fallback"] == expected.fallback
 

@@ -7,14 +7,68 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from omnieqa.config import SelectorConfig
+from omnieqa.pipeline import run_selector
+from omnieqa.projection import FACES
 from omnieqa.selection import dags, mmr, top_k, uniform
+from omnieqa.views import CandidateView, view_layout
 
 
-def literal_dags(s, e, K, gamma, tau):
-    """Algorithm 1 written out step by step, with plain lists and loops."""
+def literal_uniform_temporal(frames, horizontal, K):
+    """Uniform temporal sampling written out: K moments evenly in time, a horizontal view from each, faces in
+    turn; the non-horizontal views only once every horizontal one is taken."""
+    N = len(frames)
+    K = min(K, N)
+    sideways = [i for i in range(N) if horizontal[i]]
+    others = [i for i in range(N) if not horizontal[i]]
+    if K <= len(sideways):
+        picked = literal_spread(frames, sideways, K)
+    else:
+        picked = sideways + literal_spread(frames, others, K - len(sideways))
+    return sorted(picked, key=lambda i: (frames[i], i))
+
+
+def literal_spread(frames, pool, K):
+    moments = sorted({frames[i] for i in pool})
+    views_at = {t: [i for i in pool if frames[i] == t] for t in moments}
+    count = {t: 0 for t in moments}
+    remaining = K
+    while remaining > 0:
+        still_open = [t for t in moments if count[t] < len(views_at[t])]
+        if remaining >= len(still_open):
+            this_round = still_open
+        else:
+            this_round = [still_open[int(round_half_even(x))] for x in np.linspace(0, len(still_open) - 1, remaining)]
+        for t in this_round:
+            count[t] += 1
+        remaining -= len(this_round)
+    picked, moment = [], 0
+    for t in moments:
+        for _ in range(count[t]):
+            picked.append(views_at[t][moment % len(views_at[t])])
+            moment += 1
+    return picked
+
+
+def literal_tie_rank(N, K, layout):
+    """Ties in relevance: by index without a layout; with one, the uniform temporal K first, then the other
+    horizontal views, then the rest."""
+    if layout is None:
+        return list(range(N))
+    frames, horizontal = layout
+    spread = literal_uniform_temporal(frames, horizontal, K)
+    order = spread + [i for i in range(N) if horizontal[i] and i not in spread] + \
+        [i for i in range(N) if not horizontal[i] and i not in spread]
+    return [order.index(i) for i in range(N)]
+
+
+def literal_dags(s, e, K, gamma, tau, layout=None):
+    """Algorithm 1 written out step by step, with plain lists and loops; the uniform fallback temporal given a
+    layout (frames, horizontal), over the indices without one."""
     N = len(s)
     K = min(K, N)
     e = [np.asarray(v) / np.linalg.norm(v) for v in e]
+    rank = literal_tie_rank(N, K, layout)
 
     def sim(a, b):
         return float(np.dot(e[a], e[b]))
@@ -22,8 +76,10 @@ def literal_dags(s, e, K, gamma, tau):
     C_high = [i for i in range(N) if s[i] >= gamma]
     C_low = [i for i in range(N) if s[i] < gamma]
     if len(C_high) == 0:
-        return [int(round_half_even(x)) for x in np.linspace(0, N - 1, K)], "uniform"
-    C_high.sort(key=lambda i: (-s[i], i))
+        if layout is None:
+            return [int(round_half_even(x)) for x in np.linspace(0, N - 1, K)], "uniform-index"
+        return literal_uniform_temporal(*layout, K), "uniform-temporal"
+    C_high.sort(key=lambda i: (-s[i], rank[i]))
     S, R = [], []
     for c in C_high:
         if len(S) == 0 or max(sim(c, x) for x in S) < tau:
@@ -38,14 +94,14 @@ def literal_dags(s, e, K, gamma, tau):
             break
         S.append(r)
         fallback = "relaxed"
-    for c in sorted(C_low, key=lambda i: (-s[i], i)):
+    for c in sorted(C_low, key=lambda i: (-s[i], rank[i])):
         if len(S) >= K:
             break
         if max(sim(c, x) for x in S) < tau:
             S.append(c)
             fallback = "low"
     if len(S) < K:
-        for c in sorted(range(N), key=lambda i: (-s[i], i)):
+        for c in sorted(range(N), key=lambda i: (-s[i], rank[i])):
             if len(S) >= K:
                 break
             if c not in S:
@@ -58,9 +114,29 @@ def round_half_even(x):
     return np.round(x)
 
 
+def cube_layout(t, faces=FACES):
+    views = [CandidateView(f, face) for f in range(t) for face in faces]
+    return view_layout(views)
+
+
+@st.composite
+def layouts(draw, n):
+    """None (the literal reading), whole frames (one view each), or cube faces of n // 6 frames (n a multiple
+    of 6), some frames skipped in time."""
+    kind = draw(st.sampled_from(["none", "frames", "cube"] if n % 6 == 0 else ["none", "frames"]))
+    if kind == "none":
+        return None
+    t = n if kind == "frames" else n // 6
+    gaps = np.cumsum(draw(st.lists(st.integers(1, 3), min_size=t, max_size=t)))
+    if kind == "frames":
+        return gaps, np.ones(n, dtype=bool)
+    frames, horizontal = cube_layout(t)
+    return gaps[frames], horizontal
+
+
 @st.composite
 def cases(draw, noises=(0.0, 0.01, 0.1, 1.0)):
-    n = draw(st.integers(1, 24))
+    n = draw(st.sampled_from([6, 12, 18, 24]) if draw(st.booleans()) else st.integers(1, 24))
     k = draw(st.integers(1, 12))
     levels = draw(st.lists(st.sampled_from([0.0, 0.05, 0.1, 0.3, 0.5, 0.9, 1.0]), min_size=n, max_size=n))
     scores = np.array(levels) + np.array(draw(st.lists(st.sampled_from([0.0, 0.0, 1e-3]), min_size=n, max_size=n)))
@@ -71,15 +147,15 @@ def cases(draw, noises=(0.0, 0.01, 0.1, 1.0)):
     emb = bases[rng.integers(0, n_bases, n)] + noise * rng.normal(size=(n, 8))
     gamma = draw(st.sampled_from([0.0, 0.1, 0.5, 0.95, 2.0]))
     tau = draw(st.sampled_from([0.5, 0.9, 0.97, 0.999, 1.01]))
-    return scores, emb, k, gamma, tau
+    return scores, emb, k, gamma, tau, draw(layouts(n))
 
 
 @settings(max_examples=3000, deadline=None)
 @given(cases())
 def test_dags_equals_literal_algorithm_1(case):
-    scores, emb, k, gamma, tau = case
-    got = dags(scores, emb, k, gamma, tau)
-    expected, fallback = literal_dags(scores, emb, k, gamma, tau)
+    scores, emb, k, gamma, tau, layout = case
+    got = dags(scores, emb, k, gamma, tau, *(layout or (None, None)))
+    expected, fallback = literal_dags(scores, emb, k, gamma, tau, layout)
     assert list(got.indices) == expected
     assert got.fallback == fallback
     assert len(got.indices) == min(k, len(scores)) and len(set(got.indices)) == len(got.indices)
@@ -99,7 +175,7 @@ def test_dags_no_fallback():
 
 def test_dags_uniform_when_nothing_passes_gamma():
     sel = dags([0.01] * 10, np.eye(10), 4)
-    assert sel.indices == (0, 3, 6, 9) and sel.fallback == "uniform"
+    assert sel.indices == (0, 3, 6, 9) and sel.fallback == "uniform-index"
 
 
 def test_dags_relaxed():
@@ -125,15 +201,16 @@ def test_dags_k_larger_than_n_and_ties():
     assert sel.indices == (0, 1, 2) and sel.fallback is None
 
 
-def literal_mmr(r, e, K, lam):
+def literal_mmr(r, e, K, lam, layout=None):
     e = [np.asarray(v) / np.linalg.norm(v) for v in e]
     S = []
     V = list(range(len(r)))
+    rank = literal_tie_rank(len(r), min(K, len(r)), layout)
     for _ in range(min(K, len(r))):
         def value(c):
             penalty = max((float(np.dot(e[c], e[s])) for s in S), default=0.0)
             return lam * r[c] - (1 - lam) * penalty
-        best = max((c for c in V if c not in S), key=lambda c: (value(c), -c))
+        best = max((c for c in V if c not in S), key=lambda c: (value(c), -rank[c]))
         S.append(best)
     return S
 
@@ -143,8 +220,9 @@ def literal_mmr(r, e, K, lam):
 @settings(max_examples=500, deadline=None)
 @given(cases(noises=(0.01, 0.1, 1.0)), st.sampled_from([0.0, 0.1, 0.5, 0.9, 1.0]))
 def test_mmr_equals_literal_equation(case, lam):
-    scores, emb, k, _, _ = case
-    assert list(mmr(scores, emb, k, lam).indices) == literal_mmr(scores, emb, k, lam)
+    scores, emb, k, _, _, layout = case
+    got = mmr(scores, emb, k, lam, *(layout or (None, None)))
+    assert list(got.indices) == literal_mmr(scores, emb, k, lam, layout)
 
 
 @settings(max_examples=300, deadline=None)
@@ -170,3 +248,73 @@ def test_inputs_are_validated():
     emb = np.random.default_rng(0).normal(size=(6, 4))
     s = np.linspace(1, 0, 6)
     assert dags(s, emb, 3, 0.1, 0.5) == dags(s, emb * 7.0, 3, 0.1, 0.5)
+
+
+def _views(t, faces=FACES):
+    return [CandidateView(f, face) for f in range(t) for face in faces]
+
+
+def test_dags_uniform_fallback_samples_moments_in_time_with_horizontal_faces():
+    views = _views(20)  # T=20 frames, 6T = 120 cube faces
+    config = SelectorConfig(name="dags", gamma=0.5)
+    sel = run_selector(config, views, 5, relevance=np.zeros(120), embeddings=np.eye(120))
+    picked = [views[i] for i in sel.indices]
+    assert sel.fallback == "uniform-temporal"
+    assert [v.frame for v in picked] == [0, 5, 10, 14, 19]
+    assert [v.face for v in picked] == ["front", "right", "back", "left", "front"]
+    old = run_selector(config.model_copy(update={"uniform": "index"}), views, 5, np.zeros(120), np.eye(120))
+    assert old.indices == (0, 30, 60, 89, 119) and old.fallback == "uniform-index"  # frames 0, 5, 10 front; 14, 19 bottom
+    assert [views[i].face for i in old.indices] == ["front", "front", "front", "bottom", "bottom"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 200))
+def test_uniform_temporal_properties(t, k):
+    views = _views(t)
+    frames, horizontal = view_layout(views)
+    sel = uniform(len(views), k, frames, horizontal)
+    picked = [views[i] for i in sel.indices]
+    k = min(k, len(views))
+    assert len(set(sel.indices)) == len(sel.indices) == k
+    assert sel.indices == tuple(literal_uniform_temporal(frames, horizontal, k))
+    assert [v.frame for v in picked] == sorted(v.frame for v in picked)  # in time order
+    horizontal_picked = sum(v.face in FACES[:4] for v in picked)
+    assert horizontal_picked == min(k, 4 * t), "floor and ceiling faces only once every horizontal one is taken"
+    if k <= t:
+        assert len({v.frame for v in picked}) == k  # k distinct moments
+        assert [v.frame for v in picked] == np.round(np.linspace(0, t - 1, k)).astype(int).tolist()
+    counts = np.bincount([v.frame for v in picked], minlength=t)
+    assert counts.max() - counts.min() <= (1 if k <= 4 * t else 2)  # every moment as often as it fits
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 40), st.integers(1, 50))
+def test_whole_frames_keep_the_linspace_spread(n, k):
+    views = [CandidateView(i) for i in range(n)]
+    expected = np.round(np.linspace(0, n - 1, min(k, n))).astype(int).tolist()
+    assert list(run_selector(SelectorConfig(name="uniform"), views, k).indices) == expected
+    assert list(uniform(n, k).indices) == expected
+
+
+@pytest.mark.parametrize("name", ["top_k", "mmr", "dags"])
+def test_degenerate_scores_pick_horizontal_views_spread_in_time(name):
+    views = _views(20)
+    n = len(views)
+    same = np.tile([1.0, 0.0], (n, 1))  # every view looks the same: MMR and DAGS have only ties to go on
+    config = SelectorConfig(name=name, gamma=0.5, tau=1.01)
+    for emb in (same, np.eye(n)):
+        sel = run_selector(config, views, 5, relevance=np.full(n, 0.7), embeddings=emb)
+        picked = [views[i] for i in sel.indices]
+        assert sorted(v.frame for v in picked) == [0, 5, 10, 14, 19], (name, picked)
+        assert all(v.face in FACES[:4] for v in picked)
+    literal = run_selector(config.model_copy(update={"uniform": "index"}), views, 5, np.full(n, 0.7), np.eye(n))
+    assert literal.indices == (0, 1, 2, 3, 4), "the index option breaks ties by index, top face included"
+
+
+def test_layout_is_validated():
+    with pytest.raises(ValueError, match="pass both or neither"):
+        uniform(6, 2, frames=np.zeros(6))
+    with pytest.raises(ValueError, match=r"must be \(6,\)"):
+        top_k(np.zeros(6), 2, np.zeros(5), np.ones(5, dtype=bool))
+    with pytest.raises(ValueError, match="bool array"):
+        dags(np.zeros(6), np.eye(6), 2, 0.1, 0.97, np.zeros(6), np.ones(6))

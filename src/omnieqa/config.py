@@ -22,7 +22,7 @@ class PresetError(OmniEQAError, ValueError):
 class SelectorConfig(BaseModel):
     """Which selector and its parameters. `threshold_on`: what gamma (DAGS) and the relevance of MMR and Top-K
     use; "probability" falls back to the raw score for models without a probability (CLIP, lite), so gamma must
-    then be set on that model's score scale."""
+    then be set on that model's score scale. `uniform`: see `omnieqa.selection`."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     name: Literal["dags", "top_k", "mmr", "uniform"]
@@ -30,6 +30,10 @@ class SelectorConfig(BaseModel):
     tau: float = 0.97
     lam: float = Field(0.5, ge=0.0, le=1.0)
     threshold_on: Literal["probability", "score"] = "probability"
+    uniform: Literal["temporal", "index"] = Field(
+        "temporal", description="uniform sampling (the uniform selector, DAGS's fallback) and ties in relevance: "
+        "'temporal' spreads K moments in time, a horizontal face from each; 'index' spreads over the candidate "
+        "indices (floor and ceiling faces included) and breaks ties by index")
 
 
 class MethodConfig(BaseModel):

@@ -21,25 +21,27 @@ from .errors import OmniEQAError
 from .memory import EpisodeMemory, ProjectionSettings, build_memory
 from .models import Scores, load_model
 from .selection import Selection, dags, mmr, top_k, uniform
-from .views import CandidateView, auto_face_size, candidate_views, materialize
+from .views import CandidateView, auto_face_size, candidate_views, materialize, view_layout
 
 
 class SelectionError(OmniEQAError, ValueError):
     """A question or K that cannot be served (empty question, K above the number of candidates)."""
 
 
-def run_selector(config: SelectorConfig, n: int, k: int, relevance: np.ndarray | None = None,
-                 embeddings: np.ndarray | None = None) -> Selection:
-    """Apply the configured selector to n candidates."""
+def run_selector(config: SelectorConfig, views: Sequence[CandidateView], k: int,
+                 relevance: np.ndarray | None = None, embeddings: np.ndarray | None = None) -> Selection:
+    """Apply the configured selector to the candidates `views`, told each one's frame and whether it is
+    horizontal unless `config.uniform` is "index"."""
+    layout = view_layout(views) if config.uniform == "temporal" else (None, None)
     if config.name == "uniform":
-        return uniform(n, k)
+        return uniform(len(views), k, *layout)
     if relevance is None:
         raise ValueError(f"selector {config.name} needs relevance scores")
     if config.name == "top_k":
-        return top_k(relevance, k)
+        return top_k(relevance, k, *layout)
     if config.name == "dags":
-        return dags(relevance, embeddings, k, config.gamma, config.tau)
-    return mmr(relevance, embeddings, k, config.lam)
+        return dags(relevance, embeddings, k, config.gamma, config.tau, *layout)
+    return mmr(relevance, embeddings, k, config.lam, *layout)
 
 
 @dataclass
@@ -175,7 +177,7 @@ class Pipeline:
             relevance = scores[q].relevance(threshold_on)[0] if scores else None
             for kk in ks:
                 t0 = time.perf_counter()
-                selection = run_selector(self.config.selector, len(views), kk, relevance, embeddings)
+                selection = run_selector(self.config.selector, views, kk, relevance, embeddings)
                 seconds = {"ingest": (opened - start) if q == 0 and kk == ks[0] else 0.0,
                            "scoring": per_question_scoring if kk == ks[0] else 0.0,
                            "selection": time.perf_counter() - t0}

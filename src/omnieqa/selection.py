@@ -1,7 +1,13 @@
 """Selectors: which K of N candidate views to answer from. Pure functions over NumPy arrays.
 
 Every selector returns a `Selection`: candidate indices in selection order and the fallback that fired (DAGS only).
-Ties in relevance break towards the lower index (the earlier view).
+
+A selector may be told where its candidates sit: `frames` (N,), the time position of each candidate's frame, and
+`horizontal` (N,) bool, whether it looks sideways (a front, right, back or left face, or a whole perspective
+frame) rather than at the ceiling or floor. Then uniform sampling is temporal: K moments evenly in time and from
+each a horizontal view (front, right, back, left in turn; see `uniform`), and ties in relevance (all-equal scores,
+a degenerate model) break towards that same spread of horizontal views. Without them, uniform sampling spreads over
+the candidate indices and ties break towards the lower index (the earlier view): the literal reading.
 """
 
 from __future__ import annotations
@@ -9,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 import numpy as np
 
-FALLBACKS = ("uniform", "relaxed", "low", "fill")
+FALLBACKS = ("uniform-temporal", "uniform-index", "relaxed", "low", "fill")
 
 
 @dataclass(frozen=True)
@@ -48,40 +54,110 @@ def _check_embeddings(embeddings, n: int) -> np.ndarray:
     return emb if np.all(np.abs(squared - 1.0) < 2e-6) else emb / np.sqrt(squared)[:, None]
 
 
-def _by_score(scores: np.ndarray, among: np.ndarray | None = None) -> list[int]:
-    """Indices in descending score order, ties by lower index."""
+def _check_layout(frames, horizontal, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+    if frames is None and horizontal is None:
+        return None
+    if frames is None or horizontal is None:
+        raise ValueError("frames and horizontal go together: pass both or neither")
+    frames, horizontal = np.asarray(frames), np.asarray(horizontal)
+    if frames.shape != (n,) or horizontal.shape != (n,):
+        raise ValueError(f"frames and horizontal must be ({n},) for {n} candidates, got {frames.shape} and "
+                         f"{horizontal.shape}")
+    if horizontal.dtype != bool:
+        raise ValueError(f"horizontal must be a bool array, got {horizontal.dtype}")
+    return frames, horizontal
+
+
+def _by_score(scores: np.ndarray, rank: np.ndarray, among: np.ndarray | None = None) -> list[int]:
+    """Indices in descending score order, ties by the lower `rank`."""
     idx = np.arange(scores.size) if among is None else np.asarray(among)
-    return [int(i) for i in idx[np.lexsort((idx, -scores[idx]))]]
+    return [int(i) for i in idx[np.lexsort((rank[idx], -scores[idx]))]]
 
 
-def uniform(n: int, k: int) -> Selection:
-    """min(k, n) indices evenly spaced in time order, round(linspace(0, n - 1, k)) as OpenEQA samples frames."""
+def _spread_in_time(frames: np.ndarray, pool: np.ndarray, k: int) -> list[int]:
+    """k of the candidates `pool` (indices in view order) spread over their frames: each round gives every frame
+    that has a view left one more, the last round only round(linspace) of them; the j-th moment in time takes
+    its frame's views in turn from the (j mod m)-th of its m views."""
+    moments = np.unique(frames[pool])
+    views = [pool[frames[pool] == t] for t in moments]
+    counts = np.zeros(moments.size, dtype=int)
+    left = k
+    while left:
+        open_ = np.flatnonzero(counts < [v.size for v in views])
+        take = open_ if left >= open_.size else open_[np.round(np.linspace(0, open_.size - 1, left)).astype(int)]
+        counts[take] += 1
+        left -= take.size
+    chosen, turn = [], 0
+    for v, c in zip(views, counts):
+        chosen += [int(v[(turn + j) % v.size]) for j in range(c)]
+        turn += c
+    return chosen
+
+
+def uniform(n: int, k: int, frames=None, horizontal=None) -> Selection:
+    """min(k, n) candidates evenly spread in time, in time order.
+
+    Without a layout, round(linspace(0, n - 1, k)) over the indices, as OpenEQA samples frames. With one (see the
+    module docstring), k moments evenly in time (round(linspace) over the distinct frames; when k exceeds them,
+    every frame as often as it fits and the rest evenly) and from each a horizontal view, front, right, back and
+    left in turn; when k exceeds the horizontal views, all of them and the rest from the others the same way.
+    For whole perspective frames (all horizontal, one per frame) both readings agree."""
     k = _check_k(k)
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
-    return Selection(tuple(int(i) for i in np.round(np.linspace(0, n - 1, min(k, n))).astype(int)))
+    layout = _check_layout(frames, horizontal, n)
+    if layout is None:
+        return Selection(tuple(int(i) for i in np.round(np.linspace(0, n - 1, min(k, n))).astype(int)))
+    frames, horizontal = layout
+    k = min(k, n)
+    sideways = np.flatnonzero(horizontal)
+    if k <= sideways.size:
+        chosen = np.array(_spread_in_time(frames, sideways, k))
+    else:
+        chosen = np.concatenate([sideways, _spread_in_time(frames, np.flatnonzero(~horizontal), k - sideways.size)])
+    return Selection(tuple(int(i) for i in chosen[np.lexsort((chosen, frames[chosen]))]))
 
 
-def top_k(scores, k: int) -> Selection:
+def _tie_rank(n: int, k: int, layout: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+    """(N,) rank that breaks ties in relevance: the index without a layout; with one, the uniform temporal
+    choice of k first, then the other horizontal views, then the rest, each in index order."""
+    if layout is None:
+        return np.arange(n)
+    spread = list(uniform(n, k, *layout).indices)
+    taken = set(spread)
+    order = spread + [int(i) for i in np.argsort(~layout[1], kind="stable") if int(i) not in taken]
+    rank = np.empty(n, dtype=int)
+    rank[order] = np.arange(n)
+    return rank
+
+
+def top_k(scores, k: int, frames=None, horizontal=None) -> Selection:
     """The min(k, N) highest-scoring candidates."""
     scores = _check_scores(scores)
-    return Selection(tuple(_by_score(scores)[:_check_k(k)]))
+    k = _check_k(k)
+    rank = _tie_rank(scores.size, min(k, scores.size), _check_layout(frames, horizontal, scores.size))
+    return Selection(tuple(_by_score(scores, rank)[:k]))
 
 
-def dags(scores, embeddings, k: int, gamma: float = 0.1, tau: float = 0.97) -> Selection:
+def dags(scores, embeddings, k: int, gamma: float = 0.1, tau: float = 0.97, frames=None,
+         horizontal=None) -> Selection:
     """Diversity-Aware Greedy Selection, Algorithm 1 of the paper, with its fallbacks.
 
     Candidates scoring >= gamma (C_high) are walked in descending score order; one joins S only if its cosine
     similarity to every member of S is below tau, else it goes to R. Fallbacks: `uniform` when C_high is empty;
     `relaxed`, S still short: fill from R in score order; `low`, still short: C_low in score order under the same
     diversity constraint; `fill`, still short: the best remaining candidates, so exactly min(k, N) come back.
+    The uniform fallback is `uniform-temporal` with a layout (frames, horizontal) and `uniform-index` without.
     """
     scores = _check_scores(scores)
     emb = _check_embeddings(embeddings, scores.size)
     k = min(_check_k(k), scores.size)
+    layout = _check_layout(frames, horizontal, scores.size)
     high = np.flatnonzero(scores >= gamma)
     if high.size == 0:
-        return Selection(uniform(scores.size, k).indices, "uniform")
+        return Selection(uniform(scores.size, k, frames, horizontal).indices,
+                         "uniform-index" if layout is None else "uniform-temporal")
+    rank = _tie_rank(scores.size, k, layout)
     chosen: list[int] = []
     rejected: list[int] = []
     # max_sim[i]: the largest cosine similarity of candidate i to any member of S, kept up to date as S grows,
@@ -92,7 +168,7 @@ def dags(scores, embeddings, k: int, gamma: float = 0.1, tau: float = 0.97) -> S
         chosen.append(i)
         np.maximum(max_sim, emb @ emb[i], out=max_sim)
 
-    for i in _by_score(scores, high):
+    for i in _by_score(scores, rank, high):
         if not chosen or max_sim[i] < tau:
             add(i)
         else:
@@ -105,7 +181,7 @@ def dags(scores, embeddings, k: int, gamma: float = 0.1, tau: float = 0.97) -> S
             add(i)
         fallback = "relaxed"
     if len(chosen) < k:
-        for i in _by_score(scores, np.flatnonzero(scores < gamma)):
+        for i in _by_score(scores, rank, np.flatnonzero(scores < gamma)):
             if len(chosen) >= k:
                 break
             if max_sim[i] < tau:
@@ -113,26 +189,29 @@ def dags(scores, embeddings, k: int, gamma: float = 0.1, tau: float = 0.97) -> S
                 fallback = "low"
     if len(chosen) < k:
         taken = set(chosen)
-        chosen += [i for i in _by_score(scores) if i not in taken][:k - len(chosen)]
+        chosen += [i for i in _by_score(scores, rank) if i not in taken][:k - len(chosen)]
         fallback = "fill"
     return Selection(tuple(chosen), fallback)
 
 
-def mmr(scores, embeddings, k: int, lam: float = 0.5) -> Selection:
+def mmr(scores, embeddings, k: int, lam: float = 0.5, frames=None, horizontal=None) -> Selection:
     """Maximal marginal relevance (the supplementary's equation): repeatedly take
-    argmax_c [lam * r_c - (1 - lam) * max_{s in S} sim(e_c, e_s)], the max over an empty S being 0."""
+    argmax_c [lam * r_c - (1 - lam) * max_{s in S} sim(e_c, e_s)], the max over an empty S being 0; a tied
+    maximum goes to the lowest tie rank (see the module docstring)."""
     scores = _check_scores(scores)
     emb = _check_embeddings(embeddings, scores.size)
     k = min(_check_k(k), scores.size)
     if not 0.0 <= lam <= 1.0:
         raise ValueError(f"lam must be in [0, 1], got {lam}")
+    rank = _tie_rank(scores.size, k, _check_layout(frames, horizontal, scores.size))
     chosen: list[int] = []
     max_sim = np.full(scores.size, -np.inf)  # similarities may be negative: no floor at 0
     available = np.ones(scores.size, dtype=bool)
     for _ in range(k):
         penalty = max_sim if chosen else 0.0
         value = np.where(available, lam * scores - (1.0 - lam) * penalty, -np.inf)
-        best = int(np.argmax(value))  # argmax returns the first maximum: ties to the lower index
+        tied = np.flatnonzero(value == value.max())
+        best = int(tied[np.argmin(rank[tied])])
         chosen.append(best)
         available[best] = False
         max_sim = np.maximum(max_sim, emb @ emb[best])

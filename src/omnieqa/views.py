@@ -40,6 +40,17 @@ class CandidateView:
         return cls(int(frame), face or None)
 
 
+HORIZONTAL_FACES = ("front", "right", "back", "left")
+
+
+def view_layout(views: Iterable[CandidateView]) -> tuple[np.ndarray, np.ndarray]:
+    """Where candidates sit, as the selectors take it: (N,) frame index of each view, and (N,) bool whether it
+    looks sideways (a front, right, back or left face, or a whole frame) rather than up or down."""
+    views = list(views)
+    return (np.array([v.frame for v in views], dtype=np.int64),
+            np.array([v.face is None or v.face in HORIZONTAL_FACES for v in views], dtype=bool))
+
+
 def auto_face_size(episode: Episode) -> int:
     """Face size that samples the frames about one-to-one at face centres: a quarter of the frame width
     (512 px for the paper's 2048x1024 frames)."""
