@@ -203,8 +203,7 @@ def _record(q: Question, config: MethodConfig, setting: str, episode, result, re
     picked = list(result.selection.indices)
     return {
         "question_id": q.question_id, "method": config.name, "k": result.k, "setting": setting,
-        "episode": q.episode_history, "category": q.category, "question": q.question, "answer": q.answer,
-        "extra_answers": list(q.extra_answers) if q.extra_answers else None,
+        "episode": q.episode_history, "category": q.category, **q.verbatim,  # the judge sends them as they are
         "prediction": reply.text, "answerer": answerer, "model": config.model,
         "frames": len(episode), "candidates": len(result.views),
         "selection": {"views": [result.views[i].id for i in picked],
@@ -219,5 +218,6 @@ def _record(q: Question, config: MethodConfig, setting: str, episode, result, re
 
 def _write_manifest(path: Path, questions, methods, ks, settings, shard) -> None:
     manifest = {"questions": [q.question_id for q in questions], "methods": list(methods), "ks": list(ks),
-                "settings": list(settings), "shard": list(shard)}
+                "settings": list(settings), "shard": list(shard),
+                "categories": {q.question_id: q.category for q in questions}}
     path.write_text(json.dumps(manifest))
