@@ -300,7 +300,7 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     hashes = [r["hash"] for r in records]
     todo = [(f, h) for f, h in zip(episode.frames, hashes) if not store.looks_complete(h, key)]
     if must_exist and todo:
-        others = [_describe(m) for m in existing_memories(episode, cache_dir) if m.get("fingerprint")]
+        others = [_describe(m) for m in existing_memories(episode, cache_dir) if m.get("format") == FORMAT]
         wanted = _describe({"model": model.spec, "description": model.describe(), "projection": asdict(settings),
                             "keep": keep})
         have = "; it has " + ", ".join(others) if others else "; it has none for this episode"
