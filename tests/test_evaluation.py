@@ -322,6 +322,8 @@ def test_method_variants_parse():
     assert (config.name, config.selector.tau, config.selector.gamma, config.k) == \
         ("ours:tau=0.9,gamma=0.05,k=3", 0.9, 0.05, 3)
     assert parse_method("mmr:lam=0.3").selector.lam == 0.3
+    assert parse_method("ours").selector.uniform == "temporal"
+    assert parse_method("ours:uniform=index").selector.uniform == "index"
 
 
 def test_methods_of_one_model_share_one_memory(sample_episode_dir, tiny_blip2, tmp_path, monkeypatch):

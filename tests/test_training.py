@@ -51,8 +51,19 @@ def vqa(tmp_path_factory):
     return make_vqav2(tmp_path_factory.mktemp("vqav2"), n_images=24)
 
 
-def _examples(vqa):
-    return [Example(p.image, p.question) for p in load_pairs(vqa) if "picture" not in p.question]
+@pytest.fixture(scope="module")
+def colour_vqa(tmp_path_factory):
+    return make_vqav2(tmp_path_factory.mktemp("vqav2_colour"), n_images=96)
+
+
+def _examples(vqa, keep=lambda question: "picture" not in question):
+    return [Example(p.image, p.question) for p in load_pairs(vqa) if keep(p.question)]
+
+
+def _colour_examples(vqa):
+    """The colour question of each of many images ("is there a red shape?"): a learning signal the tiny model
+    picks up within a test's budget; the structure of several questions per image is the `vqa` fixture's."""
+    return _examples(vqa, keep=lambda question: question.startswith("is there a"))
 
 
 def _config(tiny_blip2, **changes):
@@ -61,8 +72,9 @@ def _config(tiny_blip2, **changes):
     return TrainConfig(**{**base, **changes})
 
 
-def test_training_learns_and_touches_only_lora_and_itm_head(tiny_blip2, vqa, tmp_path):
-    trainer = Trainer(_config(tiny_blip2), _examples(vqa), tmp_path / "out", device="cpu", show_progress=False)
+def test_training_learns_and_touches_only_lora_and_itm_head(tiny_blip2, colour_vqa, tmp_path):
+    trainer = Trainer(_config(tiny_blip2), _colour_examples(colour_vqa), tmp_path / "out", device="cpu",
+                      show_progress=False)
     before = {n: p.detach().clone() for n, p in trainer.model.named_parameters()}
     untrained = trainer.validate()
     adapter = trainer.fit()
