@@ -3,16 +3,51 @@
 from __future__ import annotations
 
 import functools
+import re
 import sys
 from pathlib import Path
 from typing import Optional
 
+import click
 import typer
 from rich.console import Console
+from rich.markup import escape
 
-from .errors import OmniEQAError
+from .errors import OmniEQAError, ParameterError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+_STATED_DEFAULT = re.compile(r"\[default: [^\]]+\]")
+
+
+def _show_defaults(command: click.Command) -> None:
+    """Make every option of `command` and its subcommands show its default in --help: a "[default: ...]" written
+    in the help text is kept visible (escaped, as Rich would read it as markup and drop it), an option without a
+    value to show (None, an unset flag) gets "[default: none]" or "[default: off]"."""
+    for sub in getattr(command, "commands", {}).values():
+        _show_defaults(sub)
+    for param in command.params:
+        if not isinstance(param, click.Option) or param.required or param.hidden:
+            continue
+        text = param.help or ""
+        if not _STATED_DEFAULT.search(text):
+            if param.default is None:
+                text = f"{text} [default: none]".strip()
+            elif param.is_flag and not param.default and not param.secondary_opts:
+                text = f"{text} [default: off]".strip()
+            else:
+                param.show_default = True
+        param.help = escape(text) if getattr(command, "rich_markup_mode", None) == "rich" else text
+
+
+class _DefaultsShown(typer.core.TyperGroup):
+    """The app's command group; built by typer for every run, it applies `_show_defaults` to every command,
+    so options added later show their defaults without extra work."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        _show_defaults(self)
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_DefaultsShown,
                   help="Question-conditioned viewpoint selection from 360-degree episodes.")
 err = Console(stderr=True)
 
@@ -26,13 +61,14 @@ def _quiet_libraries() -> None:
 
 
 def user_errors(command):
-    """Print a user's error on one line and exit with code 2 instead of a traceback."""
+    """Print a user's error (an OmniEQAError) on one line and exit with code 2 instead of a traceback; anything
+    else is a bug and keeps its traceback."""
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
         try:
             return command(*args, **kwargs)
-        except (OmniEQAError, ValueError) as exc:
+        except OmniEQAError as exc:
             err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
             raise typer.Exit(code=2) from None
 
@@ -79,11 +115,17 @@ def project(
     interpolation: str = typer.Option("bilinear", help="nearest, bilinear or bicubic."),
 ):
     """Write the six cube faces of one panorama as PNG files."""
+    from .checks import check_face_size, check_folder
     from .episode import Frame
     from .images import image_size, write_image
+    from .projection.maps import check_interpolation
     from .views import frame_faces
 
-    size = face_size or max(1, image_size(image)[0] // 4)
+    width = image_size(image)[0]
+    check_face_size(face_size, width)
+    check_interpolation(interpolation)
+    check_folder(out, "the output folder")
+    size = face_size or max(1, width // 4)
     faces = frame_faces(Frame(0, image), size, interpolation)
     for name, pixels in faces.items():
         typer.echo(write_image(out / f"{image.stem}_{name}.png", pixels))
@@ -110,27 +152,33 @@ _DEVICE = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when ava
 _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 
 
-def _select(episode, question, method, model, k, gamma, tau, face_size, candidates, cache, device, quiet, as_json,
-            no_ingest, materialize):
-    """The shared part of `select` and `ask`: (config, episode, selection result, selected pixels or None)."""
+def _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, cache, device, quiet, as_json,
+              no_ingest, out):
+    """The shared set-up of `select` and `ask`, every setting checked before any model loads:
+    (config, episode, pipeline)."""
     import warnings
 
+    from .checks import check_folder
     from .config import load_preset
     from .episode import load_episode
+    from .models import parse_spec
     from .pipeline import Pipeline
 
     config = load_preset(method).override(model=model, k=k, gamma=gamma, tau=tau, face_size=face_size,
                                           candidates=candidates)
+    if config.model is not None:
+        parse_spec(config.model)
+    if out is not None:
+        check_folder(out, "the report folder")
     ep = load_episode(episode)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         pipeline = Pipeline(config, device=device, cache_dir=cache, show_progress=not quiet and not as_json
                             and sys.stderr.isatty(), require_memory=no_ingest)
+    pipeline.settings(ep)  # checks the face size against the frames
     for warning in caught:
         err.print(f"[yellow]warning:[/] {warning.message}", highlight=False)
-    result = pipeline.select(ep, question)
-    pixels = pipeline.materialize(ep, result) if materialize else None
-    return config, ep, result, pixels
+    return config, ep, pipeline
 
 
 def _report(out, config, ep, result, pixels, extra=None):
@@ -150,8 +198,10 @@ def select(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _M
     """Choose the K views of an episode that best answer a question, and show why."""
     import json as json_lib
 
-    config, ep, result, pixels = _select(episode, question, method, model, k, gamma, tau, face_size, candidates,
-                                         cache, device, quiet, as_json, no_ingest, materialize=out is not None)
+    config, ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, cache, device,
+                                     quiet, as_json, no_ingest, out)
+    result = pipeline.select(ep, question)
+    pixels = pipeline.materialize(ep, result) if out else None
     report = _report(out, config, ep, result, pixels) if out else None
     if as_json:
         typer.echo(json_lib.dumps(result.to_json(candidates=scores)))
@@ -178,11 +228,15 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
     import json as json_lib
 
     from .answer import Prompt, load_answerer
+    from .answer.spec import check_answerer_spec
 
-    vlm = load_answerer(answerer, prompt=Prompt.from_file(prompt) if prompt else None, base_url=base_url,
-                        device=device)
-    config, ep, result, pixels = _select(episode, question, method, model, k, gamma, tau, face_size, candidates,
-                                         cache, device, quiet, as_json, no_ingest, materialize=True)
+    check_answerer_spec(answerer)
+    template = Prompt.from_file(prompt) if prompt else None
+    config, ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, cache, device,
+                                     quiet, as_json, no_ingest, out)
+    vlm = load_answerer(answerer, prompt=template, base_url=base_url, device=device)
+    result = pipeline.select(ep, question)
+    pixels = pipeline.materialize(ep, result)
     reply = vlm.answer(result.question, pixels)
     result.seconds["answer"] = reply.seconds
     extra = {"answer": reply.text, "answerer": vlm.spec, "prompt_tokens": reply.prompt_tokens,
@@ -232,7 +286,7 @@ def _int_list(text: str) -> list[int]:
     for part in text.split(","):
         a, dash, b = part.strip().partition("-")
         if not a.isdigit() or (dash and not b.isdigit()):
-            raise ValueError(f"expected K values like 5, 1,3,5 or 1-10, got {text!r}")
+            raise ParameterError(f"--k {text!r}: expected K values like 5, 1,3,5 or 1-10")
         out += list(range(int(a), int(b) + 1)) if dash else [int(a)]
     return sorted(set(out))
 
@@ -240,8 +294,16 @@ def _int_list(text: str) -> list[int]:
 def _shard(text: str) -> tuple[int, int]:
     i, slash, n = text.partition("/")
     if not (slash and i.isdigit() and n.isdigit()):
-        raise ValueError(f"--shard takes i/n (e.g. 0/4), got {text!r}")
+        raise ParameterError(f"--shard {text!r}: expected i/n (e.g. 0/4)")
     return int(i), int(n)
+
+
+def _existing_files(paths: list[Path]) -> None:
+    from .errors import FileError
+
+    for path in paths:
+        if not path.is_file():
+            raise FileError(path, "is a folder, not a JSONL file" if path.is_dir() else "file not found")
 
 
 @eval_app.command("run")
@@ -265,12 +327,19 @@ def eval_run(
 ):
     """Run methods x K x settings over OpenEQA questions, appending predictions as they come."""
     from .answer import load_answerer
+    from .answer.spec import check_answerer_spec
+    from .checks import check_at_least, check_choice
     from .evaluation.openeqa import load_questions
-    from .evaluation.runs import run_evaluation
+    from .evaluation.runs import check_run, run_evaluation
 
+    check_choice(source, ("hm3d", "scannet", "all"), "--source")
+    check_at_least(limit, 1, "--limit")
+    check_answerer_spec(answerer)
     qs = load_questions(source, subset, questions)[:limit]
+    k_values, share = _int_list(ks), _shard(shard)
+    check_run(qs, method, k_values, setting, frames_root, out, share, cache, device)  # before any model loads
     vlm = load_answerer(answerer, base_url=base_url, device=device)
-    summary = run_evaluation(qs, method, _int_list(ks), setting, frames_root, vlm, out, _shard(shard), strict,
+    summary = run_evaluation(qs, method, k_values, setting, frames_root, vlm, out, share, strict,
                              cache, device, show_progress=not quiet and sys.stderr.isatty(),
                              report=lambda m: err.print(f"[yellow]{m}[/]", highlight=False))
     missing = sum(summary.missing_episodes.values())
@@ -294,10 +363,14 @@ def eval_judge(
     """Mark every prediction with LLM-Match."""
     import json as json_lib
 
+    from .checks import check_at_least, check_output_file
     from .evaluation.judge import LLMMatchJudge, judge_predictions
     from .evaluation.runs import read_predictions
 
     model_name = _openai_model(judge, "judge")
+    check_at_least(retries, 0, "--retries")
+    check_output_file(out, "the judged file (--out)")
+    _existing_files(predictions)
     records = read_predictions(predictions)
     llm = LLMMatchJudge(model_name, base_url=base_url, cache=judge_cache or out.with_suffix(".cache.jsonl"),
                         retries=retries, openeqa_truncation=openeqa_truncation)
@@ -316,9 +389,13 @@ def eval_report(
     k: int = typer.Option(5, "--k", help="K of Tables 4, S3 and S4."),
 ):
     """Tables 2, 3, 4, S3, S4 (Markdown and CSV) and LLM-Match against K."""
+    from .checks import check_at_least, check_folder
     from .evaluation.runs import read_predictions
     from .evaluation.tables import write_report
 
+    check_at_least(k, 1, "--k")
+    check_folder(out, "the report folder (--out)")
+    _existing_files(judged)
     manifests = [Path(f"{p}.run.json") for p in judged if Path(f"{p}.run.json").exists()]
     summary = write_report(read_predictions(judged), out, k, manifests)
     typer.echo(summary["tables"]["table2"].markdown())
@@ -348,9 +425,15 @@ def train_filter(
     import json as json_lib
 
     from .answer.openai_api import OpenAIAnswerer
+    from .checks import check_at_least, check_folder
     from .training.question_filter import apply_verified, classify, read_verified, write_generic
     from .training.vqav2 import load_pairs
 
+    model_name = _openai_model(judge, "labeller")
+    check_at_least(batch_size, 1, "--batch-size")
+    check_folder(out, "the output folder (--out)")
+    if verified:
+        _existing_files([verified])
     pairs = load_pairs(data, split, images)
     out.mkdir(parents=True, exist_ok=True)
     if verified:
@@ -360,7 +443,7 @@ def train_filter(
                 f.write(json_lib.dumps({"image": str(p.image), "question": p.question}) + "\n")
         typer.echo(f"{len(pairs)} pairs in, {len(kept)} out: {out / 'train_pairs.jsonl'}")
         return
-    llm = OpenAIAnswerer(_openai_model(judge, "labeller"), base_url=base_url)
+    llm = OpenAIAnswerer(model_name, base_url=base_url)
     labels = classify([p.question for p in pairs], llm,
                       out / "question_labels.jsonl", batch_size, show_progress=not quiet and sys.stderr.isatty())
     n_generic = write_generic(labels, out / "generic_questions.txt")
@@ -382,21 +465,47 @@ def train_run(
     device: Optional[str] = _DEVICE, quiet: bool = _QUIET,
 ):
     """Fine-tune with LoRA and the supervised contrastive ITM loss; resumes from the newest checkpoint."""
-    import json as json_lib
+    from pydantic import ValidationError
 
+    from .checks import check_at_least, check_device, check_folder
     from .training.trainer import Example, TrainConfig, Trainer
     from .training.vqav2 import load_pairs
 
+    try:
+        config = TrainConfig(base=base, epochs=epochs, lr=lr, batch_size=batch_size, grad_accum=grad_accum,
+                             qformer_chunk=qformer_chunk, checkpoint_every=checkpoint_every, max_steps=max_steps,
+                             val_fraction=val_fraction, seed=seed)
+    except ValidationError as exc:
+        error = exc.errors()[0]
+        raise ParameterError(f"--{str(error['loc'][0]).replace('_', '-')} {error.get('input')!r}: "
+                             f"{error['msg']}") from None
+    check_at_least(max_steps, 1, "--max-steps")
+    check_device(device)
+    check_folder(out, "the output folder (--out)")
     if pairs:
-        examples = [Example(Path(r["image"]), r["question"]) for r in
-                    map(json_lib.loads, pairs.read_text().splitlines())]
+        examples = _read_pairs(pairs)
     else:
         examples = [Example(p.image, p.question) for p in load_pairs(data, split, images)]
-    config = TrainConfig(base=base, epochs=epochs, lr=lr, batch_size=batch_size, grad_accum=grad_accum,
-                         qformer_chunk=qformer_chunk, checkpoint_every=checkpoint_every, max_steps=max_steps,
-                         val_fraction=val_fraction, seed=seed)
     adapter = Trainer(config, examples, out, device, show_progress=not quiet and sys.stderr.isatty()).fit()
     typer.echo(f"adapter: {adapter}  (use it as --model blip2:{base}+{adapter})")
+
+
+def _read_pairs(path: Path) -> list:
+    """The (image, question) pairs of a `train filter` output file."""
+    import json as json_lib
+
+    from .errors import FileError
+    from .training.trainer import Example
+
+    _existing_files([path])
+    examples = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            record = json_lib.loads(line)
+            examples.append(Example(Path(record["image"]), record["question"]))
+        except (ValueError, KeyError, TypeError):
+            raise FileError(path, f"line {number} is not a JSON object with image and question") from None
+    return examples
 
 
 def main() -> None:

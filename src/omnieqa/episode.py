@@ -16,7 +16,8 @@ from typing import Iterator, Literal
 
 import numpy as np
 
-from .errors import EpisodeError, ImageError
+from .checks import check_at_least, check_choice
+from .errors import EpisodeError, ImageError, ParameterError
 from .images import IMAGE_SUFFIXES, image_size
 
 FrameKind = Literal["equirect", "perspective"]
@@ -36,7 +37,7 @@ class Pose:
         """From a (4, 4) homogeneous camera-to-world matrix."""
         matrix = np.asarray(matrix, dtype=np.float64)
         if matrix.shape != (4, 4):
-            raise ValueError(f"a pose matrix must be 4x4, got shape {matrix.shape}")
+            raise ParameterError(f"a pose matrix must be 4x4, got shape {matrix.shape}")
         return cls(position=matrix[:3, 3].copy(), rotation=matrix[:3, :3].copy())
 
 
@@ -97,8 +98,7 @@ def classify_frame(size: tuple[int, int]) -> FrameKind:
 
 
 def _resolve_kind(paths: list[Path], kind: str) -> tuple[FrameKind, tuple[int, int]]:
-    if kind not in ("auto", "equirect", "perspective"):
-        raise ValueError(f"kind must be 'auto', 'equirect' or 'perspective', not {kind!r}")
+    check_choice(kind, ("auto", "equirect", "perspective"), "frame kind")
     sizes = [image_size(p) for p in paths]
     first_size = sizes[0]
     for path, size in zip(paths, sizes):
@@ -154,8 +154,7 @@ def drop_rotation_frames(episode: Episode, tolerance: float = 0.05) -> RotationF
     The first frame is always kept; kept frames keep their original indices (so view ids stay comparable between
     the two observation settings). Every frame needs a pose.
     """
-    if tolerance < 0:
-        raise ValueError(f"tolerance must be >= 0 metres, got {tolerance}")
+    check_at_least(tolerance, 0, "rotation tolerance", " m")
     missing = [f for f in episode.frames if f.pose is None]
     if missing:
         raise EpisodeError(missing[0].path, f"has no pose ({len(missing)} of {len(episode)} frames lack one); "

@@ -1,7 +1,10 @@
-"""Errors a user can act on. The CLI prints their message on one line and exits with code 2."""
+"""Errors a user can act on. The CLI prints their message on one line and exits with code 2; anything else is a
+bug and keeps its traceback. Most are also ValueErrors (MissingPackageError an ImportError), so code that
+catches those keeps working."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 
@@ -9,19 +12,54 @@ class OmniEQAError(Exception):
     """Base class of every error caused by input, configuration or data (not by a bug)."""
 
 
-class ImageError(OmniEQAError, ValueError):
+class FileError(OmniEQAError, ValueError):
+    """A file or folder that cannot be used; the message names it and the problem."""
+
+    def __init__(self, path: str | Path, problem: str):
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+class ImageError(FileError):
     """An image file that cannot be used; the message names the file and the problem."""
 
-    def __init__(self, path: str | Path, problem: str):
-        self.path = Path(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
 
-
-class EpisodeError(OmniEQAError, ValueError):
+class EpisodeError(FileError):
     """An episode folder or one of its files that cannot be used."""
 
-    def __init__(self, path: str | Path, problem: str):
-        self.path = Path(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
+
+class ParameterError(OmniEQAError, ValueError):
+    """A setting (command-line option, config field or function argument) whose value cannot be used; the
+    message names the setting, the value and what is allowed."""
+
+
+# import names (or the names transformers' messages use) whose pip package is called otherwise
+_PIP_NAMES = {"google": "protobuf", "pil": "pillow", "cv2": "opencv-python-headless", "yaml": "pyyaml",
+              "sklearn": "scikit-learn"}
+_LIBRARY_NAMED = re.compile(r"requires the (\w[\w.-]*) library")
+
+
+class MissingPackageError(OmniEQAError, ImportError):
+    """A package that a requested feature needs is not installed; the message says how to install it."""
+
+    def __init__(self, package: str, needed_for: str):
+        self.package = package
+        super().__init__(f"{needed_for} needs the {package!r} package, which is not installed: "
+                         f"pip install {package}")
+
+    @classmethod
+    def from_import_error(cls, exc: ImportError, needed_for: str) -> "MissingPackageError | None":
+        """The error naming the package whose absence caused `exc` (a failed import, or transformers' "X requires
+        the Y library"), or None when `exc` names no package (then it is a bug)."""
+        seen: BaseException | None = exc
+        while seen is not None:
+            if isinstance(seen, ModuleNotFoundError) and seen.name:
+                name = seen.name.split(".")[0]
+                return cls(_PIP_NAMES.get(name.lower(), name), needed_for)
+            named = _LIBRARY_NAMED.search(str(seen))
+            if isinstance(seen, ImportError) and named:
+                name = named.group(1).lower()
+                return cls(_PIP_NAMES.get(name, name), needed_for)
+            seen = seen.__cause__ or seen.__context__
+        return None

@@ -16,11 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .checks import check_choice, check_device, check_face_size, check_folder
 from .contact_sheet import assemble_sheet, contact_sheet_row
 from .episode import Episode, drop_rotation_frames, load_episode
 from .errors import EpisodeError
 from .images import write_image
+from .memory import KEEPS, ProjectionSettings, build_memory, default_cache_dir
 from .progress import progress_bar
+from .projection.maps import check_interpolation
 from .views import auto_face_size, candidate_views, iter_episode_faces
 
 
@@ -53,6 +56,14 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
     if episode.kind != "equirect":
         raise EpisodeError(episode.root, f"frames are {episode.size[0]}x{episode.size[1]}, not equirectangular "
                                          "(2:1); ingest projects 360-degree frames to cube faces")
+    # every setting is checked before the model loads or a frame is projected
+    check_face_size(face_size, episode.size[0])
+    check_interpolation(interpolation)
+    check_choice(keep, KEEPS, "keep")
+    check_device(device)
+    check_folder(out, "the output folder")
+    if model is not None:
+        check_folder(cache_dir or default_cache_dir(), "the memory cache")
     if no_rotation:
         episode = drop_rotation_frames(episode).episode
     face_size = face_size or auto_face_size(episode)
@@ -61,7 +72,6 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
     start = time.perf_counter()
     memory = None
     if model is not None:
-        from .memory import ProjectionSettings, build_memory
         from .models import load_model
 
         relevance = load_model(model, device=device) if isinstance(model, str) else model

@@ -33,15 +33,18 @@ from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
+from .checks import check_at_least, check_choice, check_face_size
 from .episode import Episode, Frame
 from .errors import EpisodeError, OmniEQAError
 from .models.base import Features, RelevanceModel, Scores, concat_features
 from .progress import progress_bar
 from .projection import FACES
+from .projection.maps import check_interpolation
 from .views import CandidateView, auto_face_size, candidate_views, materialize
 
 FORMAT = "omnieqa-memory-1"
 Keep = Literal["all", "embeddings"]
+KEEPS: tuple[str, ...] = ("all", "embeddings")
 
 
 class MemoryNotFoundError(OmniEQAError):
@@ -56,9 +59,15 @@ class ProjectionSettings:
     face_size: int | None = None
     interpolation: str = "bilinear"
 
+    def __post_init__(self):
+        check_choice(self.candidates, ("cube", "frames"), "candidates")
+        check_at_least(self.face_size, 1, "face size", " px")
+        check_interpolation(self.interpolation)
+
     def resolved(self, episode: Episode) -> "ProjectionSettings":
         if self.candidates == "frames":
             return ProjectionSettings("frames", None, self.interpolation)
+        check_face_size(self.face_size, episode.size[0])
         return ProjectionSettings("cube", self.face_size or auto_face_size(episode), self.interpolation)
 
 
@@ -303,8 +312,7 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     does not grow with the episode and a killed build resumes where it stopped. With `must_exist`, nothing is
     encoded: a memory missing any frame raises MemoryNotFoundError naming the memories that do exist.
     """
-    if keep not in ("all", "embeddings"):
-        raise ValueError(f"keep must be 'all' or 'embeddings', not {keep!r}")
+    check_choice(keep, KEEPS, "keep")
     settings = settings.resolved(episode)
     if settings.candidates == "cube" and episode.kind != "equirect":
         raise EpisodeError(episode.root, "frames are perspective; cube-face candidates need equirectangular "

@@ -15,10 +15,11 @@ from typing import Sequence
 
 import numpy as np
 
-from .config import MethodConfig, SelectorConfig, load_preset
+from .checks import check_choice, check_device, check_folder
+from .config import MethodConfig, PresetError, SelectorConfig, load_preset
 from .episode import Episode
 from .errors import OmniEQAError
-from .memory import EpisodeMemory, ProjectionSettings, build_memory
+from .memory import KEEPS, EpisodeMemory, ProjectionSettings, build_memory, default_cache_dir
 from .models import Scores, load_model
 from .selection import Selection, dags, mmr, top_k, uniform
 from .views import CandidateView, auto_face_size, candidate_views, materialize
@@ -34,7 +35,7 @@ def run_selector(config: SelectorConfig, n: int, k: int, relevance: np.ndarray |
     if config.name == "uniform":
         return uniform(n, k)
     if relevance is None:
-        raise ValueError(f"selector {config.name} needs relevance scores")
+        raise PresetError(f"selector {config.name} needs relevance scores: give the method a model")
     if config.name == "top_k":
         return top_k(relevance, k)
     if config.name == "dags":
@@ -102,6 +103,11 @@ class Pipeline:
                  cache_dir: str | Path | None = None, keep: str = "all", show_progress: bool = True,
                  require_memory: bool = False, memories: "MemoryPool | None" = None):
         self.config = load_preset(config) if isinstance(config, str) else config
+        # checked here, before the model loads on first use
+        check_choice(keep, KEEPS, "keep")
+        check_device(device)
+        if self.config.model is not None or model is not None:
+            check_folder(cache_dir or default_cache_dir(), "the memory cache")
         self.device, self.cache_dir, self.keep, self.show_progress = device, cache_dir, keep, show_progress
         self.require_memory = require_memory
         self._model = model
@@ -131,9 +137,9 @@ class Pipeline:
 
     def memory(self, episode: Episode) -> EpisodeMemory | None:
         """The episode's memory, built on first use and kept."""
+        settings = self.settings(episode)  # checks the settings before the model loads
         if self.model is None:
             return None
-        settings = self.settings(episode)
         key = (id(self.model), settings, self.keep, str(self.cache_dir), str(episode.root.resolve()),
                tuple(f.path for f in episode.frames))
         return self.memories.get(key, lambda: build_memory(episode, self.model, self.cache_dir, settings,

@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 import numpy as np
 
+from .errors import ParameterError
+
 FALLBACKS = ("uniform", "relaxed", "low", "fill")
 
 
@@ -32,7 +34,7 @@ def _check_scores(scores) -> np.ndarray:
 
 def _check_k(k: int) -> int:
     if int(k) != k or k < 1:
-        raise ValueError(f"k must be an integer >= 1, got {k}")
+        raise ParameterError(f"k must be an integer >= 1, got {k}")
     return int(k)
 
 
@@ -58,7 +60,7 @@ def uniform(n: int, k: int) -> Selection:
     """min(k, n) indices evenly spaced in time order, round(linspace(0, n - 1, k)) as OpenEQA samples frames."""
     k = _check_k(k)
     if n < 1:
-        raise ValueError(f"n must be >= 1, got {n}")
+        raise ParameterError(f"n must be >= 1, got {n}")
     return Selection(tuple(int(i) for i in np.round(np.linspace(0, n - 1, min(k, n))).astype(int)))
 
 
@@ -125,7 +127,7 @@ def mmr(scores, embeddings, k: int, lam: float = 0.5) -> Selection:
     emb = _check_embeddings(embeddings, scores.size)
     k = min(_check_k(k), scores.size)
     if not 0.0 <= lam <= 1.0:
-        raise ValueError(f"lam must be in [0, 1], got {lam}")
+        raise ParameterError(f"lam must be in [0, 1], got {lam}")
     chosen: list[int] = []
     max_sim = np.full(scores.size, -np.inf)  # similarities may be negative: no floor at 0
     available = np.ones(scores.size, dtype=bool)

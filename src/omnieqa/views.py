@@ -12,7 +12,7 @@ from typing import Iterable, Iterator, Literal
 import numpy as np
 
 from .episode import Episode, Frame
-from .errors import ImageError
+from .errors import EpisodeError, ImageError, ParameterError
 from .images import image_size, jpeg_reduction, read_image
 from .projection import FACES, equirect_to_cubemap
 
@@ -35,7 +35,7 @@ class CandidateView:
         """Inverse of `id`: "000123/front" or "000123"."""
         frame, _, face = view_id.partition("/")
         if not frame.isdigit() or (face and face not in FACES):
-            raise ValueError(f"not a view id: {view_id!r} (expected 'NNNNNN' or 'NNNNNN/<face>', face one of "
+            raise ParameterError(f"not a view id: {view_id!r} (expected 'NNNNNN' or 'NNNNNN/<face>', face one of "
                              f"{', '.join(FACES)})")
         return cls(int(frame), face or None)
 
@@ -50,12 +50,12 @@ def candidate_views(episode: Episode, candidates: CandidateKind = "cube") -> lis
     """All candidates of an episode in view order (frame by frame, faces in FACES order)."""
     if candidates == "cube":
         if episode.kind != "equirect":
-            raise ValueError(f"episode {episode.name} has perspective frames; cube-face candidates need "
-                             "equirectangular frames (use candidates='frames')")
+            raise EpisodeError(episode.root, "frames are perspective; cube-face candidates need equirectangular "
+                                             "frames (use candidates='frames')")
         return [CandidateView(f.index, face) for f in episode.frames for face in FACES]
     if candidates == "frames":
         return [CandidateView(f.index) for f in episode.frames]
-    raise ValueError(f"candidates must be 'cube' or 'frames', not {candidates!r}")
+    raise ParameterError(f"candidates {candidates!r}: expected cube or frames")
 
 
 def read_frame(frame: Frame, face_size: int | None = None) -> np.ndarray:

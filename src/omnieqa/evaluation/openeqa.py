@@ -14,10 +14,12 @@ from importlib import resources
 from pathlib import Path
 from typing import Iterable, Literal
 
-from pydantic import BaseModel, ConfigDict, field_validator
+from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
 from ..episode import Episode, drop_rotation_frames, load_episode
-from ..errors import EpisodeError
+from ..checks import check_choice
+from ..config import _first_error
+from ..errors import EpisodeError, FileError
 
 Setting = Literal["original", "no-rotation"]
 SETTINGS: tuple[str, ...] = ("original", "no-rotation")
@@ -68,21 +70,32 @@ def load_questions(source: str = "hm3d", subset: str | None = None, path: str | 
 
     path: another file in the same schema instead of the shipped one.
     """
-    raw = json.loads(Path(path).read_text() if path else _data_text("open-eqa-v0.json"))
+    check_choice(subset, (None, "a-eqa"), "subset")
+    raw = _read_question_file(Path(path)) if path else json.loads(_data_text("open-eqa-v0.json"))
     questions = []
     for i, record in enumerate(raw):
         try:
             questions.append(Question.model_validate(record))
-        except ValueError as exc:
-            raise ValueError(f"{path or 'open-eqa-v0.json'}: record {i}: {exc}") from None
+        except ValidationError as exc:
+            raise FileError(path or "open-eqa-v0.json", f"record {i}: {_first_error(exc)}") from None
     if source != "all":
         questions = [q for q in questions if q.source == source]
     if subset == "a-eqa":
         ids = set(json.loads(_data_text("open-eqa-v0-184-questions.json")))
         questions = [q for q in questions if q.question_id in ids]
-    elif subset is not None:
-        raise ValueError(f"subset must be 'a-eqa' or None, not {subset!r}")
     return questions
+
+
+def _read_question_file(path: Path) -> list:
+    try:
+        raw = json.loads(path.read_text())
+    except OSError as exc:
+        raise FileError(path, f"cannot read the question file ({exc.strerror})") from None
+    except ValueError as exc:
+        raise FileError(path, f"not JSON ({exc})") from None
+    if not isinstance(raw, list):
+        raise FileError(path, "not a question file: expected a JSON list of OpenEQA records")
+    return raw
 
 
 def by_episode(questions: Iterable[Question]) -> dict[str, list[Question]]:
@@ -104,8 +117,7 @@ def episode_folder(frames_root: str | Path, episode_history: str) -> Path:
 def load_setting(frames_root: str | Path, episode_history: str, setting: str,
                  rotation_tolerance: float = 0.05) -> Episode:
     """The episode in an observation setting; raises EpisodeError when its folder is missing."""
-    if setting not in SETTINGS:
-        raise ValueError(f"setting must be one of {SETTINGS}, not {setting!r}")
+    check_choice(setting, SETTINGS, "setting")
     folder = episode_folder(frames_root, episode_history)
     if not folder.is_dir():
         raise EpisodeError(folder, "episode folder not found")

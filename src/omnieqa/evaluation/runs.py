@@ -23,7 +23,8 @@ import numpy as np
 
 from ..answer import Answerer
 from ..config import MethodConfig, PresetError, load_preset
-from ..errors import EpisodeError
+from ..checks import check_at_least, check_choice, check_device, check_folder, check_output_file
+from ..errors import EpisodeError, ParameterError
 from ..jsonl import append_jsonl, read_jsonl
 from ..memory import default_cache_dir
 from ..models import Scores, load_model
@@ -134,8 +135,33 @@ class RunSummary:
 def shard_episodes(episodes: Sequence[str], shard: tuple[int, int]) -> list[str]:
     i, n = shard
     if not (n >= 1 and 0 <= i < n):
-        raise ValueError(f"shard must be i/n with 0 <= i < n, got {i}/{n}")
+        raise ParameterError(f"shard {i}/{n}: must be i/n with 0 <= i < n")
     return [e for j, e in enumerate(sorted(episodes)) if j % n == i]
+
+
+def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequence[int], settings: Sequence[str],
+              frames_root: str | Path, out: str | Path, shard: tuple[int, int] = (0, 1),
+              cache_dir: str | Path | None = None, device: str | None = None) -> list[MethodConfig]:
+    """Check a run's settings and that it has something to do, before any model loads (the method configs are
+    returned): an error when no episode of this shard is under `frames_root` and no prediction is done yet."""
+    for setting in settings:
+        check_choice(setting, SETTINGS, "setting")
+    for k in ks:
+        check_at_least(k, 1, "k")
+    configs = [parse_method(m) for m in methods]
+    check_device(device)
+    check_folder(cache_dir or default_cache_dir(), "the memory cache")
+    check_output_file(out, "the predictions file")
+    if not questions:
+        raise ParameterError("no questions selected (check --source, --subset, --questions and --limit)")
+    episodes = shard_episodes(list(by_episode(questions)), shard)
+    root = Path(frames_root)
+    if not any((root / e).is_dir() for e in episodes) and not PredictionLog(out).keys:
+        problem = ("folder not found" if not root.is_dir() else
+                   f"none of the {len(episodes)} episodes of this run is in it (expected folders such as "
+                   f"{root / episodes[0]})" if episodes else "this shard has no episodes")
+        raise EpisodeError(root, f"frames root: {problem}; nothing to predict")
+    return configs
 
 
 def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Sequence[int],
@@ -144,10 +170,7 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
                    device: str | None = None, show_progress: bool = True, report=print) -> RunSummary:
     """Run (or resume) an evaluation; see the module docstring. `report(message)` receives warnings such as a
     missing episode folder (once per episode, with the number of questions it affects)."""
-    for setting in settings:
-        if setting not in SETTINGS:
-            raise ValueError(f"setting must be one of {SETTINGS}, not {setting!r}")
-    configs = [parse_method(m) for m in methods]
+    configs = check_run(questions, methods, ks, settings, frames_root, out, shard, cache_dir, device)
     models: dict[str, object] = {}
     pool = MemoryPool(size=2 * len(settings))  # one episode's memories in every setting, shared by the methods
     pipelines = []
@@ -193,6 +216,9 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
                     result.seconds["answer"] = reply.seconds
                     log.append(_record(q, config, setting, episode, result, reply, answerer.spec))
                     summary.written += 1
+    if not summary.written and not summary.skipped:
+        raise EpisodeError(frames_root, f"frames root: none of the {len(summary.missing_episodes)} episodes of "
+                                        "this run could be loaded from it; no predictions were made")
     return summary
 
 

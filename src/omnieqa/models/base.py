@@ -18,6 +18,9 @@ from typing import Protocol, Sequence, runtime_checkable
 import numpy as np
 import torch
 
+from ..checks import check_device
+from ..errors import ParameterError
+
 Features = dict[str, torch.Tensor]
 
 
@@ -35,7 +38,7 @@ class Scores:
         if on == "probability" and self.probability is not None:
             return self.probability
         if on not in ("probability", "score"):
-            raise ValueError(f"relevance is thresholded on 'probability' or 'score', not {on!r}")
+            raise ParameterError(f"threshold_on {on!r}: relevance is thresholded on 'probability' or 'score'")
         return self.score
 
     def __getitem__(self, q: int) -> "Scores":
@@ -96,7 +99,5 @@ def batches(n: int, size: int):
 
 
 def pick_device(device: str | torch.device | None) -> torch.device:
-    """The requested device, or CUDA when available, else CPU."""
-    if device is not None:
-        return torch.device(device)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    """The requested device (checked to exist: ParameterError if not), or CUDA when available, else CPU."""
+    return check_device(device)

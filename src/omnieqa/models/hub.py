@@ -9,7 +9,7 @@ from pathlib import Path
 import transformers
 from packaging.version import Version
 
-from ..errors import OmniEQAError
+from ..errors import MissingPackageError, OmniEQAError
 
 _WEIGHT_SUFFIXES = (".safetensors", ".bin")
 # transformers 4.56 renamed from_pretrained's torch_dtype to dtype.
@@ -26,6 +26,11 @@ def load_pretrained(cls, source: str, dtype=None, **kwargs):
         kwargs[_DTYPE_KW] = dtype
     try:
         return cls.from_pretrained(source, **kwargs)
+    except ImportError as exc:  # e.g. a SentencePiece tokenizer without sentencepiece installed
+        missing = MissingPackageError.from_import_error(exc, f"loading {cls.__name__} from {source!r}")
+        if missing is None:
+            raise
+        raise missing from None
     except OSError as exc:
         where = "folder" if Path(source).exists() else "hub id"
         hint = ("check that it holds a saved checkpoint (save_pretrained)" if where == "folder" else

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import check_face_size
+from ..errors import ParameterError
 from .geometry import FACES
 from .maps import cube_to_equirect_map, cubemap_map, perspective_map
 
@@ -26,7 +28,7 @@ def _check_equirect(image: np.ndarray) -> np.ndarray:
 def _size_pair(size: int | tuple[int, int]) -> tuple[int, int]:
     h, w = (size, size) if isinstance(size, (int, np.integer)) else size
     if h < 1 or w < 1:
-        raise ValueError(f"output size must be positive, got {size}")
+        raise ParameterError(f"output size {size}: must be positive")
     return int(h), int(w)
 
 
@@ -37,8 +39,7 @@ def equirect_to_cubemap(image: np.ndarray, face_size: int,
     The faces are views into one (6 * face_size, face_size, C) buffer rendered by a single remap.
     """
     _check_equirect(image)
-    if face_size < 1:
-        raise ValueError(f"face_size must be positive, got {face_size}")
+    check_face_size(face_size, image.shape[1])
     stacked = cubemap_map(image.shape[0], image.shape[1], int(face_size), interpolation).remap(image)
     return {face: stacked[k * face_size:(k + 1) * face_size] for k, face in enumerate(FACES)}
 

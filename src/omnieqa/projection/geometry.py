@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 
+from ..errors import ParameterError
+
 FACES: tuple[str, ...] = ("front", "right", "back", "left", "top", "bottom")
 
 #: (yaw, pitch) in degrees of the 90-degree camera that sees each cube face upright and unmirrored.
@@ -56,7 +58,7 @@ def view_directions(yaw_deg: float, pitch_deg: float, fov_deg: float, height: in
     b = (1 - 2 (i + 0.5) / height) tan(fov / 2) height / width.
     """
     if not 0.0 < fov_deg < 180.0:
-        raise ValueError(f"fov_deg must be in (0, 180), not {fov_deg}")
+        raise ParameterError(f"fov_deg {fov_deg}: must be in (0, 180) degrees")
     half = _half_extent(fov_deg)
     a = (2.0 * (np.arange(width) + 0.5) / width - 1.0) * half
     b = (1.0 - 2.0 * (np.arange(height) + 0.5) / height) * half * (height / width)

@@ -17,6 +17,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from ..errors import ParameterError
 from .geometry import FACE_ANGLES, FACES, camera_rotation, direction_to_equirect, equirect_directions, view_directions
 
 INTERPOLATIONS = {"nearest": cv2.INTER_NEAREST, "bilinear": cv2.INTER_LINEAR, "bicubic": cv2.INTER_CUBIC}
@@ -49,7 +50,7 @@ class SamplingMap:
 
 def check_interpolation(interpolation: str) -> str:
     if interpolation not in INTERPOLATIONS:
-        raise ValueError(f"interpolation must be one of {sorted(INTERPOLATIONS)}, not {interpolation!r}")
+        raise ParameterError(f"interpolation {interpolation!r}: expected one of {', '.join(INTERPOLATIONS)}")
     return interpolation
 
 
