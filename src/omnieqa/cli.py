@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 from typing import Optional
 
-import click
 import typer
+import typer.core
 from rich.console import Console
 from rich.markup import escape
 
@@ -18,14 +18,14 @@ from .errors import OmniEQAError, ParameterError
 _STATED_DEFAULT = re.compile(r"\[default: [^\]]+\]")
 
 
-def _show_defaults(command: click.Command) -> None:
+def _show_defaults(command) -> None:
     """Make every option of `command` and its subcommands show its default in --help: a "[default: ...]" written
     in the help text is kept visible (escaped, as Rich would read it as markup and drop it), an option without a
     value to show (None, an unset flag) gets "[default: none]" or "[default: off]"."""
     for sub in getattr(command, "commands", {}).values():
         _show_defaults(sub)
     for param in command.params:
-        if not isinstance(param, click.Option) or param.required or param.hidden:
+        if not isinstance(param, typer.core.TyperOption) or param.required or param.hidden:
             continue
         text = param.help or ""
         if not _STATED_DEFAULT.search(text):
@@ -135,19 +135,20 @@ _EPISODE = typer.Argument(..., help="Episode folder: frames in time order, or an
 _QUESTION = typer.Argument(..., help="The question about the episode.")
 _METHOD = typer.Option("ours", "--method", help="Preset: multi-frame, rag-blip, rag-blip-cube, mmr, ours, "
                                                  "reqa-style.")
-_MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's.")
+_MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's "
+                                                  "[default: the preset's].")
 _K = typer.Option(None, "-k", help="How many views [default: the preset's, 5].")
 _GAMMA = typer.Option(None, help="DAGS score threshold (on the probability, or on the score for models without "
-                                 "one: CLIP, lite).")
-_TAU = typer.Option(None, help="DAGS similarity threshold.")
+                                 "one: CLIP, lite) [default: the preset's].")
+_TAU = typer.Option(None, help="DAGS similarity threshold [default: the preset's].")
 _FACE_SIZE = typer.Option(None, help="Cube face size in px [default: frame width / 4].")
 _CANDIDATES = typer.Option(None, help="cube or frames, overriding the preset's (perspective episodes always use "
-                                      "frames).")
+                                      "frames) [default: the preset's].")
 _OUT = typer.Option(None, "--out", "-o", help="Write selection.json, the views and report.html.")
 _JSON = typer.Option(False, "--json", help="Print exactly one JSON object to stdout.")
 _SCORES = typer.Option(False, "--scores", help="With --json: include every candidate's scores.")
 _NO_INGEST = typer.Option(False, "--no-ingest", help="Use only an existing memory; fail if there is none.")
-_CACHE = typer.Option(None, "--cache", help="Memory cache folder.")
+_CACHE = typer.Option(None, "--cache", help="Memory cache folder [default: $OMNIEQA_CACHE or ~/.cache/omnieqa].")
 _DEVICE = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when available].")
 _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 

@@ -22,6 +22,7 @@ from .episode import Episode, drop_rotation_frames, load_episode
 from .errors import EpisodeError
 from .images import write_image
 from .memory import KEEPS, ProjectionSettings, build_memory, default_cache_dir
+from .models.spec import parse_spec
 from .progress import progress_bar
 from .projection.maps import check_interpolation
 from .views import auto_face_size, candidate_views, iter_episode_faces
@@ -64,6 +65,8 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
     check_folder(out, "the output folder")
     if model is not None:
         check_folder(cache_dir or default_cache_dir(), "the memory cache")
+        if isinstance(model, str):
+            parse_spec(model)
     if no_rotation:
         episode = drop_rotation_frames(episode).episode
     face_size = face_size or auto_face_size(episode)
