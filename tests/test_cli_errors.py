@@ -272,9 +272,17 @@ def test_sentencepiece_siglip_checkpoint_works(spm_siglip, tiny_episode, tmp_pat
     """google/siglip-* ship a SentencePiece model: sentencepiece and protobuf are dependencies, and the question
     is tokenized by SentencePiece itself."""
     import sentencepiece as spm
+    import tomllib
+
+    from packaging.requirements import Requirement
 
     from omnieqa.models import load_model
 
+    from conftest import REPO
+
+    declared = {Requirement(r).name for r in
+                tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]}
+    assert {"sentencepiece", "protobuf", "accelerate"} <= declared  # a clean install has them
     model = load_model(f"siglip:{spm_siglip}", device="cpu")
     processor = spm.SentencePieceProcessor(model_file=str(spm_siglip / "spiece.model"))
     question = "where is the red sofa"

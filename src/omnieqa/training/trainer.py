@@ -38,6 +38,7 @@ from ..models.preprocess import ImageTransform
 from ..progress import progress_bar
 from .lora import lora_config
 from .loss import positives, supcon_itm_loss
+from .vqav2 import DatasetError
 
 
 class TrainConfig(BaseModel):
@@ -101,7 +102,7 @@ class Trainer:
         self.transform = ImageTransform.from_processor(load_pretrained(AutoImageProcessor, config.base))
         self.train_set, self.val_set = split_by_image(list(examples), config.val_fraction, config.seed)
         if len(self.train_set) < config.batch_size:
-            raise ValueError(f"{len(self.train_set)} training pairs are fewer than one batch of {config.batch_size}")
+            raise DatasetError(f"{len(self.train_set)} training pairs are fewer than one batch of {config.batch_size}")
         self.steps_per_epoch = len(self.train_set) // (config.batch_size * config.grad_accum)
         self.total_steps = self.steps_per_epoch * config.epochs
         if config.max_steps:
