@@ -15,6 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 import numpy as np
 
+from .errors import ParameterError
+
 FALLBACKS = ("uniform-temporal", "uniform-index", "relaxed", "low", "fill")
 
 
@@ -38,7 +40,7 @@ def _check_scores(scores) -> np.ndarray:
 
 def _check_k(k: int) -> int:
     if int(k) != k or k < 1:
-        raise ValueError(f"k must be an integer >= 1, got {k}")
+        raise ParameterError(f"k must be an integer >= 1, got {k}")
     return int(k)
 
 
@@ -104,7 +106,7 @@ def uniform(n: int, k: int, frames=None, horizontal=None) -> Selection:
     For whole perspective frames (all horizontal, one per frame) both readings agree."""
     k = _check_k(k)
     if n < 1:
-        raise ValueError(f"n must be >= 1, got {n}")
+        raise ParameterError(f"n must be >= 1, got {n}")
     layout = _check_layout(frames, horizontal, n)
     if layout is None:
         return Selection(tuple(int(i) for i in np.round(np.linspace(0, n - 1, min(k, n))).astype(int)))
@@ -202,7 +204,7 @@ def mmr(scores, embeddings, k: int, lam: float = 0.5, frames=None, horizontal=No
     emb = _check_embeddings(embeddings, scores.size)
     k = min(_check_k(k), scores.size)
     if not 0.0 <= lam <= 1.0:
-        raise ValueError(f"lam must be in [0, 1], got {lam}")
+        raise ParameterError(f"lam must be in [0, 1], got {lam}")
     rank = _tie_rank(scores.size, k, _check_layout(frames, horizontal, scores.size))
     chosen: list[int] = []
     max_sim = np.full(scores.size, -np.inf)  # similarities may be negative: no floor at 0
