@@ -399,6 +399,88 @@ def train_run(
     typer.echo(f"adapter: {adapter}  (use it as --model blip2:{base}+{adapter})")
 
 
+render_app = typer.Typer(no_args_is_help=True, help="Render HM3D scenes at OpenEQA's poses (equirectangular "
+                                                    "episodes), and check renders against OpenEQA's frames.")
+app.add_typer(render_app, name="render")
+_UP = typer.Option("z", "--up", help="z: the scene is stored z-up (HM3D), y: standard y-up glTF.")
+_WIDTH = typer.Option(2048, "--width", help="Equirectangular frame width in px (height = width / 2).")
+_PERSPECTIVE = typer.Option(None, "--perspective", help="WxH: render pinhole frames (e.g. 1920x1080, OpenEQA's) "
+                                                        "instead of equirectangular ones; off by default.")
+_HFOV = typer.Option(90.0, "--hfov", help="Horizontal field of view of --perspective frames, degrees.")
+_GPU = typer.Option(False, "--gpu", help="Require a GPU's EGL instead of Mesa's llvmpipe.")
+
+
+def _frame_spec(width: int, perspective: Optional[str], hfov: float):
+    from .render.rasterizer import FrameSpec, parse_size
+
+    return FrameSpec(width=width, perspective=parse_size(perspective) if perspective else None, hfov=hfov)
+
+
+@render_app.command("scene")
+@user_errors
+def render_scene_cmd(
+    scene: Path = typer.Argument(..., help="Scene file (.glb from hm3d-val-glb-v0.2, or any glTF trimesh reads)."),
+    poses: Path = typer.Option(..., "--poses", help="Folder of NNNNN.txt 4x4 camera-to-world poses or OpenEQA "
+                                                    "NNNNN.pkl agent states."),
+    out: Path = typer.Option(..., "--out", "-o", help="Episode folder to write NNNNN-rgb.png and NNNNN.txt into."),
+    width: int = _WIDTH, up: str = _UP, perspective: Optional[str] = _PERSPECTIVE, hfov: float = _HFOV,
+    gpu: bool = _GPU, quiet: bool = _QUIET,
+):
+    """Render one frame per pose; finished frames are skipped, so a re-run resumes."""
+    from .render.openeqa import render_scene
+    from .render.scene import check_up
+
+    written, skipped = render_scene(scene, poses, out, _frame_spec(width, perspective, hfov), check_up(up), gpu,
+                                    show_progress=not quiet and sys.stderr.isatty())
+    typer.echo(f"{written} frames rendered, {skipped} already there: {out}")
+
+
+@render_app.command("openeqa")
+@user_errors
+def render_openeqa_cmd(
+    states_root: Path = typer.Option(..., help="Folder holding OpenEQA's states (hm3d-v0/<episode>/NNNNN.pkl)."),
+    scenes_root: Path = typer.Option(..., help="Folder holding the hm3d-val-glb-v0.2 scenes (searched for "
+                                               "<scene>.glb)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Frames root to write hm3d-v0/<episode>/ into."),
+    episode: list[str] = typer.Option([], "--episode", help="hm3d-v0/<episode>; repeatable [default: all HM3D "
+                                                          "episodes of the question set]."),
+    shard: str = typer.Option("0/1", help="i/n: this machine's share of the episodes."),
+    width: int = _WIDTH, up: str = _UP, perspective: Optional[str] = _PERSPECTIVE, hfov: float = _HFOV,
+    gpu: bool = _GPU, quiet: bool = _QUIET,
+):
+    """Render every HM3D episode of OpenEQA's question set from its state files (resumable, shardable)."""
+    from .render.openeqa import render_openeqa
+    from .render.scene import check_up
+
+    summary = render_openeqa(states_root, scenes_root, out, _frame_spec(width, perspective, hfov), episode,
+                             _shard(shard), check_up(up), gpu, show_progress=not quiet and sys.stderr.isatty(),
+                             report=lambda m: err.print(f"[yellow]{m}[/]", highlight=False, soft_wrap=True))
+    typer.echo(f"{summary.episodes} episodes: {summary.written} frames rendered, {summary.skipped} already there, "
+               f"{sum(map(len, summary.missing_scenes.values())) + len(summary.missing_states)} episodes missing: "
+               f"{out}")
+
+
+@render_app.command("check")
+@user_errors
+def render_check_cmd(
+    episode: Path = typer.Argument(..., help="An OpenEQA episode extracted with poses (NNNNN-rgb.png, NNNNN.txt)."),
+    scenes_root: Path = typer.Option(..., help="Folder holding the hm3d-val-glb-v0.2 scenes."),
+    frames: int = typer.Option(5, "--frames", help="How many evenly spaced frames to compare."),
+    up: str = _UP, hfov: float = _HFOV, gpu: bool = _GPU,
+):
+    """Render OpenEQA's own frames at their poses and print PSNR and SSIM against them."""
+    import numpy as np
+
+    from .render.check import check_episode
+    from .render.scene import check_up
+
+    results = check_episode(episode, scenes_root, frames, check_up(up), hfov, gpu)
+    for r in results:
+        typer.echo(f"{r.number:05d}  PSNR {r.psnr:6.2f} dB  SSIM {r.ssim:.4f}")
+    typer.echo(f"mean over {len(results)} frames: PSNR {np.mean([r.psnr for r in results]):.2f} dB, "
+               f"SSIM {np.mean([r.ssim for r in results]):.4f}")
+
+
 def main() -> None:
     app()
 
