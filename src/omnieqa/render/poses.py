@@ -93,7 +93,15 @@ def _numpy_globals() -> dict[tuple[str, str], object]:
     return allowed
 
 
+def _latin1_bytes(text: str, encoding: str) -> bytes:
+    """Protocol 2 stores bytes (a NumPy array's data) as `_codecs.encode(text, "latin1")`; only that is allowed."""
+    if encoding != "latin1" or not isinstance(text, str):
+        raise pickle.UnpicklingError(f"_codecs.encode with {encoding!r} is not how a state file stores bytes")
+    return text.encode("latin1")
+
+
 _ALLOWED: dict[tuple[str, str], object] = {
+    ("_codecs", "encode"): _latin1_bytes,
     ("habitat_sim.agent.agent", "AgentState"): AgentState,
     ("habitat_sim.agent.agent", "SixDOFPose"): SixDOFPose,
     ("quaternion", "quaternion"): Quaternion,
