@@ -17,11 +17,19 @@ install: $(STAMP)
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 
+# The renderer (`omnieqa render`, its tests) needs libEGL and Mesa's llvmpipe: installed with apt-get where they
+# are missing and we are root on a Debian-like system; otherwise the renderer names the package when it starts.
+EGL_PACKAGES ?= libegl1 libgl1-mesa-dri
+
 $(STAMP): pyproject.toml | $(PY)
+	@{ ldconfig -p 2>/dev/null | grep -q "libEGL.so.1 " && ls /usr/lib/*/dri/swrast_dri.so >/dev/null 2>&1; } || \
+		{ [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && echo "installing $(EGL_PACKAGES)" && \
+		  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(EGL_PACKAGES) >/dev/null; } || \
+		echo "warning: libEGL/Mesa missing and not installable here; omnieqa render will name the packages"
 	@$(PY) -c "import torch" 2>/dev/null || { echo "installing $(TORCH_PIN) (CPU build)"; $(PIP) install "$(TORCH_PIN)" 2>&1 | grep -v "^WARNING: Location" || true; $(PY) -c "import torch" 2>/dev/null; }
 	@echo "installing omnieqa and its dependencies into $(VENV)"
-	@$(PIP) install -e ".[test]" 2>&1 | grep -v "^WARNING: Location" || true
-	@$(PY) -c "import omnieqa, torch, cv2, py360convert" && touch $(STAMP)
+	@$(PIP) install -e ".[test,render]" 2>&1 | grep -v "^WARNING: Location" || true
+	@$(PY) -c "import omnieqa, torch, cv2, py360convert, moderngl, trimesh" && touch $(STAMP)
 
 DEMO_QUESTION ?= Where is the sofa?
 # lite has no match probability: gamma thresholds its score, P(view label = question label); 0.01 is 10x chance.

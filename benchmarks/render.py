@@ -1,0 +1,91 @@
+"""Rendering speed: equirectangular 2048x1024 frames of a generated textured scene of >= 500k triangles.
+
+Prints seconds per frame split into rendering the six cube faces (moderngl on EGL: Mesa llvmpipe on CPUs, or the
+GPU with --gpu), resampling them with `cubemap_to_equirect`, and PNG writing (cv2, zlib level 1, run-length strategy), medians after a
+warm-up frame (which also builds the cached resampling map and compiles the shaders, reported apart). PNG
+writing is compared in the same process with zlib level 3 and with PIL's `Image.save`, the writer
+OpenEQA's extract-frames.py uses. Goal on 2 CPU cores: <= 1.5 s per frame, PNG writing under a quarter of it.
+
+    python benchmarks/render.py [--frames 5] [--width 2048] [--gpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from omnieqa.projection import cubemap_to_equirect
+from omnieqa.render import Rasterizer, face_size_for, load_scene
+from omnieqa.render.episode_writer import encode_png, write_atomic
+from omnieqa.render.synthetic import box_room
+
+
+def timed(fn):
+    start = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=5)
+    parser.add_argument("--width", type=int, default=2048)
+    parser.add_argument("--gpu", action="store_true", help="require a GPU's EGL (fails on llvmpipe)")
+    parser.add_argument("--scene", type=Path, default=Path(tempfile.gettempdir()) / "omnieqa-bench-room.glb")
+    args = parser.parse_args()
+
+    if not args.scene.exists():
+        # 6 walls of 100x100 quads (120k triangles) with 1024 px textures, 300 textured spheres (384k triangles)
+        _, seconds = timed(lambda: box_room(args.scene, subdivisions=100, texture_size=1024, clutter=300))
+        print(f"generated {args.scene} in {seconds:.1f} s")
+    scene, load_s = timed(lambda: load_scene(args.scene))
+    print(f"scene: {scene.triangles} triangles, {len(scene.batches)} textures, loaded in {load_s:.2f} s; "
+          f"{os.cpu_count()} CPUs")
+    rng = np.random.default_rng(0)
+    face = face_size_for(args.width)
+    with Rasterizer(scene, gpu=args.gpu) as raster:
+        print(f"renderer: {raster.renderer}; faces {face}x{face} -> {args.width}x{args.width // 2}")
+        out = Path(tempfile.mkdtemp())
+        rows = []
+        for k in range(args.frames + 1):
+            pose = np.eye(4)
+            pose[:3, :3], _ = cv2.Rodrigues(np.array([0.0, rng.uniform(-np.pi, np.pi), 0.0]))
+            pose[:3, 3] = rng.uniform([-3, 1.2, -3], [3, 1.8, 3])
+            faces, t_render = timed(lambda: raster.render_cube(pose, face))
+            frame, t_resample = timed(lambda: cubemap_to_equirect(faces, args.width // 2, args.width))
+            _, t_png = timed(lambda: write_atomic(out / f"{k:05d}-rgb.png", encode_png(frame)))
+            if k == 0:
+                print(f"warm-up frame (shaders, resampling map): {t_render + t_resample + t_png:.2f} s")
+                continue
+            rows.append((t_render, t_resample, t_png))
+    render_s, resample_s, png_s = (statistics.median(c) for c in zip(*rows))
+    total = render_s + resample_s + png_s
+    print(f"per frame (median of {len(rows)}): render {render_s:.3f} s + resample {resample_s:.3f} s + "
+          f"PNG {png_s:.3f} s = {total:.3f} s")
+    print(f"goal <= 1.5 s per frame: {'met' if total <= 1.5 else 'NOT met'}; PNG share {png_s / total:.0%} "
+          f"(goal < 25%)")
+
+    from PIL import Image
+
+    def median_s(fn) -> float:
+        return statistics.median(timed(fn)[1] for _ in range(5))
+
+    bgr = cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)
+    level3 = [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    ours, zlib3 = median_s(lambda: encode_png(frame)), median_s(lambda: cv2.imencode(".png", bgr, level3))
+    pil = median_s(lambda: Image.fromarray(frame).save(io.BytesIO(), format="PNG"))
+    size_ours, size_3 = len(encode_png(frame)), len(cv2.imencode(".png", bgr, level3)[1])
+    print(f"PNG encode (median of 5): ours {ours:.3f} s, {size_ours / 1e6:.2f} MB; zlib level 3 {zlib3:.3f} s "
+          f"({zlib3 / ours:.1f}x ours), {size_3 / 1e6:.2f} MB; PIL as OpenEQA {pil:.3f} s ({pil / ours:.1f}x ours)")
+
+
+if __name__ == "__main__":
+    main()
