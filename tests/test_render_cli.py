@@ -149,6 +149,8 @@ def test_render_openeqa_maps_state_scene_paths_and_reports_missing_scenes_once(s
     result = runner.invoke(app, [*args[:7], str(sharded), *args[8:], "--shard", "1/2"])
     assert result.exit_code == 0, result.output
     assert sorted(p.parent.name for p in sharded.glob("hm3d-v0/*/00000-rgb.png")) == [Path(episodes[1]).name]
+    same = runner.invoke(app, [*args[:7], str(states), *args[8:]])
+    assert "--out must differ from --states-root" in one_line_error(same)
 
 
 def test_psnr_and_ssim_against_direct_formulas():

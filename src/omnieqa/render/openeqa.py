@@ -72,6 +72,8 @@ def render_openeqa(states_root: str | Path, scenes_root: str | Path, out_root: s
     states_root, out_root = Path(states_root), Path(out_root)
     if not states_root.is_dir():
         raise RenderError(states_root, "states root folder not found")
+    if out_root.resolve() == states_root.resolve():  # OpenEQA's own NNNNN-rgb.png there would count as done
+        raise RenderError(out_root, "--out must differ from --states-root (OpenEQA's own frames live there)")
     questions = by_episode(load_questions("hm3d"))
     wanted = list(episodes) if episodes else list(questions)
     unknown = [e for e in wanted if e not in questions and not (states_root / e).is_dir()]
