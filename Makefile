@@ -10,7 +10,7 @@ TORCH_PIN ?= torch==2.13.0
 DEMO_OUT ?= runs/demo
 PIP := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: demo test install bench clean
+.PHONY: demo test install bench clean chromium
 
 install: $(STAMP)
 
@@ -20,7 +20,7 @@ $(PY):
 $(STAMP): pyproject.toml | $(PY)
 	@$(PY) -c "import torch" 2>/dev/null || { echo "installing $(TORCH_PIN) (CPU build)"; $(PIP) install "$(TORCH_PIN)" 2>&1 | grep -v "^WARNING: Location" || true; $(PY) -c "import torch" 2>/dev/null; }
 	@echo "installing omnieqa and its dependencies into $(VENV)"
-	@$(PIP) install -e ".[test]" 2>&1 | grep -v "^WARNING: Location" || true
+	@$(PIP) install -e ".[test,serve]" 2>&1 | grep -v "^WARNING: Location" || true
 	@$(PY) -c "import omnieqa, torch, cv2, py360convert" && touch $(STAMP)
 
 DEMO_QUESTION ?= Where is the sofa?
@@ -30,7 +30,13 @@ demo: $(STAMP)
 	$(VENV)/bin/omnieqa select examples/sample_episode "$(DEMO_QUESTION)" --model lite --gamma 0.01 \
 		--cache runs/cache --out $(DEMO_OUT)/select
 
-test: $(STAMP)
+# The service page's browser test drives Debian's Chromium: installed when missing and apt-get can run as root.
+chromium:
+	@if [ ! -x /usr/bin/chromium ] && command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+		echo "installing chromium (the service page's browser test)"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; fi
+
+test: $(STAMP) chromium
 	$(PY) -m pytest -q
 
 $(VENV)/.omnieqa-bench: $(STAMP)

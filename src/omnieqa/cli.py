@@ -399,6 +399,38 @@ def train_run(
     typer.echo(f"adapter: {adapter}  (use it as --model blip2:{base}+{adapter})")
 
 
+@app.command()
+@user_errors
+def serve(
+    host: str = typer.Option("127.0.0.1", help="Address to bind; anything but loopback needs a token."),
+    port: int = typer.Option(8080, help="TCP port."),
+    model: str = typer.Option("lite", "--model", "-m", help="Relevance model spec kept loaded."),
+    method: str = _METHOD,
+    answerer: Optional[str] = typer.Option(None, "--answerer", "-a", help="hf:..., openai:... or blind:... for "
+                                           "/ask.", show_default="none: /ask refuses"),
+    base_url: Optional[str] = typer.Option(None, help="openai: server URL.", show_default="$OPENAI_BASE_URL"),
+    face_size: Optional[int] = typer.Option(None, help="Cube face size in px.", show_default="frame width / 4"),
+    cache: Optional[Path] = typer.Option(None, "--cache", help="Cache folder: memories and the streamed episodes.",
+                                         show_default="$OMNIEQA_CACHE or ~/.cache/omnieqa"),
+    data: list[Path] = typer.Option([], "--data", help="A folder whose episodes may be opened by path, besides "
+                                    "the cache; repeatable.", show_default="none"),
+    token: Optional[str] = typer.Option(None, "--token", envvar="OMNIEQA_TOKEN", help="Bearer token every route "
+                                        "but /healthz requires; required off loopback.", show_default="none"),
+    max_upload_mb: float = typer.Option(32.0, help="Largest request body in MB."),
+    batch_frames: int = typer.Option(8, min=1, help="Frames encoded per published memory snapshot."),
+    device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:1 ...", show_default="cuda when available"),
+):
+    """Serve episodes over HTTP: stream frames in, ask questions any time (API docs at /docs, a page at /)."""
+    from .memory import default_cache_dir
+    from .service import ServeConfig, serve as run_server
+
+    config = ServeConfig(model=model, method=method, face_size=face_size, cache=cache or default_cache_dir(),
+                         data=tuple(data), answerer=answerer, base_url=base_url, device=device,
+                         batch_frames=batch_frames)
+    err.print(f"omnieqa serve: http://{host}:{port}/ (API docs at /docs), cache {config.cache}", highlight=False)
+    run_server(config, host, port, token, int(max_upload_mb * (1 << 20)))
+
+
 def main() -> None:
     app()
 

@@ -1,0 +1,211 @@
+"""The service's state: one loaded relevance model, the episodes, the background encoder and the questions.
+
+Consistency rule: the encoder publishes a memory snapshot (the first n stored frames of an episode, every one
+encoded, the memory opened and its scoring features prepared) while holding the model lock, and a question takes
+the published snapshot under that same lock. So a question sees exactly the frames of the last snapshot published
+before it took the lock: every frame that `GET /episodes/{id}` reported as encoded before the question was sent,
+and none that was not yet encoded. Its reply names that count as `frames`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..config import MethodConfig, load_preset
+from ..errors import OmniEQAError
+from ..memory import default_cache_dir
+from ..pipeline import MemoryPool, Pipeline, SelectionResult
+from .store import Conflict, EpisodeStore, NotFound, Snapshot, check_id, inside
+
+log = logging.getLogger("omnieqa.service")
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """What `omnieqa serve` was started with."""
+
+    model: str = "lite"
+    method: str = "ours"
+    face_size: int | None = None
+    cache: Path = field(default_factory=default_cache_dir)
+    data: tuple[Path, ...] = ()           # folders whose episodes may be opened by path, besides the cache
+    answerer: str | None = None
+    base_url: str | None = None
+    device: str | None = None
+    batch_frames: int = 8                 # frames encoded per published snapshot
+    open_memories: int = 16               # memories kept open (about one per live episode)
+
+
+class Service:
+    """Episodes by id, their encoder thread, and select/ask over published snapshots."""
+
+    def __init__(self, config: ServeConfig, model=None, answerer=None):
+        from ..models import load_model
+
+        self.config = config
+        self.cache = Path(config.cache).resolve()
+        self.roots = [self.cache, *(Path(d).resolve() for d in config.data)]
+        self.episodes_dir = self.cache / "service" / "episodes"
+        self.episodes_dir.mkdir(parents=True, exist_ok=True)
+        self.default = self.method_config(config.method)  # an unknown method fails before the model loads
+        self.model = model if model is not None else load_model(config.model, device=config.device)
+        self.answerer = answerer
+        self.model_lock = threading.Lock()    # the model, the open memories and the published snapshots
+        self.answer_lock = threading.Lock()   # a local VLM is not safe to share between threads
+        self._registry_lock = threading.Lock()
+        self._pool = MemoryPool(config.open_memories)
+        self._pipelines: dict[str, Pipeline] = {}
+        self.stores: dict[str, EpisodeStore] = {}
+        for root in sorted(self.episodes_dir.iterdir()):
+            if (root / "episode.json").is_file():
+                self.stores[root.name] = EpisodeStore.open(root)
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self.encode_seconds_per_frame: float | None = None
+        self._thread = threading.Thread(target=self._encode_forever, name="omnieqa-encoder", daemon=True)
+
+    # --- life cycle -------------------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread.start()
+        self._wake.set()  # resume frames stored but not encoded before a restart
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=30)
+
+    # --- episodes ---------------------------------------------------------------------------------------------
+    def store(self, episode_id: str, create: bool = False) -> EpisodeStore:
+        check_id(episode_id)
+        with self._registry_lock:
+            if episode_id not in self.stores:
+                if not create:
+                    raise NotFound(f"no episode {episode_id!r}; upload a frame to create it, or open a folder")
+                self.stores[episode_id] = EpisodeStore.create(self.episodes_dir / episode_id)
+            return self.stores[episode_id]
+
+    def open_folder(self, path: str, episode_id: str | None = None) -> EpisodeStore:
+        """Serve an episode folder (either on-disk layout) found inside the cache or a --data folder."""
+        folder = inside(path, self.roots)
+        episode_id = check_id(episode_id or folder.name)
+        with self._registry_lock:
+            existing = self.stores.get(episode_id)
+            if existing is not None:
+                if existing.source != folder:
+                    raise Conflict(f"episode id {episode_id!r} is taken (by {existing.source or 'a stream'}); "
+                                   "pass another id")
+                return existing
+            store = EpisodeStore.create(self.episodes_dir / episode_id, source=folder)
+            self.stores[episode_id] = store
+        self._wake.set()
+        return store
+
+    def add_frame(self, episode_id: str, data: bytes, pose=None, timestamp=None) -> dict:
+        """Store a frame (durably) and queue it for encoding; the reply of POST /episodes/{id}/frames."""
+        store = self.store(episode_id, create=True)
+        frame = store.add(data, pose, timestamp)
+        self._wake.set()
+        encoded = len(store.snapshot.episode) if store.snapshot else 0
+        ahead = sum(len(s.frames) - (len(s.snapshot.episode) if s.snapshot else 0) for s in self.stores.values())
+        rate = self.encode_seconds_per_frame
+        return {"episode": store.id, "index": frame.index, "stored": True, "frames_stored": len(store.frames),
+                "frames_encoded": encoded,
+                "searchable_when": f"GET /episodes/{store.id} reports frames_encoded > {frame.index}",
+                "eta_seconds": None if rate is None else round(ahead * rate, 3)}
+
+    # --- the encoder ------------------------------------------------------------------------------------------
+    def _encode_forever(self) -> None:
+        while not self._stop.is_set():
+            if not self.encode_step():
+                self._wake.wait(timeout=1.0)
+                self._wake.clear()
+
+    def encode_step(self) -> bool:
+        """Encode the next batch of one episode with stored-but-unencoded frames and publish its snapshot;
+        False when there is nothing to do. Episodes take turns, the one waiting longest first."""
+        waiting = [s for s in list(self.stores.values())
+                   if s.error is None and len(s.frames) > (len(s.snapshot.episode) if s.snapshot else 0)]
+        if not waiting:
+            return False
+        store = min(waiting, key=lambda s: (len(s.snapshot.episode) if s.snapshot else 0) - len(s.frames))
+        published = len(store.snapshot.episode) if store.snapshot else 0
+        n = min(len(store.frames), max(published + self.config.batch_frames, store.resume_from))
+        episode = store.episode(n)
+        pipeline = self.pipeline(self.default)
+        start = time.perf_counter()
+        try:
+            with self.model_lock:
+                memory = pipeline.memory(episode)
+                memory.scoring_features()  # prepared now, so the next question pays only its own part
+                store.publish(Snapshot(episode, memory.disk_bytes()))
+        except OmniEQAError as exc:  # a frame that cannot be encoded: reported by GET, not retried forever
+            store.error = str(exc)
+            return True
+        except Exception as exc:  # a bug: logged with its traceback, and the encoder goes on with other episodes
+            log.exception("encoding episode %s failed", store.id)
+            store.error = f"internal error: {exc.__class__.__name__}: {exc}"
+            return True
+        if n > published:
+            self.encode_seconds_per_frame = (time.perf_counter() - start) / (n - published)
+        return True
+
+    # --- questions --------------------------------------------------------------------------------------------
+    def method_config(self, method: str, k: int | None = None, gamma: float | None = None,
+                      tau: float | None = None) -> MethodConfig:
+        """A preset as `omnieqa select --method M --model <served model> --face-size <served>` builds it."""
+        preset = load_preset(method)
+        return preset.override(model=self.config.model if preset.model else None, k=k, gamma=gamma, tau=tau,
+                               face_size=self.config.face_size)
+
+    def pipeline(self, config: MethodConfig) -> Pipeline:
+        key = config.model_dump_json()
+        if key not in self._pipelines:
+            with warnings.catch_warnings(record=True) as caught:  # said once in the log, not on every request
+                warnings.simplefilter("always")
+                self._pipelines[key] = Pipeline(config, model=self.model if config.model else None,
+                                                cache_dir=self.cache, show_progress=False, memories=self._pool)
+            for warning in caught:
+                log.warning("%s", warning.message)
+        return self._pipelines[key]
+
+    def select(self, episode_id: str, question: str, method: str | None = None, k: int | None = None,
+               gamma: float | None = None, tau: float | None = None):
+        """(pipeline, snapshot episode, SelectionResult) over the latest published snapshot."""
+        store = self.store(episode_id)
+        config = self.method_config(method or self.config.method, k, gamma, tau)
+        with self.model_lock:
+            snapshot = store.snapshot
+            if snapshot is None:
+                raise Conflict(f"episode {episode_id} has no encoded frame yet ({len(store.frames)} stored); "
+                               f"ask again when GET /episodes/{episode_id} reports frames_encoded > 0")
+            pipeline = self.pipeline(config)
+            result = pipeline.select(snapshot.episode, question)
+        return pipeline, snapshot.episode, result
+
+    def ask(self, episode_id: str, question: str, **options):
+        """select, then the answer from the selected views: (episode, result, Answer)."""
+        if self.answerer is None:
+            raise Conflict("this server was started without --answerer; use /select, or restart it with one")
+        pipeline, episode, result = self.select(episode_id, question, **options)
+        pixels = pipeline.materialize(episode, result)
+        with self.answer_lock:
+            reply = self.answerer.answer(result.question, pixels)
+        result.seconds["answer"] = reply.seconds
+        return episode, result, reply
+
+    def view_face_size(self, store: EpisodeStore) -> int:
+        return self.pipeline(self.default).face_size(store.episode())
+
+
+def selection_json(result: SelectionResult, episode_id: str, frames: int, scores: bool = False) -> dict:
+    """`omnieqa select --json`'s object plus the frame count it used and each selected view's image URLs."""
+    out = result.to_json(candidates=scores)
+    for row in out["selected"]:
+        row["image"] = f"/episodes/{episode_id}/views/{row['view']}.png"
+        row["where"] = f"/episodes/{episode_id}/where/{row['view']}.png"
+    return {"episode": episode_id, "frames": frames, **out}
