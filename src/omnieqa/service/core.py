@@ -20,7 +20,7 @@ from ..config import MethodConfig, load_preset
 from ..errors import OmniEQAError
 from ..memory import default_cache_dir
 from ..pipeline import MemoryPool, Pipeline, SelectionResult
-from .store import Conflict, EpisodeStore, NotFound, Snapshot, check_id, inside
+from .store import Conflict, EpisodeStore, NotFound, Snapshot, Upload, check_id, inside, remove_stale_uploads
 
 log = logging.getLogger("omnieqa.service")
 
@@ -52,6 +52,7 @@ class Service:
         self.roots = [self.cache, *(Path(d).resolve() for d in config.data)]
         self.episodes_dir = self.cache / "service" / "episodes"
         self.episodes_dir.mkdir(parents=True, exist_ok=True)
+        remove_stale_uploads(self.episodes_dir)
         self.default = self.method_config(config.method)  # an unknown method fails before the model loads
         self.model = model if model is not None else load_model(config.model, device=config.device)
         self.answerer = answerer
@@ -107,8 +108,15 @@ class Service:
 
     def add_frame(self, episode_id: str, data: bytes, pose=None, timestamp=None) -> dict:
         """Store a frame (durably) and queue it for encoding; the reply of POST /episodes/{id}/frames."""
-        store = self.store(episode_id, create=True)
-        frame = store.add(data, pose, timestamp)
+        existing = self.stores.get(check_id(episode_id))
+        if existing is not None:
+            existing.check_writable()
+        upload = Upload.stage(self.episodes_dir, data)  # a bad upload creates no episode
+        try:
+            store = self.store(episode_id, create=True)
+            frame = store.add(upload, pose, timestamp)
+        finally:
+            upload.discard()
         self._wake.set()
         encoded = len(store.snapshot.episode) if store.snapshot else 0
         ahead = sum(len(s.frames) - (len(s.snapshot.episode) if s.snapshot else 0) for s in self.stores.values())

@@ -122,6 +122,42 @@ def write_durably(path: Path, data: bytes) -> None:
 
 
 @dataclass
+class Upload:
+    """An uploaded frame, decoded completely and written (fsynced) under a temporary name in the episodes folder."""
+
+    path: Path
+    size: tuple[int, int]  # (width, height)
+    suffix: str
+
+    @classmethod
+    def stage(cls, folder: Path, data: bytes) -> "Upload":
+        """Refuses (BadUpload, nothing left behind) bytes that are not a complete JPEG, PNG or WEBP image."""
+        tmp = _write_temp(folder, data)
+        try:
+            pixels = read_image(tmp)
+            with Image.open(tmp) as im:
+                suffix = _SUFFIX.get(im.format or "")
+            if suffix is None:
+                raise BadUpload("upload is not usable as a frame: only JPEG, PNG and WEBP files are stored")
+            return cls(tmp, (pixels.shape[1], pixels.shape[0]), suffix)
+        except ImageError as exc:
+            tmp.unlink(missing_ok=True)
+            raise BadUpload(f"upload is not usable as a frame: {exc.problem}") from None
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+
+    def discard(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def remove_stale_uploads(folder: Path) -> None:
+    """Uploads killed before their rename were never acknowledged: drop them."""
+    for stale in folder.glob(".upload-*.tmp"):
+        stale.unlink(missing_ok=True)
+
+
+@dataclass
 class Snapshot:
     """A published memory: the episode prefix it holds and what the page and replies say about it."""
 
@@ -138,8 +174,6 @@ class EpisodeStore:
         self.snapshot: Snapshot | None = None
         self.error: str | None = None
         self._size: tuple[int, int] | None = None
-        for stale in root.glob(".upload-*.tmp"):  # an upload killed before its rename: never acknowledged
-            stale.unlink(missing_ok=True)
         if source is None:
             self.frames = self._stored_frames()
         else:
@@ -194,49 +228,38 @@ class EpisodeStore:
         return Episode(name=self.id, root=self.source or self.root, frames=frames, kind=classify_frame(size),
                        size=size)
 
-    def add(self, data: bytes, pose: Pose | None = None, timestamp: float | None = None) -> Frame:
-        """Store one uploaded frame durably and return it; refuses (BadUpload, nothing written) a file that is
-        not a complete image of the episode's frame size."""
+    def check_writable(self) -> None:
         if self.source is not None:
             raise Conflict(f"episode {self.id} was opened from the folder {self.source}; frames can be streamed "
                            "only into episodes created by uploading")
+
+    def add(self, upload: "Upload", pose: Pose | None = None, timestamp: float | None = None) -> Frame:
+        """Store a staged upload durably as the next frame and return it; refuses (BadUpload, nothing written)
+        one of another size than the episode's frames."""
+        self.check_writable()
         if timestamp is not None and not math.isfinite(timestamp):
             raise BadUpload(f"timestamp must be a finite number of seconds, got {timestamp}")
-        self.root.mkdir(parents=True, exist_ok=True)
-        tmp = _write_temp(self.root, data)
-        try:
-            try:
-                pixels = read_image(tmp)
-                with Image.open(tmp) as im:
-                    suffix = _SUFFIX.get(im.format or "")
-            except ImageError as exc:
-                raise BadUpload(f"upload is not usable as a frame: {exc.problem}") from None
-            if suffix is None:
-                raise BadUpload("upload is not usable as a frame: only JPEG, PNG and WEBP files are stored")
-            with self.lock:
-                size = self.size
-                got = (pixels.shape[1], pixels.shape[0])
-                if size is not None and got != size:
-                    raise BadUpload(f"upload is {got[0]}x{got[1]} but the frames of episode {self.id} are "
-                                    f"{size[0]}x{size[1]}; all frames of an episode must share a size")
-                index = len(self.frames)
-                path = self.root / f"{index:06d}.{suffix}"
-                if pose is not None or timestamp is not None:
-                    meta = {"pose": None if pose is None else _matrix(pose).tolist(), "timestamp": timestamp}
-                    write_durably(path.with_suffix(".json"), json.dumps(meta).encode())
-                os.replace(tmp, path)
-                _fsync_dir(self.root)
-                frame = Frame(index, path, pose, timestamp)
-                self.frames.append(frame)
-                return frame
-        finally:
-            tmp.unlink(missing_ok=True)
+        with self.lock:
+            size = self.size
+            if size is not None and upload.size != size:
+                raise BadUpload(f"upload is {upload.size[0]}x{upload.size[1]} but the frames of episode {self.id} "
+                                f"are {size[0]}x{size[1]}; all frames of an episode must share a size")
+            index = len(self.frames)
+            path = self.root / f"{index:06d}.{upload.suffix}"
+            if pose is not None or timestamp is not None:
+                meta = {"pose": None if pose is None else _matrix(pose).tolist(), "timestamp": timestamp}
+                write_durably(path.with_suffix(".json"), json.dumps(meta).encode())
+            os.replace(upload.path, path)
+            _fsync_dir(self.root)
+            frame = Frame(index, path, pose, timestamp)
+            self.frames.append(frame)
+            return frame
 
     def publish(self, snapshot: Snapshot) -> None:
         """Make a snapshot the one questions use, and record where a restart resumes."""
-        self.snapshot = snapshot
-        self.error = None
         write_durably(self.root / "encoded.json", json.dumps({"frames": len(snapshot.episode)}).encode())
+        self.error = None
+        self.snapshot = snapshot
 
     def summary(self) -> dict:
         """What GET /episodes/{id} replies."""

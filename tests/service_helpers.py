@@ -1,0 +1,42 @@
+"""Frames and servers for the service tests: small equirectangular PNGs cut from the sample episode's photos."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from conftest import SAMPLE_EPISODE
+from omnieqa.images import read_image
+
+SIZE = (256, 128)
+
+
+def frame_bytes(n: int, size: tuple[int, int] = SIZE, suffix: str = ".png") -> list[bytes]:
+    """n distinct 2:1 frames (the sample photos, turned a little further about the vertical axis each time)."""
+    photos = [cv2.resize(read_image(p), size, interpolation=cv2.INTER_AREA)
+              for p in sorted(SAMPLE_EPISODE.glob("*.jpg"))]
+    out = []
+    for i in range(n):
+        image = np.roll(photos[i % len(photos)], 7 * (i // len(photos)), axis=1)
+        ok, data = cv2.imencode(suffix, np.ascontiguousarray(image[..., ::-1]))
+        assert ok
+        out.append(data.tobytes())
+    return out
+
+
+def upload(client, episode: str, data: bytes, **form):
+    return client.post(f"/episodes/{episode}/frames", files={"image": ("frame.png", data, "image/png")}, data=form)
+
+
+def wait_encoded(client, episode: str, n: int, timeout: float = 120.0) -> dict:
+    """GET the episode until n frames are encoded (bounded in time)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        summary = client.get(f"/episodes/{episode}").json()
+        if summary["frames_encoded"] >= n or summary.get("error"):
+            return summary
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{episode}: {summary}")
+        time.sleep(0.05)
