@@ -1,0 +1,48 @@
+"""`omnieqa serve` as a real process: a kill -9 loses no acknowledged frame and the restarted server encodes
+every stored frame that was not encoded yet."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+httpx = pytest.importorskip("httpx", reason="the [serve] extra is not installed")
+
+from service_helpers import ServerProcess, frame_bytes, wait_encoded  # noqa: E402
+
+
+def test_kill_9_loses_no_acknowledged_frame_and_restart_resumes(tiny_blip2, tmp_path):
+    args = ["--model", f"blip2:{tiny_blip2}", "--cache", str(tmp_path / "cache"), "--batch-frames", "1"]
+    frames = frame_bytes(5)
+    folder = tmp_path / "cache" / "service" / "episodes" / "robot"
+    server = ServerProcess(*args)
+    try:
+        server.wait_ready()
+        with httpx.Client(base_url=server.url, timeout=30) as client:
+            acked = [client.post("/episodes/robot/frames", files={"image": ("f.png", data, "image/png")}).json()
+                     for data in frames[:4]]
+    finally:
+        server.kill()
+    assert [a["index"] for a in acked] == list(range(4))
+    # every acknowledged frame is on disk, byte for byte
+    assert [(folder / f"{i:06d}.png").read_bytes() for i in range(4)] == frames[:4]
+    encoded_at_kill = json.loads((folder / "encoded.json").read_text())["frames"] \
+        if (folder / "encoded.json").exists() else 0
+    # as if one more frame had been acknowledged just before the kill, and one upload had been cut mid-write
+    (folder / "000004.png").write_bytes(frames[4])
+    (folder.parent / ".upload-cut.tmp").write_bytes(frames[4][:100])
+
+    server = ServerProcess(*args)
+    try:
+        server.wait_ready()
+        with httpx.Client(base_url=server.url, timeout=30) as client:
+            summary = wait_encoded(client, "robot", 5)
+            reply = client.post("/episodes/robot/select", json={"question": "Where is the bed?", "scores": True})
+    finally:
+        server.kill()
+    assert encoded_at_kill < 5
+    assert summary["frames_stored"] == summary["frames_encoded"] == 5 and summary["error"] is None
+    assert reply.status_code == 200, reply.text
+    assert reply.json()["frames"] == 5 and {c["frame"] for c in reply.json()["candidates"]} == set(range(5))
+    assert not (folder.parent / ".upload-cut.tmp").exists()
