@@ -9,6 +9,7 @@ import numpy as np
 
 from conftest import SAMPLE_EPISODE
 from omnieqa.images import read_image
+from omnieqa.service.local import free_port
 
 SIZE = (256, 128)
 
@@ -40,53 +41,6 @@ def wait_encoded(client, episode: str, n: int, timeout: float = 120.0) -> dict:
         if time.monotonic() > deadline:
             raise TimeoutError(f"{episode}: {summary}")
         time.sleep(0.05)
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class ServerProcess:
-    """`omnieqa serve` as a real uvicorn subprocess on 127.0.0.1 and a random free port."""
-
-    def __init__(self, *args: str, env: dict | None = None):
-        import os
-        import subprocess
-        import sys
-        from pathlib import Path
-
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        omnieqa = Path(sys.executable).with_name("omnieqa")
-        self.process = subprocess.Popen([str(omnieqa), "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                                         *args], env={**os.environ, **(env or {})},
-                                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-
-    def wait_ready(self, timeout: float = 120.0) -> None:
-        import httpx
-
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise RuntimeError(f"server exited with {self.process.returncode}: "
-                                   f"{self.process.stderr.read().decode()[-2000:]}")
-            try:
-                if httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        raise TimeoutError("server did not start")
-
-    def kill(self, sig=None) -> None:
-        import signal
-
-        self.process.send_signal(sig or signal.SIGKILL)
-        self.process.wait(timeout=30)
 
 
 class ThreadServer:

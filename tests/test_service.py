@@ -237,3 +237,23 @@ def test_serve_refuses_a_public_address_without_a_token(tmp_path):
     assert result.exit_code == 2 and "not a loopback address: a token is required" in result.output
     result = CliRunner().invoke(cli, ["serve", "--method", "nope", "--cache", str(tmp_path)])
     assert result.exit_code == 2 and "unknown method 'nope'" in result.output
+
+
+def test_questions_before_any_frame_is_encoded_and_without_an_answerer(tiny_blip2, model, tmp_path):
+    service = Service(ServeConfig(model=f"blip2:{tiny_blip2}", cache=tmp_path / "cache"), model=model)
+    client = TestClient(create_app(service))  # not entered: no lifespan, so the encoder never runs
+    assert upload(client, "ep", frame_bytes(1)[0]).status_code == 201
+    reply = client.post("/episodes/ep/select", json={"question": QUESTION})
+    assert reply.status_code == 409 and "has no encoded frame yet (1 stored)" in reply.json()["error"]
+    service.encode_step()
+    assert client.post("/episodes/ep/select", json={"question": QUESTION}).json()["frames"] == 1
+    reply = client.post("/episodes/ep/ask", json={"question": QUESTION})
+    assert reply.status_code == 409 and "without --answerer" in reply.json()["error"]
+    reply = client.post("/episodes/ep/select", json={"question": "  "})
+    assert reply.status_code == 422 and "question is empty" in reply.json()["error"]
+    reply = client.post("/episodes/ep/select", json={"question": QUESTION, "method": "nope"})
+    assert reply.status_code == 422 and "unknown method 'nope'" in reply.json()["error"]
+    with ChatServer([(400, {"error": "bad request"}, 0)]) as chat:
+        service.answerer = load_answerer("openai:test-vlm", base_url=chat.url)
+        reply = client.post("/episodes/ep/ask", json={"question": QUESTION, "k": 1})
+    assert reply.status_code == 502 and reply.json()["error"].startswith("the answerer failed")

@@ -9,14 +9,15 @@ import pytest
 
 httpx = pytest.importorskip("httpx", reason="the [serve] extra is not installed")
 
-from service_helpers import ServerProcess, frame_bytes, wait_encoded  # noqa: E402
+from omnieqa.service.local import LocalServer  # noqa: E402
+from service_helpers import frame_bytes, wait_encoded  # noqa: E402
 
 
 def test_kill_9_loses_no_acknowledged_frame_and_restart_resumes(tiny_blip2, tmp_path):
     args = ["--model", f"blip2:{tiny_blip2}", "--cache", str(tmp_path / "cache"), "--batch-frames", "1"]
     frames = frame_bytes(5)
     folder = tmp_path / "cache" / "service" / "episodes" / "robot"
-    server = ServerProcess(*args)
+    server = LocalServer(*args)
     try:
         server.wait_ready()
         with httpx.Client(base_url=server.url, timeout=30) as client:
@@ -33,7 +34,7 @@ def test_kill_9_loses_no_acknowledged_frame_and_restart_resumes(tiny_blip2, tmp_
     (folder / "000004.png").write_bytes(frames[4])
     (folder.parent / ".upload-cut.tmp").write_bytes(frames[4][:100])
 
-    server = ServerProcess(*args)
+    server = LocalServer(*args)
     try:
         server.wait_ready()
         with httpx.Client(base_url=server.url, timeout=30) as client:

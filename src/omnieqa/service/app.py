@@ -20,6 +20,7 @@ from fastapi import FastAPI, File, Form, Query, Request, UploadFile
 from fastapi.responses import JSONResponse, RedirectResponse, Response
 from pydantic import BaseModel, Field
 
+from ..answer import AnswerError
 from ..config import preset_names
 from ..errors import OmniEQAError
 from ..report import THUMB_W, footprint_thumbnail
@@ -97,9 +98,11 @@ class BodyLimit:
 
 
 def _image(image: np.ndarray, suffix: str = ".png") -> Response:
-    """An RGB uint8 (H, W, 3) array as a PNG (or JPEG) response."""
+    """An RGB uint8 (H, W, 3) array as a PNG (or JPEG) response; a stored frame never changes, so neither do
+    its images."""
     _, data = cv2.imencode(suffix, cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR))
-    return Response(data.tobytes(), media_type="image/png" if suffix == ".png" else "image/jpeg")
+    return Response(data.tobytes(), media_type="image/png" if suffix == ".png" else "image/jpeg",
+                    headers={"Cache-Control": "private, max-age=3600"})
 
 
 def create_app(service: Service, token: str | None = None, max_upload_bytes: int = 32 << 20) -> FastAPI:
@@ -138,6 +141,10 @@ def create_app(service: Service, token: str | None = None, max_upload_bytes: int
     @app.exception_handler(ServiceError)
     async def service_error(_request, exc: ServiceError):
         return JSONResponse({"error": str(exc)}, status_code=exc.status)
+
+    @app.exception_handler(AnswerError)
+    async def answer_error(_request, exc: AnswerError):
+        return JSONResponse({"error": f"the answerer failed: {exc}"}, status_code=502)
 
     @app.exception_handler(OmniEQAError)
     async def user_error(_request, exc: OmniEQAError):

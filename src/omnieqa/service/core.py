@@ -135,7 +135,8 @@ class Service:
 
     def encode_step(self) -> bool:
         """Encode the next batch of one episode with stored-but-unencoded frames and publish its snapshot;
-        False when there is nothing to do. Episodes take turns, the one waiting longest first."""
+        False when there is nothing to do. The episode with the most frames waiting goes first, so streams take
+        turns."""
         waiting = [s for s in list(self.stores.values())
                    if s.error is None and len(s.frames) > (len(s.snapshot.episode) if s.snapshot else 0)]
         if not waiting:
