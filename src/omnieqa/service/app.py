@@ -117,8 +117,9 @@ def create_app(service: Service, token: str | None = None, max_upload_bytes: int
     app = FastAPI(title="omnieqa", version="0.1.0", lifespan=lifespan,
                   description="Stream 360-degree frames into episodes; ask questions about them any time.")
     page = resources.files("omnieqa.service").joinpath("page")
+    app.add_middleware(BodyLimit, limit=max_upload_bytes)
 
-    @app.middleware("http")
+    @app.middleware("http")  # added last, so it runs first: no body is read for a request without the token
     async def require_token(request: Request, call_next):
         if token is None or request.url.path in PUBLIC:
             return await call_next(request)
@@ -135,8 +136,6 @@ def create_app(service: Service, token: str | None = None, max_upload_bytes: int
         return JSONResponse({"error": "this server needs its token: send 'Authorization: Bearer <token>' (or open "
                                       "/?token=<token> once in a browser)"}, status_code=401,
                             headers={"WWW-Authenticate": "Bearer"})
-
-    app.add_middleware(BodyLimit, limit=max_upload_bytes)
 
     @app.exception_handler(ServiceError)
     async def service_error(_request, exc: ServiceError):

@@ -118,11 +118,10 @@ class Service:
         finally:
             upload.discard()
         self._wake.set()
-        encoded = len(store.snapshot.episode) if store.snapshot else 0
-        ahead = sum(len(s.frames) - (len(s.snapshot.episode) if s.snapshot else 0) for s in self.stores.values())
+        ahead = sum(len(s.frames) - s.encoded for s in list(self.stores.values()))
         rate = self.encode_seconds_per_frame
         return {"episode": store.id, "index": frame.index, "stored": True, "frames_stored": len(store.frames),
-                "frames_encoded": encoded,
+                "frames_encoded": store.encoded,
                 "searchable_when": f"GET /episodes/{store.id} reports frames_encoded > {frame.index}",
                 "eta_seconds": None if rate is None else round(ahead * rate, 3)}
 
@@ -135,14 +134,13 @@ class Service:
 
     def encode_step(self) -> bool:
         """Encode the next batch of one episode with stored-but-unencoded frames and publish its snapshot;
-        False when there is nothing to do. The episode with the most frames waiting goes first, so streams take
-        turns."""
-        waiting = [s for s in list(self.stores.values())
-                   if s.error is None and len(s.frames) > (len(s.snapshot.episode) if s.snapshot else 0)]
+        False when there is nothing to do. Episodes take turns: the one encoded least recently goes first."""
+        waiting = [s for s in list(self.stores.values()) if s.error is None and len(s.frames) > s.encoded]
         if not waiting:
             return False
-        store = min(waiting, key=lambda s: (len(s.snapshot.episode) if s.snapshot else 0) - len(s.frames))
-        published = len(store.snapshot.episode) if store.snapshot else 0
+        store = min(waiting, key=lambda s: s.last_encoded)
+        store.last_encoded = time.monotonic()
+        published = store.encoded
         n = min(len(store.frames), max(published + self.config.batch_frames, store.resume_from))
         episode = store.episode(n)
         pipeline = self.pipeline(self.default)

@@ -172,6 +172,7 @@ class EpisodeStore:
         self.id, self.root, self.source = root.name, root, source
         self.lock = threading.Lock()  # one writer of frame indices at a time
         self.snapshot: Snapshot | None = None
+        self.last_encoded = 0.0  # time.monotonic() of the encoder's last turn on this episode
         self.error: str | None = None
         self._size: tuple[int, int] | None = None
         if source is None:
@@ -255,6 +256,11 @@ class EpisodeStore:
             self.frames.append(frame)
             return frame
 
+    @property
+    def encoded(self) -> int:
+        """Frames in the published snapshot: every one of them encoded and searchable."""
+        return len(self.snapshot.episode) if self.snapshot else 0
+
     def publish(self, snapshot: Snapshot) -> None:
         """Make a snapshot the one questions use, and record where a restart resumes."""
         write_durably(self.root / "encoded.json", json.dumps({"frames": len(snapshot.episode)}).encode())
@@ -263,8 +269,7 @@ class EpisodeStore:
 
     def summary(self) -> dict:
         """What GET /episodes/{id} replies."""
-        stored = len(self.frames)
-        encoded = len(self.snapshot.episode) if self.snapshot else 0
+        stored, encoded = len(self.frames), self.encoded
         size = self.size
         return {"id": self.id, "source": self.source and str(self.source), "frames_stored": stored,
                 "frames_encoded": encoded, "pending": stored - encoded,
