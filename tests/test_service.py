@@ -22,10 +22,12 @@ from omnieqa.cli import app as cli  # noqa: E402
 from omnieqa.episode import load_episode  # noqa: E402
 from omnieqa.models import load_model  # noqa: E402
 from omnieqa.service import ServeConfig, Service, create_app  # noqa: E402
+from omnieqa.service.store import EpisodeStore  # noqa: E402
 from omnieqa.views import CandidateView, materialize  # noqa: E402
 from service_helpers import frame_bytes, upload, wait_encoded  # noqa: E402
 
 QUESTION = "Where is the red sofa?"
+POSE = "0 0 1 1.5  0 1 0 0  -1 0 0 -2  0 0 0 1"  # turned 90 degrees, at (1.5, 0, -2) m
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +61,7 @@ def test_streamed_episode_selects_and_answers_as_the_cli(serve, tiny_blip2, tmp_
     with ChatServer([(200, completion("Next to the window."), 0)]) as chat, \
             serve(answerer=load_answerer("openai:test-vlm", base_url=chat.url)) as client:
         for i, data in enumerate(frames):
-            reply = upload(client, "walk", data, timestamp=str(0.5 * i))
+            reply = upload(client, "walk", data, timestamp=str(0.5 * i), pose=POSE if i == 3 else "")
             assert reply.status_code == 201 and reply.json()["index"] == i
         assert wait_encoded(client, "walk", 5)["frames_encoded"] == 5
         served = client.post("/episodes/walk/select", json={"question": QUESTION, "k": 3, "scores": True}).json()
@@ -84,6 +86,9 @@ def test_streamed_episode_selects_and_answers_as_the_cli(serve, tiny_blip2, tmp_
     np.testing.assert_array_equal(pixels[..., ::-1], reference)
     assert where.status_code == 200 and where.headers["content-type"] == "image/png"
     assert json.loads((folder / "000003.json").read_text())["timestamp"] == 1.5
+    reopened = EpisodeStore.open(folder).frames  # as a restarted server reads them
+    np.testing.assert_array_equal(reopened[3].pose.position, [1.5, 0.0, -2.0])
+    assert reopened[3].pose.rotation[0, 2] == 1.0 and reopened[2].pose is None and reopened[1].timestamp == 0.5
 
 
 def test_a_question_sees_every_frame_encoded_before_it(serve):
@@ -179,6 +184,10 @@ def test_opened_folder_with_poses(serve, tiny_blip2, tmp_path):
         (data / f"{i:05d}-rgb.png").write_bytes(frame)
         (data / f"{i:05d}.txt").write_text("1 0 0 %d\n0 1 0 0\n0 0 1 0\n0 0 0 1\n" % i)
     with serve(data=(tmp_path / "data",)) as client:
+        (tmp_path / "data" / "empty").mkdir()
+        empty = client.post("/episodes/open", json={"path": str(tmp_path / "data" / "empty")})
+        assert empty.status_code == 422 and "no frames found" in empty.json()["error"]
+        assert not (client.service.episodes_dir / "empty").exists()
         opened = client.post("/episodes/open", json={"path": str(data)})
         assert opened.status_code == 201 and opened.json()["frames_stored"] == 3
         wait_encoded(client, "scene", 3)

@@ -64,7 +64,10 @@ class Service:
         self.stores: dict[str, EpisodeStore] = {}
         for root in sorted(self.episodes_dir.iterdir()):
             if (root / "episode.json").is_file():
-                self.stores[root.name] = EpisodeStore.open(root)
+                try:
+                    self.stores[root.name] = EpisodeStore.open(root)
+                except OmniEQAError as exc:  # e.g. an opened folder deleted since: the others are still served
+                    log.error("episode %s is not served: %s", root.name, exc)
         self._wake = threading.Event()
         self._stop = threading.Event()
         self.encode_seconds_per_frame: float | None = None

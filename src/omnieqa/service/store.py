@@ -183,6 +183,8 @@ class EpisodeStore:
 
     @classmethod
     def create(cls, root: Path, source: Path | None = None) -> "EpisodeStore":
+        if source is not None:
+            load_episode(source)  # a folder that is no episode is refused before anything is written
         root.mkdir(parents=True, exist_ok=True)
         write_durably(root / "episode.json", json.dumps({"id": root.name, "source": source and str(source)}).encode())
         _fsync_dir(root.parent)
@@ -203,7 +205,7 @@ class EpisodeStore:
             pose, timestamp = None, None
             if meta.exists():
                 data = json.loads(meta.read_text())
-                pose = parse_pose(json.dumps(data["pose"])) if data.get("pose") else None
+                pose = Pose.from_matrix(np.array(data["pose"])) if data.get("pose") else None
                 timestamp = data.get("timestamp")
             frames.append(Frame(index, path, pose, timestamp))
         return frames
