@@ -238,6 +238,8 @@ def test_token_is_required_everywhere_but_healthz(serve):
         assert client.get("/episodes", headers={"Authorization": "Bearer wrong"}).status_code == 401
         login = client.get("/?token=s3cret", follow_redirects=False)
         assert login.status_code == 303 and login.headers["location"] == "/"
+        cookie = login.headers["set-cookie"].lower()
+        assert "omnieqa_token=s3cret" in cookie and "httponly" in cookie and "samesite=strict" in cookie
         assert client.get("/info").status_code == 200  # the cookie it set now opens every route
 
 
@@ -266,3 +268,18 @@ def test_questions_before_any_frame_is_encoded_and_without_an_answerer(tiny_blip
         service.answerer = load_answerer("openai:test-vlm", base_url=chat.url)
         reply = client.post("/episodes/ep/ask", json={"question": QUESTION, "k": 1})
     assert reply.status_code == 502 and reply.json()["error"].startswith("the answerer failed")
+
+
+def test_episodes_take_turns_at_the_encoder(tiny_blip2, model, tmp_path):
+    service = Service(ServeConfig(model=f"blip2:{tiny_blip2}", cache=tmp_path / "cache", batch_frames=2),
+                      model=model)
+    client = TestClient(create_app(service))  # no lifespan: the test drives the encoder step by step
+    frames = frame_bytes(7)
+    for data in frames[:5]:
+        upload(client, "busy", data)
+    for data in frames[5:]:
+        upload(client, "quiet", data)
+    counts = []
+    while service.encode_step():
+        counts.append((service.stores["busy"].encoded, service.stores["quiet"].encoded))
+    assert counts == [(2, 0), (2, 2), (4, 2), (5, 2)]
