@@ -9,7 +9,7 @@ Sections:
 2. question latency (POST /select) with that warm memory, p50 and p95, against `omnieqa select --json` as a
    fresh process per question over the same frames and the same, already built, memory; their ratio (goal >= 10x);
 3. frames per second accepted into a second episode while a client asks questions about the first without pause,
-   and those questions' latency;
+   and the latency of those questions until the second episode is encoded (the encoder busy meanwhile);
 4. a load test: `--load` requests (uploads to two episodes and questions, 4 clients), bounded in time: errors,
    and whether every acknowledged frame is stored and encoded.
 """
@@ -132,12 +132,12 @@ def main() -> None:
             for path in streamed:
                 post_frame(client, "second", path)
             accepted = time.perf_counter() - start
+            wait_encoded(client, "second", len(streamed), args.timeout)
             stop.set()
             asker.join()
             print(f"\n3. {len(streamed)} frames into a second episode while questions run: "
                   f"{len(streamed) / accepted:.1f} frames/s acknowledged")
-            print(f"   questions meanwhile                  {percentiles(during)}")
-            wait_encoded(client, "second", len(streamed), args.timeout)
+            print(f"   questions until they are encoded     {percentiles(during)}")
 
             load_test(server.url, load, args)
     finally:

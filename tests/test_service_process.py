@@ -3,8 +3,6 @@ every stored frame that was not encoded yet."""
 
 from __future__ import annotations
 
-import json
-
 import pytest
 
 httpx = pytest.importorskip("httpx", reason="the [serve] extra is not installed")
@@ -28,8 +26,6 @@ def test_kill_9_loses_no_acknowledged_frame_and_restart_resumes(tiny_blip2, tmp_
     assert [a["index"] for a in acked] == list(range(4))
     # every acknowledged frame is on disk, byte for byte
     assert [(folder / f"{i:06d}.png").read_bytes() for i in range(4)] == frames[:4]
-    encoded_at_kill = json.loads((folder / "encoded.json").read_text())["frames"] \
-        if (folder / "encoded.json").exists() else 0
     # as if one more frame had been acknowledged just before the kill, and one upload had been cut mid-write
     (folder / "000004.png").write_bytes(frames[4])
     (folder.parent / ".upload-cut.tmp").write_bytes(frames[4][:100])
@@ -42,7 +38,6 @@ def test_kill_9_loses_no_acknowledged_frame_and_restart_resumes(tiny_blip2, tmp_
             reply = client.post("/episodes/robot/select", json={"question": "Where is the bed?", "scores": True})
     finally:
         server.kill()
-    assert encoded_at_kill < 5
     assert summary["frames_stored"] == summary["frames_encoded"] == 5 and summary["error"] is None
     assert reply.status_code == 200, reply.text
     assert reply.json()["frames"] == 5 and {c["frame"] for c in reply.json()["candidates"]} == set(range(5))

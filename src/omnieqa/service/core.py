@@ -1,10 +1,13 @@
 """The service's state: one loaded relevance model, the episodes, the background encoder and the questions.
 
-Consistency rule: the encoder publishes a memory snapshot (the first n stored frames of an episode, every one
-encoded, the memory opened and its scoring features prepared) while holding the model lock, and a question takes
-the published snapshot under that same lock. So a question sees exactly the frames of the last snapshot published
-before it took the lock: every frame that `GET /episodes/{id}` reported as encoded before the question was sent,
-and none that was not yet encoded. Its reply names that count as `frames`.
+Consistency rule: the encoder builds a memory snapshot (the first n stored frames of an episode, every one
+encoded, the memory opened and its scoring features prepared) aside, then publishes it in one assignment; a
+question takes the published snapshot when it starts. So a question sees exactly the frames of the last snapshot
+published before it started: every frame that `GET /episodes/{id}` reported as encoded before the question was
+sent, and none that was not yet encoded. Its reply names that count as `frames`.
+
+Encoding and questions run at the same time (the vision side encodes while the text side scores), so a question
+never waits for a batch; questions are scored one at a time (a tokenizer is not safe to share between threads).
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from pathlib import Path
 
 from ..config import MethodConfig, load_preset
 from ..errors import OmniEQAError
-from ..memory import default_cache_dir
+from ..memory import EpisodeMemory, default_cache_dir
 from ..pipeline import MemoryPool, Pipeline, SelectionResult
 from .store import Conflict, EpisodeStore, NotFound, Snapshot, Upload, check_id, inside, remove_stale_uploads
 
@@ -41,6 +44,23 @@ class ServeConfig:
     open_memories: int = 16               # memories kept open (about one per live episode)
 
 
+class SharedPool(MemoryPool):
+    """A MemoryPool that the encoder thread and request threads share: the dict is locked, a build is not (the
+    encoder's builds take seconds, and questions must not wait for them)."""
+
+    def __init__(self, size: int):
+        super().__init__(size)
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple, build) -> EpisodeMemory:
+        with self._lock:
+            if key in self._open:
+                return super().get(key, build)
+        memory = build()
+        with self._lock:
+            return super().get(key, lambda: memory)
+
+
 class Service:
     """Episodes by id, their encoder thread, and select/ask over published snapshots."""
 
@@ -56,10 +76,10 @@ class Service:
         self.default = self.method_config(config.method)  # an unknown method fails before the model loads
         self.model = model if model is not None else load_model(config.model, device=config.device)
         self.answerer = answerer
-        self.model_lock = threading.Lock()    # the model, the open memories and the published snapshots
+        self.question_lock = threading.Lock()  # one question scored at a time
         self.answer_lock = threading.Lock()   # a local VLM is not safe to share between threads
         self._registry_lock = threading.Lock()
-        self._pool = MemoryPool(config.open_memories)
+        self._pool = SharedPool(config.open_memories)
         self._pipelines: dict[str, Pipeline] = {}
         self.stores: dict[str, EpisodeStore] = {}
         for root in sorted(self.episodes_dir.iterdir()):
@@ -149,10 +169,9 @@ class Service:
         pipeline = self.pipeline(self.default)
         start = time.perf_counter()
         try:
-            with self.model_lock:
-                memory = pipeline.memory(episode)
-                memory.scoring_features()  # prepared now, so the next question pays only its own part
-                store.publish(Snapshot(episode, memory.disk_bytes()))
+            memory = pipeline.memory(episode)  # encodes the new frames, while questions use the last snapshot
+            memory.scoring_features()  # prepared now, so the next question pays only its own part
+            store.publish(Snapshot(episode, memory.disk_bytes()))
         except OmniEQAError as exc:  # a frame that cannot be encoded: reported by GET, not retried forever
             store.error = str(exc)
             return True
@@ -188,12 +207,12 @@ class Service:
         """(pipeline, snapshot episode, SelectionResult) over the latest published snapshot."""
         store = self.store(episode_id)
         config = self.method_config(method or self.config.method, k, gamma, tau)
-        with self.model_lock:
-            snapshot = store.snapshot
-            if snapshot is None:
-                raise Conflict(f"episode {episode_id} has no encoded frame yet ({len(store.frames)} stored); "
-                               f"ask again when GET /episodes/{episode_id} reports frames_encoded > 0")
-            pipeline = self.pipeline(config)
+        snapshot = store.snapshot  # read once: the encoder may publish the next one meanwhile
+        if snapshot is None:
+            raise Conflict(f"episode {episode_id} has no encoded frame yet ({len(store.frames)} stored); "
+                           f"ask again when GET /episodes/{episode_id} reports frames_encoded > 0")
+        pipeline = self.pipeline(config)
+        with self.question_lock:
             result = pipeline.select(snapshot.episode, question)
         return pipeline, snapshot.episode, result
 
