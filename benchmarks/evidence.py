@@ -10,7 +10,8 @@ half `test` (held out). For each method (its preset, with `--model` replaced and
 recall@1 (the first view selected shows the evidence) and recall@5 (one of the K=5 selected does), per split.
 Whole-frame methods (multi-frame) count a frame as a hit when one of its faces is evidence.
 It then prints the reliability table of each model's match probability over all (question, face) pairs of the
-test split and writes it as a PNG.
+test split (evidence frequency weighted to BLIP-2's prior of one match per two non-matches, the odds the map is
+fitted on, see calibration.py) and writes it as a PNG.
 """
 
 from __future__ import annotations
@@ -71,7 +72,11 @@ def pair_labels(view_ids: list[str], questions: list[Question]) -> np.ndarray:
 
 
 def reliability_table(probability: np.ndarray, label: np.ndarray, bins: int = 10) -> list[tuple]:
-    """(low, high, count, mean probability, evidence frequency) per equal-width probability bin."""
+    """(low, high, count, mean probability, evidence frequency) per equal-width probability bin; the frequency
+    is weighted to BLIP-2's ITM prior, as the map was fitted (calibration.prior_weights)."""
+    from omnieqa.models.calibration import ITM_PRIOR, prior_weights
+
+    weight = prior_weights(label, ITM_PRIOR)
     edges = np.linspace(0.0, 1.0, bins + 1)
     which = np.clip(np.digitize(probability, edges[1:-1]), 0, bins - 1)
     rows = []
@@ -79,7 +84,7 @@ def reliability_table(probability: np.ndarray, label: np.ndarray, bins: int = 10
         inside = which == b
         n = int(inside.sum())
         rows.append((edges[b], edges[b + 1], n, float(probability[inside].mean()) if n else float("nan"),
-                     float(label[inside].mean()) if n else float("nan")))
+                     float(np.average(label[inside], weights=weight[inside])) if n else float("nan")))
     return rows
 
 
@@ -100,7 +105,7 @@ def write_reliability_png(tables: dict[str, list[tuple]], path: Path) -> None:
         used = [r for r in rows if r[2]]
         ax.plot([r[3] for r in used], [r[4] for r in used], "o-", label=f"{name} (ECE {expected_calibration_error(rows):.3f})")
     ax.set_xlabel("match probability (bin mean)")
-    ax.set_ylabel("fraction of faces that show the evidence")
+    ax.set_ylabel("evidence frequency (at 1:2 odds)")
     ax.set_title("reliability, held-out questions")
     ax.legend(loc="upper left", fontsize=8)
     path.parent.mkdir(parents=True, exist_ok=True)
