@@ -24,10 +24,10 @@ $(STAMP): pyproject.toml | $(PY)
 	@$(PY) -c "import omnieqa, torch, cv2, py360convert" && touch $(STAMP)
 
 DEMO_QUESTION ?= Where is the sofa?
-# lite has no match probability: gamma thresholds its score, P(view label = question label); 0.01 is 10x chance.
+# lite's match probability is calibrated to BLIP-2's, so the presets' thresholds apply as they are.
 demo: $(STAMP)
 	$(VENV)/bin/omnieqa ingest examples/sample_episode --out $(DEMO_OUT) --model lite --cache runs/cache
-	$(VENV)/bin/omnieqa select examples/sample_episode "$(DEMO_QUESTION)" --model lite --gamma 0.01 \
+	$(VENV)/bin/omnieqa select examples/sample_episode "$(DEMO_QUESTION)" --model lite \
 		--cache runs/cache --out $(DEMO_OUT)/select
 
 test: $(STAMP)

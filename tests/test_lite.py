@@ -1,4 +1,4 @@
-"""The offline `lite` model on the real sample episode, and `omnieqa ingest --model`."""
+"""The offline `lite` model on the real sample episode, and `omnieqa ingest/select --model lite`."""
 
 from __future__ import annotations
 
@@ -6,37 +6,68 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from omnieqa.cli import app
 from omnieqa.episode import load_episode
 from omnieqa.models import load_model
-from omnieqa.models.lite import content_words, imagenet_classes
+from omnieqa.models import lite as lite_module
+from omnieqa.models.lite import cached_text_embeddings, content_words, files_digest, imagenet_classes, vocabulary
+from omnieqa.models.lite_vision import OnnxModel, torch_model
 from omnieqa.views import candidate_views, materialize
 
-# Objects plainly visible in one face of the sample episode, found by looking at its contact sheet.
+# Objects plainly visible in the sample episode, found by looking at every face (the sofa with red cushions, the
+# freestanding tub beside the basin, the twin beds, the suite's bed, the hotel's red bed).
 VISIBLE = {
-    "Where is the sofa?": "000000/back",        # living room: the sofa with red cushions
-    "Is there a bathtub?": "000004/right",      # bathroom: the freestanding tub beside the basin
-    "Where is the bed?": "000001/front",        # bedroom: the two twin beds
+    "Where is the sofa?": {"000000/back", "000002/front", "000003/back"},
+    "Is there a bathtub?": {"000004/right"},
+    "Where is the bed?": {"000001/front", "000002/left", "000003/right"},
 }
 
 
+@pytest.fixture(scope="module", autouse=True)
+def lite_cache(tmp_path_factory):
+    """lite's ONNX export and class-name embeddings go to $OMNIEQA_CACHE/lite: one folder for this module."""
+    folder = tmp_path_factory.mktemp("lite_cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("OMNIEQA_CACHE", str(folder))
+        yield folder
+
+
 @pytest.fixture(scope="module")
-def lite():
+def lite(lite_cache):
     return load_model("lite", device="cpu")
 
 
-def test_visible_objects_rank_in_the_top_two(lite, sample_episode_dir):
+@pytest.fixture(scope="module")
+def sample_faces(sample_episode_dir):
     episode = load_episode(sample_episode_dir)
     views = candidate_views(episode)
-    features = lite.encode(materialize(episode, views, 256))
-    scores = lite.score(features, list(VISIBLE)).score
+    return views, materialize(episode, views, 256)
+
+
+def test_visible_objects_rank_first(lite, sample_faces):
+    views, pixels = sample_faces
+    scores = lite.score(lite.encode(pixels), list(VISIBLE))
     ids = [v.id for v in views]
-    for row, (question, face) in zip(scores, VISIBLE.items()):
-        top2 = [ids[i] for i in np.argsort(-row, kind="stable")[:2]]
-        assert face in top2, (question, top2)
-    assert np.all(scores >= 0) and np.all(scores <= 1), "the score is a probability of coinciding labels"
+    assert np.all(scores.score >= 0) and np.all(scores.score <= 1), "the score is a probability of coinciding labels"
+    np.testing.assert_allclose(scores.probability, lite.calibration(scores.score), rtol=1e-6)
+    for row, p, (question, faces) in zip(scores.score, scores.probability, VISIBLE.items()):
+        best = int(np.argmax(row))
+        assert ids[best] in faces, (question, ids[best])
+        assert p[best] >= 0.1, "calibrated to BLIP-2's odds, the evidence clears the paper's gamma"
+
+
+def test_onnx_features_equal_eager_torch_on_real_views(lite, sample_faces):
+    _, pixels = sample_faces
+    assert isinstance(lite.vision, OnnxModel), "the CPU path runs ONNX Runtime"
+    got = lite.encode(pixels[:12])
+    with torch.inference_mode():
+        probs, pooled = torch_model("cpu")(lite.pixels(pixels[:12]))
+    torch.testing.assert_close(got["probs"], probs, atol=2e-5, rtol=1e-4)
+    torch.testing.assert_close(got["embedding"], pooled, atol=1e-4, rtol=1e-4)
+    assert got["probs"].argmax(-1).tolist() == probs.argmax(-1).tolist()
 
 
 def test_lite_features_and_embeddings(lite):
@@ -47,12 +78,59 @@ def test_lite_features_and_embeddings(lite):
     np.testing.assert_allclose(f["probs"].sum(-1).numpy(), 1.0, atol=1e-5)
     emb = lite.embed(f)
     np.testing.assert_allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-6)
-    # the logits path equals the package's own forward
-    import torch
-
+    # the head equals the package's own forward (extract_features, pooling, dropout-free classifier)
     with torch.no_grad():
-        ref = lite.vision(lite.pixels(views)).softmax(-1)
+        ref = torch_model("cpu").net(lite.pixels(views)).softmax(-1)
     torch.testing.assert_close(f["probs"], ref, atol=1e-5, rtol=1e-4)
+
+
+def test_question_labels_take_each_class_by_its_best_name(lite):
+    names, owner = vocabulary()
+    sofa = imagenet_classes().index("studio couch")
+    assert "sofa" in [n for n, o in zip(names, owner) if o == sofa]
+    q = lite.question_labels(["Where is the sofa?"])[0]
+    assert int(q.argmax()) == sofa
+    ref_sim = lite.embed_text(["sofa"]) @ lite.embed_text([n for n, o in zip(names, owner) if o == sofa]).T
+    best = lite.embed_text(["sofa"]) @ lite.name_embeddings.T
+    assert float(best[0, owner == sofa].max()) == pytest.approx(float(ref_sim.max()), abs=1e-5)
+
+
+def test_label_cache_is_keyed_by_vocabulary_and_weights(tmp_path):
+    calls = []
+
+    def embed(texts):
+        calls.append(list(texts))
+        return torch.randn(len(texts), 4)
+
+    first = cached_text_embeddings(["bed", "sofa"], "weights-a", embed, tmp_path)
+    again = cached_text_embeddings(["bed", "sofa"], "weights-a", embed, tmp_path)
+    assert len(calls) == 1 and torch.equal(first, again)
+    cached_text_embeddings(["bed", "couch"], "weights-a", embed, tmp_path)   # vocabulary changed
+    cached_text_embeddings(["bed", "sofa"], "weights-b", embed, tmp_path)    # MiniLM weights changed
+    assert len(calls) == 3
+    for path in (tmp_path / "lite").glob("labels-*.npy"):
+        path.write_bytes(b"\x93NUMPY")  # torn writes are recomputed, not trusted
+    assert cached_text_embeddings(["bed", "sofa"], "weights-a", embed, tmp_path).shape == (2, 4)
+    assert len(calls) == 4
+
+
+def test_fingerprint_follows_weight_bytes_vocabulary_and_calibration(lite, tmp_path, monkeypatch):
+    weights = tmp_path / "w.pth"
+    weights.write_bytes(b"\0" * 64)
+    before_bytes = files_digest([weights])
+    weights.write_bytes(b"\0" * 63 + b"\1")  # same name and size, other bytes
+    assert files_digest([weights]) != before_bytes
+    monkeypatch.setattr(lite_module, "weights_path", lambda: weights)
+    assert load_model("lite", device="cpu").fingerprint != lite.fingerprint
+    monkeypatch.undo()
+    names, owner = vocabulary()
+    monkeypatch.setattr(lite_module, "vocabulary", lambda: (names[:-1], owner[:-1]))
+    assert load_model("lite", device="cpu").fingerprint != lite.fingerprint
+    monkeypatch.undo()
+    from omnieqa.models.calibration import Calibration
+
+    assert load_model("lite", device="cpu", calibration=Calibration(1.0, 0.0, "log")).fingerprint != lite.fingerprint
+    assert load_model("lite", device="cpu").fingerprint == lite.fingerprint
 
 
 def test_lite_text_embedding_equals_sentence_transformers(lite):
@@ -89,3 +167,27 @@ def test_ingest_builds_memory_then_reuses_it(sample_episode_dir, tmp_path):
 def test_ingest_bad_spec_exits_2(sample_episode_dir, tmp_path):
     result = CliRunner().invoke(app, ["ingest", str(sample_episode_dir), "--out", str(tmp_path), "-m", "blip3:x"])
     assert result.exit_code == 2 and "unknown backend 'blip3'" in result.output
+
+
+EVIDENCE = {**VISIBLE, "Where can I sleep?": VISIBLE["Where is the bed?"]}
+
+
+def test_select_with_no_flags_finds_the_evidence_and_reuses_features(sample_episode_dir, tmp_path, monkeypatch):
+    runner = CliRunner()
+    cache = str(tmp_path / "cache")
+    for question, evidence in EVIDENCE.items():
+        result = runner.invoke(app, ["select", str(sample_episode_dir), question, "--model", "lite", "--json",
+                                     "--cache", cache])
+        assert result.exit_code == 0, result.output
+        data = json.loads(result.stdout)
+        assert data["fallback"] is None and data["selected"][0]["view"] in evidence, (question, data)
+        assert all(0.0 <= row["probability"] <= 1.0 for row in data["selected"])
+
+    def no_image_model(*args, **kwargs):
+        raise AssertionError("select on an existing lite memory loaded the image model")
+
+    monkeypatch.setattr(lite_module, "load_vision", no_image_model)
+    result = runner.invoke(app, ["select", str(sample_episode_dir), "Is there a bathtub?", "--model", "lite",
+                                 "--method", "mmr", "--no-ingest", "--json", "--cache", cache])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["selected"][0]["view"] == "000004/right"

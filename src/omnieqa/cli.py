@@ -93,10 +93,13 @@ _EPISODE = typer.Argument(..., help="Episode folder: frames in time order, or an
 _QUESTION = typer.Argument(..., help="The question about the episode.")
 _METHOD = typer.Option("ours", "--method", help="Preset: multi-frame, rag-blip, rag-blip-cube, mmr, ours, "
                                                  "reqa-style.")
-_MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's.")
+_MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's. lite (offline, "
+                                                  "CPU) finds large furniture and fixtures, misses small objects, "
+                                                  "colours and text: evidence recall@5 0.64, top-1 0.39 with ours "
+                                                  "(benchmarks/evidence.py).")
 _K = typer.Option(None, "-k", help="How many views [default: the preset's, 5].")
-_GAMMA = typer.Option(None, help="DAGS score threshold (on the probability, or on the score for models without "
-                                 "one: CLIP, lite).")
+_GAMMA = typer.Option(None, help="DAGS threshold on the match probability (the raw score only for a model with "
+                                 "no probability: a CLIP checkpoint with no fitted calibration).")
 _TAU = typer.Option(None, help="DAGS similarity threshold.")
 _FACE_SIZE = typer.Option(None, help="Cube face size in px [default: frame width / 4].")
 _CANDIDATES = typer.Option(None, help="cube or frames, overriding the preset's (perspective episodes always use "

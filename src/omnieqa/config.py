@@ -21,8 +21,9 @@ class PresetError(OmniEQAError, ValueError):
 
 class SelectorConfig(BaseModel):
     """Which selector and its parameters. `threshold_on`: what gamma (DAGS) and the relevance of MMR and Top-K
-    use; "probability" falls back to the raw score for models without a probability (CLIP, lite), so gamma must
-    then be set on that model's score scale."""
+    use. Every model's probability has BLIP-2's meaning (lite's and CLIP's are calibrated to it), so one gamma,
+    tau and lam serve every model; "probability" falls back to the raw score only for a model with none (a CLIP
+    checkpoint with no fitted calibration), where gamma must be set on that model's score scale."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     name: Literal["dags", "top_k", "mmr", "uniform"]

@@ -1,18 +1,23 @@
 """CLIP and SigLIP relevance: cosine similarity of the image and question embeddings.
 
 The image embedding (the projected, L2-normalised pooled output) is both the feature kept per view and the
-diversity embedding. CLIP's score is the cosine similarity and it has no match probability, so a gamma threshold
-applies to the cosine itself; SigLIP's probability is its own sigmoid, sigmoid(exp(t) cos + b).
+diversity embedding. SigLIP's probability is its own sigmoid, sigmoid(exp(t) cos + b). CLIP has none of its own
+(its softmax is over a batch of texts, not a match probability): its probability is a logistic map of the cosine
+fitted on labelled evidence (`calibration.py`), read from `omnieqa_calibration.json` in the checkpoint folder
+or the packaged table (`python benchmarks/calibrate.py --model clip:<folder>` writes the former). A checkpoint
+with no fitted map has no probability, and thresholds then apply to the cosine itself.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 import torch
 
 from .base import Features, Scores, batches, l2_normalise, pick_device
+from .calibration import calibration_for
 from .hub import fingerprint_of, load_pretrained
 from .preprocess import ImageTransform
 
@@ -80,11 +85,21 @@ class _DualEncoderRelevance:
 
 
 class ClipRelevance(_DualEncoderRelevance):
-    """Relevance model `clip:<hub id or folder>`; no probability, so gamma thresholds the cosine."""
+    """Relevance model `clip:<hub id or folder>`; probability = its fitted calibration of the cosine, when it has
+    one (see the module docstring)."""
 
     model_class = "CLIPModel"
     kind = "clip"
-    has_probability = False
+
+    def __init__(self, source: str, *args, **kwargs):
+        super().__init__(source, *args, **kwargs)
+        self.calibration = calibration_for(self.spec, source if Path(source).is_dir() else None)
+        self.has_probability = self.calibration is not None
+        if self.calibration is not None:  # the map changes the scores a cache keeps
+            self._fingerprint = f"{self._fingerprint}+cal:{self.calibration.key()}"
+
+    def _probability(self, cosine: torch.Tensor) -> np.ndarray | None:
+        return None if self.calibration is None else self.calibration(cosine.numpy())
 
 
 class SiglipRelevance(_DualEncoderRelevance):
