@@ -42,6 +42,8 @@ bench: $(VENV)/.omnieqa-bench
 	$(PY) benchmarks/selection_latency.py
 	$(PY) benchmarks/answer_latency.py --arch tiny
 	$(PY) benchmarks/train_step.py
+	$(PY) benchmarks/evidence.py
+	$(PY) benchmarks/lite_speed.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis

@@ -115,18 +115,20 @@ def test_label_cache_is_keyed_by_vocabulary_and_weights(tmp_path):
 
 
 def test_fingerprint_follows_weight_bytes_vocabulary_and_calibration(lite, tmp_path, monkeypatch):
+    # the fingerprint does not depend on the embeddings' values: skip recomputing them for each variant
+    monkeypatch.setattr(lite_module, "cached_text_embeddings", lambda texts, *a: torch.zeros(len(texts), 384))
     weights = tmp_path / "w.pth"
     weights.write_bytes(b"\0" * 64)
     before_bytes = files_digest([weights])
     weights.write_bytes(b"\0" * 63 + b"\1")  # same name and size, other bytes
     assert files_digest([weights]) != before_bytes
-    monkeypatch.setattr(lite_module, "weights_path", lambda: weights)
-    assert load_model("lite", device="cpu").fingerprint != lite.fingerprint
-    monkeypatch.undo()
+    with monkeypatch.context() as mp:
+        mp.setattr(lite_module, "weights_path", lambda: weights)
+        assert load_model("lite", device="cpu").fingerprint != lite.fingerprint
     names, owner = vocabulary()
-    monkeypatch.setattr(lite_module, "vocabulary", lambda: (names[:-1], owner[:-1]))
-    assert load_model("lite", device="cpu").fingerprint != lite.fingerprint
-    monkeypatch.undo()
+    with monkeypatch.context() as mp:
+        mp.setattr(lite_module, "vocabulary", lambda: (names[:-1], owner[:-1]))
+        assert load_model("lite", device="cpu").fingerprint != lite.fingerprint
     from omnieqa.models.calibration import Calibration
 
     assert load_model("lite", device="cpu", calibration=Calibration(1.0, 0.0, "log")).fingerprint != lite.fingerprint
