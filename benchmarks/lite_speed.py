@@ -7,6 +7,9 @@
    EfficientNet-Lite0 forward at 224 px (torch, batches of 8, per view; and batch 1). Goal: at most 0.5.
 2. Start-up: `omnieqa select EPISODE Q --model lite --no-ingest` on an existing memory (a fresh process each
    time) against `python -c "import torch, transformers"`. Goal: at most 1.5.
+3. The forward alone on one thread, eager torch against ONNX Runtime (batches of 8, per view): on a loaded
+   machine two-thread torch loses time to its threads waiting for each other, which flatters section 1's ratio;
+   one thread shows the kernels' own difference.
 Medians of --repeats runs, wall clock and CPU time (user + sys) both: on a shared machine the CPU-time ratio is
 the steadier one.
 """
@@ -65,7 +68,7 @@ def main(argv=None) -> int:
     from omnieqa.episode import load_episode
     from omnieqa.memory import ProjectionSettings, build_memory
     from omnieqa.models.lite import LiteRelevance
-    from omnieqa.models.lite_vision import INPUT_SIZE, torch_model
+    from omnieqa.models.lite_vision import INPUT_SIZE, OnnxModel, torch_model
 
     tmp = Path(tempfile.mkdtemp())
     cache = tmp / "cache"
@@ -85,7 +88,7 @@ def main(argv=None) -> int:
     per8 = (eager8[0] / 8, eager8[1] / 8)
 
     model = LiteRelevance(device="cpu", cache_dir=cache)
-    model.encode([episode_frame for episode_frame in [torch.zeros(64, 64, 3, dtype=torch.uint8).numpy()]])  # export
+    model.encode([torch.zeros(64, 64, 3, dtype=torch.uint8).numpy()])  # the ONNX export, before any timing
     runs = []
     for r in range(args.repeats):
         runs.append(timed(lambda: build_memory(episode, model, cache / f"run{r}", ProjectionSettings(),
@@ -111,6 +114,18 @@ def main(argv=None) -> int:
     print(f"   python -c 'import torch, transformers' {ref[0]:7.2f}  {ref[1]:8.2f}")
     print(f"   omnieqa select --model lite --no-ingest {sel[0]:6.2f}  {sel[1]:8.2f}")
     print(f"   ratio                                  {sel[0] / ref[0]:7.2f}  {sel[1] / ref[1]:8.2f}   (goal <= 1.5)")
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    onnx = OnnxModel(next((cache / "lite").glob("*.onnx")), threads=1)
+    with torch.inference_mode():
+        eager(x8), onnx(x8)
+        one = [median_pair([timed(lambda: fn(x8)) for _ in range(args.repeats * 2)]) for fn in (eager, onnx)]
+    torch.set_num_threads(threads)
+    print("\n3. forward alone, one thread, per view    wall ms    CPU ms")
+    for name, (wall, cpu) in zip(("eager torch", "ONNX Runtime"), one):
+        print(f"   {name:<36} {wall / 8 * 1e3:8.1f}  {cpu / 8 * 1e3:8.1f}")
+    print(f"   ratio                                  {one[1][0] / one[0][0]:8.2f}  {one[1][1] / one[0][1]:8.2f}")
     return 0
 
 
