@@ -32,10 +32,10 @@ $(STAMP): pyproject.toml | $(PY)
 	@$(PY) -c "import omnieqa, torch, cv2, py360convert, moderngl, trimesh, fastapi" && touch $(STAMP)
 
 DEMO_QUESTION ?= Where is the sofa?
-# lite has no match probability: gamma thresholds its score, P(view label = question label); 0.01 is 10x chance.
+# lite's match probability is calibrated to BLIP-2's, so the presets' thresholds apply as they are.
 demo: $(STAMP)
 	$(VENV)/bin/omnieqa ingest examples/sample_episode --out $(DEMO_OUT) --model lite --cache runs/cache
-	$(VENV)/bin/omnieqa select examples/sample_episode "$(DEMO_QUESTION)" --model lite --gamma 0.01 \
+	$(VENV)/bin/omnieqa select examples/sample_episode "$(DEMO_QUESTION)" --model lite \
 		--cache runs/cache --out $(DEMO_OUT)/select
 
 # The service page's browser test drives Debian's Chromium: installed when missing and apt-get can run as root.
@@ -56,6 +56,8 @@ bench: $(VENV)/.omnieqa-bench
 	$(PY) benchmarks/selection_latency.py
 	$(PY) benchmarks/answer_latency.py --arch tiny
 	$(PY) benchmarks/train_step.py
+	$(PY) benchmarks/evidence.py
+	$(PY) benchmarks/lite_speed.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis
