@@ -245,8 +245,14 @@ def _encode_frames(model: RelevanceModel, episode: Episode, frames: Sequence[Fra
     """Encode the views of `frames` in one batch; split back per frame, keeping the features named by `keys`."""
     views = [v for f in frames for v in _frame_views(f, settings)]
     encoded = model.encode(materialize(episode, views, settings.face_size or 0, settings.interpolation))
-    per_frame = len(views) // len(frames)
-    return [{k: encoded[k][i * per_frame:(i + 1) * per_frame].clone() for k in keys} for i in range(len(frames))]
+    return split_per_frame(encoded, len(frames), keys)
+
+
+def split_per_frame(encoded: Features, n_frames: int, keys: Sequence[str]) -> list[Features]:
+    """Features of a batch of `n_frames` frames' views (frame by frame, equally many each) split back per frame,
+    keeping the features named by `keys`."""
+    per_frame = next(iter(encoded.values())).shape[0] // n_frames
+    return [{k: encoded[k][i * per_frame:(i + 1) * per_frame].clone() for k in keys} for i in range(n_frames)]
 
 
 def settings_key(model: RelevanceModel, settings: ProjectionSettings, keep: Keep) -> str:
@@ -294,6 +300,47 @@ def _describe(settings: dict) -> str:
     return f"{settings.get('model')} ({where}, keep {settings.get('keep')})"
 
 
+@dataclass
+class FramePlan:
+    """What building an episode's memory has to encode: the seam that ingest engines (`omnieqa.engines`) use to
+    encode the frames of many episodes elsewhere (threads, Ray actors) into the same frame files."""
+
+    episode: Episode
+    settings: ProjectionSettings  # resolved
+    keep: Keep
+    key: str
+    root: Path
+    hashes: list[str]              # every frame's content hash, in frame order
+    todo: list[tuple[Frame, str]]  # (frame, hash) of the frames whose file is missing or incomplete
+    stored_keys: tuple[str, ...]
+
+    @property
+    def store(self) -> FrameStore:
+        return FrameStore(self.root)
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.root / "episodes" / f"{_episode_id(self.episode)}.json"
+
+    def write(self, frame_hash: str, features: Features) -> None:
+        """Store one encoded frame (atomic, so concurrent writers of the same frame are safe)."""
+        self.store.write(frame_hash, features, self.key)
+
+
+def plan_frames(episode: Episode, model: RelevanceModel, cache_dir: str | Path | None,
+                settings: ProjectionSettings, keep: Keep = "all", show_progress: bool = False) -> FramePlan:
+    """Hash the episode's frames and list those still to encode under these settings (`settings` resolved)."""
+    key = settings_key(model, settings, keep)
+    root = Path(cache_dir or default_cache_dir()) / key
+    store = FrameStore(root)
+    manifest_path = root / "episodes" / f"{_episode_id(episode)}.json"
+    known = _known_hashes(manifest_path, key)
+    hashes = [known.get(_stat_key(f.path)) or file_hash(f.path)
+              for f in progress_bar(episode.frames, len(episode), "hashing frames", enabled=show_progress)]
+    todo = [(f, h) for f, h in zip(episode.frames, hashes) if not store.looks_complete(h, key)]
+    return FramePlan(episode, settings, keep, key, root, hashes, todo, _stored_keys(model, keep))
+
+
 def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path | None = None,
                  settings: ProjectionSettings = ProjectionSettings(), keep: Keep = "all", batch_frames: int = 8,
                  show_progress: bool = True, must_exist: bool = False) -> EpisodeMemory:
@@ -309,14 +356,9 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     if settings.candidates == "cube" and episode.kind != "equirect":
         raise EpisodeError(episode.root, "frames are perspective; cube-face candidates need equirectangular "
                                          "frames (use candidates='frames')")
-    key = settings_key(model, settings, keep)
-    root = Path(cache_dir or default_cache_dir()) / key
-    store = FrameStore(root)
-    manifest_path = root / "episodes" / f"{_episode_id(episode)}.json"
-    known = _known_hashes(manifest_path, key)
-    hashes = [known.get(_stat_key(f.path)) or file_hash(f.path)
-              for f in progress_bar(episode.frames, len(episode), "hashing frames", enabled=show_progress)]
-    todo = [(f, h) for f, h in zip(episode.frames, hashes) if not store.looks_complete(h, key)]
+    plan = plan_frames(episode, model, cache_dir, settings, keep, show_progress)
+    key, root, store, hashes, todo = plan.key, plan.root, plan.store, plan.hashes, plan.todo
+    manifest_path = plan.manifest_path
     if must_exist and todo:
         others = [_describe(m) for m in existing_memories(episode, cache_dir) if m.get("fingerprint")]
         wanted = _describe({"model": model.spec, "projection": asdict(settings), "keep": keep})

@@ -138,72 +138,133 @@ def shard_episodes(episodes: Sequence[str], shard: tuple[int, int]) -> list[str]
     return [e for j, e in enumerate(sorted(episodes)) if j % n == i]
 
 
+@dataclass
+class EpisodeGroup:
+    """The work of one episode: its questions, the K values, and per setting the prediction keys still missing."""
+
+    episode_id: str
+    questions: list[Question]
+    ks: list[int]
+    pending: dict[str, set[Key]]  # setting -> keys to predict, in the order the settings run
+
+
+@dataclass
+class Selected:
+    """One selection ready to be answered: made by a worker, answered and logged by the driver."""
+
+    question: Question
+    method: str
+    setting: str
+    frames: int
+    result: object  # SelectionResult
+    pixels: list[np.ndarray]
+
+
+@dataclass
+class GroupResult:
+    episode_id: str
+    selected: list[Selected]
+    missing: tuple[str, str] | None = None  # (path, problem) of the EpisodeError that stopped the group
+
+
+class EpisodeWorker:
+    """Selection for episode groups: the relevance models loaded once, one episode's memories open at a time.
+    What an engine runs, in this process or in an actor; it never writes predictions."""
+
+    def __init__(self, methods: Sequence[str], settings: Sequence[str], frames_root: str | Path,
+                 cache_dir: str | Path | None = None, device: str | None = None):
+        self.configs = [parse_method(m) for m in methods]
+        self.frames_root, self.device = frames_root, device
+        models: dict[str, object] = {}
+        pool = MemoryPool(size=2 * len(settings))  # one episode's memories in every setting, shared by the methods
+        self.pipelines = []
+        for config in self.configs:
+            if config.model is not None and config.model not in models:
+                models[config.model] = load_model(config.model, device=device)
+            self.pipelines.append(Pipeline(config, model=models.get(config.model), device=device,
+                                           cache_dir=cache_dir, show_progress=False, memories=pool))
+        self.scores = ScoreStore(Path(cache_dir or default_cache_dir()) / "scores")
+
+    def run(self, group: EpisodeGroup) -> GroupResult:
+        out = GroupResult(group.episode_id, [])
+        for setting, pending in group.pending.items():
+            try:
+                episode = load_setting(self.frames_root, group.episode_id, setting)
+            except EpisodeError as exc:
+                out.missing = (str(exc.path), exc.problem)
+                return out
+            for config, pipeline in zip(self.configs, self.pipelines):
+                todo = [q for q in group.questions
+                        if any((q.question_id, config.name, k, setting) in pending for k in group.ks)]
+                if not todo:
+                    continue
+                results = pipeline.select_many(episode, [q.question for q in todo], group.ks,
+                                               score_cache=self.scores)
+                for position, result in enumerate(results):
+                    q = todo[position // len(group.ks)]
+                    if (q.question_id, config.name, result.k, setting) in pending:
+                        out.selected.append(Selected(q, config.name, setting, len(episode), result,
+                                                     pipeline.materialize(episode, result)))
+        return out
+
+
 def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Sequence[int],
                    settings: Sequence[str], frames_root: str | Path, answerer: Answerer, out: str | Path,
                    shard: tuple[int, int] = (0, 1), strict: bool = False, cache_dir: str | Path | None = None,
-                   device: str | None = None, show_progress: bool = True, report=print) -> RunSummary:
+                   device: str | None = None, show_progress: bool = True, report=print, engine=None) -> RunSummary:
     """Run (or resume) an evaluation; see the module docstring. `report(message)` receives warnings such as a
-    missing episode folder (once per episode, with the number of questions it affects)."""
+    missing episode folder (once per episode, with the number of questions it affects). `engine` (an
+    `omnieqa.engines` engine, default local) runs the selections; answers and the predictions file stay here."""
     for setting in settings:
         if setting not in SETTINGS:
             raise ValueError(f"setting must be one of {SETTINGS}, not {setting!r}")
-    configs = [parse_method(m) for m in methods]
-    models: dict[str, object] = {}
-    pool = MemoryPool(size=2 * len(settings))  # one episode's memories in every setting, shared by the methods
-    pipelines = []
-    for config in configs:
-        if config.model is not None and config.model not in models:
-            models[config.model] = load_model(config.model, device=device)
-        pipelines.append(Pipeline(config, model=models.get(config.model), device=device, cache_dir=cache_dir,
-                                  show_progress=False, memories=pool))
+    configs = {c.name: c for c in (parse_method(m) for m in methods)}
+    if engine is None:
+        from ..engines.local import LocalEngine
+
+        engine = LocalEngine()
     log = PredictionLog(out)
-    scores = ScoreStore(Path(cache_dir or default_cache_dir()) / "scores")
     _write_manifest(Path(str(out) + ".run.json"), questions, methods, ks, settings, shard)
     groups = by_episode(questions)
     summary = RunSummary()
     episodes = shard_episodes(list(groups), shard)
-    for episode_id in progress_bar(episodes, len(episodes), "episodes", enabled=show_progress):
+    work = []
+    for episode_id in episodes:
         qs = groups[episode_id]
+        pending = {}
         for setting in settings:
-            pending = {(q.question_id, c.name, k, setting) for q in qs for c in configs for k in ks} - log.keys
-            summary.skipped += len(qs) * len(configs) * len(ks) - len(pending)
-            if not pending:
-                continue
-            try:
-                episode = load_setting(frames_root, episode_id, setting)
-            except EpisodeError as exc:
-                if strict:
-                    raise
-                if episode_id not in summary.missing_episodes:
-                    summary.missing_episodes[episode_id] = len(qs)
-                    report(f"warning: {exc} ({len(qs)} questions skipped)")
-                break
-            for config, pipeline in zip(configs, pipelines):
-                todo = [q for q in qs if any((q.question_id, config.name, k, setting) in pending for k in ks)]
-                if not todo:
-                    continue
-                results = pipeline.select_many(episode, [q.question for q in todo], ks, score_cache=scores)
-                for position, result in enumerate(results):
-                    q = todo[position // len(ks)]
-                    key = (q.question_id, config.name, result.k, setting)
-                    if key not in pending:
-                        continue
-                    pixels = pipeline.materialize(episode, result)
-                    reply = answerer.answer(q.question, pixels)
-                    result.seconds["answer"] = reply.seconds
-                    log.append(_record(q, config, setting, episode, result, reply, answerer.spec))
-                    summary.written += 1
+            keys = {(q.question_id, c, k, setting) for q in qs for c in configs for k in ks} - log.keys
+            summary.skipped += len(qs) * len(configs) * len(ks) - len(keys)
+            if keys:
+                pending[setting] = keys
+        if pending:
+            work.append(EpisodeGroup(episode_id, qs, list(ks), pending))
+    worker_args = (list(methods), list(settings), frames_root, cache_dir, device)
+    for outcome in progress_bar(engine.run_groups(worker_args, work), len(work), "episodes",
+                                enabled=show_progress):
+        for item in outcome.selected:
+            reply = answerer.answer(item.question.question, item.pixels)
+            item.result.seconds["answer"] = reply.seconds
+            log.append(_record(item.question, configs[item.method], item.setting, item.frames, item.result, reply,
+                               answerer.spec))
+            summary.written += 1
+        if outcome.missing:
+            exc = EpisodeError(*outcome.missing)
+            if strict:
+                raise exc
+            summary.missing_episodes[outcome.episode_id] = len(groups[outcome.episode_id])
+            report(f"warning: {exc} ({len(groups[outcome.episode_id])} questions skipped)")
     return summary
 
 
-def _record(q: Question, config: MethodConfig, setting: str, episode, result, reply, answerer: str) -> dict:
+def _record(q: Question, config: MethodConfig, setting: str, frames: int, result, reply, answerer: str) -> dict:
     picked = list(result.selection.indices)
     return {
         "question_id": q.question_id, "method": config.name, "k": result.k, "setting": setting,
         "episode": q.episode_history, "category": q.category, "question": q.question, "answer": q.answer,
         "extra_answers": list(q.extra_answers) if q.extra_answers else None,
         "prediction": reply.text, "answerer": answerer, "model": config.model,
-        "frames": len(episode), "candidates": len(result.views),
+        "frames": frames, "candidates": len(result.views),
         "selection": {"views": [result.views[i].id for i in picked],
                       "scores": None if result.score is None else [float(result.score[i]) for i in picked],
                       "probabilities": None if result.probability is None else

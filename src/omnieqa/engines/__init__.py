@@ -1,0 +1,51 @@
+"""Engines: where the work of ingest and evaluation runs, behind one interface.
+
+- `encode(plans)`: encode the frames that `memory.plan_frames` lists as missing into their memories' frame files;
+- `run_groups(worker_args, groups)`: run `evaluation.runs.EpisodeWorker` over episode groups, results in group order.
+
+`local` (`LocalEngine`) runs them in this process, decoding in threads ahead of the model; `ray`
+(`RayEngine`) runs them on a Ray cluster: Ray Data tasks decode and project, an actor pool holding the model
+encodes, and actors holding the relevance models select for evaluation. Both write the same content-addressed
+memory, bit for bit.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Iterator, Protocol, Sequence
+
+from ..episode import Episode
+from ..errors import OmniEQAError
+from ..memory import FramePlan, Keep, ProjectionSettings, plan_frames
+from ..models.base import RelevanceModel
+from .work import EncodeReport, default_batch_frames
+
+ENGINES = ("local", "ray")
+
+
+class EngineError(OmniEQAError):
+    """An engine that cannot run: unknown name, Ray missing or unreachable."""
+
+
+class Engine(Protocol):
+    def encode(self, plans: Sequence[FramePlan], show_progress: bool = False) -> EncodeReport:
+        """Encode and store every frame the plans list as missing."""
+
+    def run_groups(self, worker_args: tuple, groups: Iterable) -> Iterator:
+        """`EpisodeWorker(*worker_args).run(group)` for each group, yielded in the groups' order."""
+
+
+def plan_memories(episodes: Sequence[Episode], model: RelevanceModel, cache_dir: str | Path | None,
+                  settings: Sequence[ProjectionSettings], keep: Keep = "all") -> list[FramePlan]:
+    """One plan per episode (settings resolved per episode)."""
+    return [plan_frames(e, model, cache_dir, s.resolved(e), keep) for e, s in zip(episodes, settings)]
+
+
+def check_engine(name: str) -> str:
+    if name not in ENGINES:
+        raise EngineError(f"--engine must be one of {', '.join(ENGINES)}, not {name!r}")
+    return name
+
+
+__all__ = ["ENGINES", "EncodeReport", "Engine", "EngineError", "check_engine", "default_batch_frames",
+           "plan_memories"]
