@@ -20,7 +20,7 @@ $(PY):
 $(STAMP): pyproject.toml | $(PY)
 	@$(PY) -c "import torch" 2>/dev/null || { echo "installing $(TORCH_PIN) (CPU build)"; $(PIP) install "$(TORCH_PIN)" 2>&1 | grep -v "^WARNING: Location" || true; $(PY) -c "import torch" 2>/dev/null; }
 	@echo "installing omnieqa and its dependencies into $(VENV)"
-	@$(PIP) install -e ".[test]" 2>&1 | grep -v "^WARNING: Location" || true
+	@$(PIP) install -e ".[test,ray]" 2>&1 | grep -v "^WARNING: Location" || true
 	@$(PY) -c "import omnieqa, torch, cv2, py360convert" && touch $(STAMP)
 
 DEMO_QUESTION ?= Where is the sofa?
@@ -34,7 +34,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 $(VENV)/.omnieqa-bench: $(STAMP)
-	@$(PIP) install -e ".[test,bench]" 2>&1 | grep -v "^WARNING: Location" || true
+	@$(PIP) install -e ".[test,ray,bench]" 2>&1 | grep -v "^WARNING: Location" || true
 	@touch $@
 
 bench: $(VENV)/.omnieqa-bench

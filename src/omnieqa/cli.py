@@ -39,11 +39,33 @@ def user_errors(command):
     return wrapper
 
 
+_ENGINE = typer.Option("local", "--engine", help="local (this process: decoding in threads ahead of the model) "
+                                                 "or ray (a Ray cluster; pip install 'omnieqa[ray]').")
+_RAY_ADDRESS = typer.Option(None, "--ray-address", help="With --engine ray: the cluster's head, host:port, "
+                                                        "ray://host:port or auto [default: start a local Ray].")
+_ACTORS = typer.Option(1, "--actors", help="With --engine ray: actors holding the model (one GPU each on "
+                                           "GPU nodes).")
+
+
+def _ray_options(engine: str, ray_address: Optional[str], actors: int) -> None:
+    from .engines import EngineError, check_engine
+
+    check_engine(engine)
+    if engine != "ray" and (ray_address is not None or actors != 1):
+        raise EngineError("--ray-address and --actors apply only with --engine ray")
+    if actors < 1:
+        raise EngineError(f"--actors must be at least 1, got {actors}")
+
+
 @app.command()
 @user_errors
 def ingest(
-    episode: Path = typer.Argument(..., help="Episode folder: frames in time order, or an OpenEQA episode."),
-    out: Path = typer.Option(Path("runs/ingest"), "--out", "-o", help="Output folder."),
+    episodes: Optional[list[Path]] = typer.Argument(None, help="Episode folders: frames in time order, or OpenEQA "
+                                                               "episodes."),
+    episodes_root: Optional[Path] = typer.Option(None, "--episodes-root", help="Also ingest every episode folder "
+                                                 "below this one (outputs in --out/<path below it>)."),
+    out: Path = typer.Option(Path("runs/ingest"), "--out", "-o", help="Output folder (with several episodes: one "
+                                                                      "subfolder each)."),
     face_size: Optional[int] = typer.Option(None, help="Cube face size in px [default: frame width / 4]."),
     no_rotation: bool = typer.Option(False, "--no-rotation", help="Drop frames turned in place (needs poses)."),
     interpolation: str = typer.Option("bilinear", help="nearest, bilinear or bicubic."),
@@ -55,19 +77,45 @@ def ingest(
     keep: str = typer.Option("all", help="all, or embeddings: a disk budget that recomputes vision states on "
                                          "demand."),
     device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when available]."),
+    engine: str = _ENGINE, ray_address: Optional[str] = _RAY_ADDRESS, actors: int = _ACTORS,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ):
-    """Project every frame of an episode to cube faces, build its memory with --model, write a contact sheet."""
-    from .ingest import ingest as run_ingest
+    """Project every frame of the episodes to cube faces, build their memories with --model, write contact
+    sheets."""
+    from .ingest import find_episodes, ingest_many
 
-    result = run_ingest(episode, out, face_size=face_size, no_rotation=no_rotation, interpolation=interpolation,
-                        save_faces=save_faces, show_progress=not quiet and sys.stderr.isatty(), model=model,
-                        cache_dir=cache, keep=keep, device=device)
-    typer.echo(f"{result.episode}: {result.frames} frames -> {result.views} views of {result.face_size}px "
-               f"in {result.seconds:.2f} s")
-    if result.memory:
-        typer.echo(f"memory: {result.memory} ({result.memory_bytes / 1e6:.1f} MB)")
-    typer.echo(f"contact sheet: {result.contact_sheet}")
+    _ray_options(engine, ray_address, actors)
+    folders = list(episodes or []) + (find_episodes(episodes_root) if episodes_root else [])
+    if not folders:
+        raise typer.BadParameter("give at least one EPISODE folder or --episodes-root")
+    relevance = runner = None
+    if model is not None:
+        from .engines import default_batch_frames
+        from .models import load_model
+
+        if engine == "ray":
+            from .engines.ray_engine import RayEngine, connect
+
+            connect(ray_address)  # an unreachable cluster fails here, before any model loads
+            runner = RayEngine(model, device, default_batch_frames(device), actors, ray_address)
+            relevance = load_model(model, device="cpu")  # the driver only plans: the memory keys
+        else:
+            from .engines.local import LocalEngine
+
+            relevance = load_model(model, device=device)
+            runner = LocalEngine(relevance, default_batch_frames(device))
+    results, report = ingest_many(folders, out, relevance, runner, episodes_root, face_size, no_rotation,
+                                  interpolation, cache, keep, show_progress=not quiet and sys.stderr.isatty(),
+                                  save_faces=save_faces)
+    if report is not None:
+        typer.echo(f"encoded {report.frames} frames in {report.seconds:.2f} s ({report.frames_per_second:.1f} "
+                   f"frames/s, {engine} engine)")
+    for result in results:
+        typer.echo(f"{result.episode}: {result.frames} frames -> {result.views} views of {result.face_size}px "
+                   f"in {result.seconds:.2f} s")
+        if result.memory:
+            typer.echo(f"memory: {result.memory} ({result.memory_bytes / 1e6:.1f} MB)")
+        typer.echo(f"contact sheet: {result.contact_sheet}")
 
 
 @app.command()
@@ -261,18 +309,28 @@ def eval_run(
     shard: str = typer.Option("0/1", help="i/n: this machine's share of the episodes."),
     strict: bool = typer.Option(False, "--strict", help="Fail on a missing episode instead of skipping it."),
     base_url: Optional[str] = typer.Option(None, help="openai: server URL."),
-    cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET,
+    cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE,
+    engine: str = typer.Option("local", "--engine", help="local, or ray: episodes are spread over actors holding "
+                                                         "the relevance models; answers stay here."),
+    ray_address: Optional[str] = _RAY_ADDRESS, actors: int = _ACTORS, quiet: bool = _QUIET,
 ):
     """Run methods x K x settings over OpenEQA questions, appending predictions as they come."""
     from .answer import load_answerer
     from .evaluation.openeqa import load_questions
     from .evaluation.runs import run_evaluation
 
+    _ray_options(engine, ray_address, actors)
     qs = load_questions(source, subset, questions)[:limit]
+    runner = None
+    if engine == "ray":
+        from .engines.ray_engine import RayEngine, connect
+
+        connect(ray_address)  # an unreachable cluster fails here, before any model loads
+        runner = RayEngine(device=device, actors=actors, address=ray_address)
     vlm = load_answerer(answerer, base_url=base_url, device=device)
     summary = run_evaluation(qs, method, _int_list(ks), setting, frames_root, vlm, out, _shard(shard), strict,
                              cache, device, show_progress=not quiet and sys.stderr.isatty(),
-                             report=lambda m: err.print(f"[yellow]{m}[/]", highlight=False))
+                             report=lambda m: err.print(f"[yellow]{m}[/]", highlight=False), engine=runner)
     missing = sum(summary.missing_episodes.values())
     typer.echo(f"{summary.written} predictions written, {summary.skipped} already done, "
                f"{len(summary.missing_episodes)} episodes missing ({missing} questions): {out}")

@@ -5,6 +5,9 @@ the output folder:
 - `contact_sheet.png`: frames with their six faces (at most `sheet_rows` frames, evenly spaced in time);
 - `faces/NNNNNN_<face>.png` when `save_faces` is set;
 - `ingest.json`: the episode, settings, counts, the view ids, the memory's key and size, and the seconds spent.
+
+`ingest_many` does this for many episodes in one go: the frames of all of them are encoded by one engine
+(`omnieqa.engines`: the local pipeline, or Ray), then each episode gets its own output folder.
 """
 
 from __future__ import annotations
@@ -13,12 +16,14 @@ import json
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
 from .contact_sheet import assemble_sheet, contact_sheet_row
 from .episode import Episode, drop_rotation_frames, load_episode
-from .errors import EpisodeError
+from .errors import EpisodeError, OmniEQAError
+from .images import IMAGE_SUFFIXES
 from .images import write_image
 from .progress import progress_bar
 from .views import auto_face_size, candidate_views, iter_episode_faces
@@ -91,3 +96,57 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
                    keep=keep if memory else None, view_ids=[v.id for v in views])
     (out / "ingest.json").write_text(json.dumps(summary, indent=2) + "\n")
     return result
+
+
+def find_episodes(root: str | Path) -> list[Path]:
+    """Every folder under `root` (itself included) that holds frames, sorted."""
+    root = Path(root)
+    if not root.is_dir():
+        raise EpisodeError(root, "--episodes-root folder not found")
+    found = sorted({p.parent for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()})
+    if not found:
+        raise EpisodeError(root, f"no episode folders found (no {', '.join(IMAGE_SUFFIXES)} files below it)")
+    return found
+
+
+def output_folders(folders: Sequence[Path], out: Path, root: Path | None = None) -> list[Path]:
+    """Where each episode's outputs go: `out` itself for a single episode, else `out/<path below root>` or
+    `out/<folder name>`; two episodes may not share one."""
+    if len(folders) == 1 and root is None:
+        return [out]
+    named = [out / (f.relative_to(root) if root is not None and f != root else Path(f.name)) for f in folders]
+    seen: dict[Path, Path] = {}
+    for folder, target in zip(folders, named):
+        if target in seen:
+            raise OmniEQAError(f"episodes {seen[target]} and {folder} would both write to {target}; pass "
+                               "--episodes-root so that their outputs are named by their paths")
+        seen[target] = folder
+    return named
+
+
+def ingest_many(folders: Sequence[str | Path], out: str | Path, model=None, engine=None, episodes_root=None,
+                face_size: int | None = None, no_rotation: bool = False, interpolation: str = "bilinear",
+                cache_dir: str | Path | None = None, keep: str = "all", show_progress: bool = True,
+                **options) -> tuple[list[IngestResult], object]:
+    """Ingest several episodes; their frames are encoded by `engine` (an `omnieqa.engines` engine holding the
+    model) before each episode's outputs are written. `model`: a RelevanceModel, used for the memories' keys.
+    Returns the results and the engine's EncodeReport (None without a model)."""
+    from .memory import ProjectionSettings
+
+    episodes = []
+    for folder in folders:
+        episode = load_episode(folder)
+        if episode.kind != "equirect":
+            raise EpisodeError(episode.root, f"frames are {episode.size[0]}x{episode.size[1]}, not "
+                                             "equirectangular (2:1); ingest projects 360-degree frames to cube faces")
+        episodes.append(drop_rotation_frames(episode).episode if no_rotation else episode)
+    targets = output_folders([e.root for e in episodes], Path(out), Path(episodes_root) if episodes_root else None)
+    report = None
+    if model is not None:
+        from .engines import plan_memories
+
+        settings = [ProjectionSettings("cube", face_size or auto_face_size(e), interpolation) for e in episodes]
+        report = engine.encode(plan_memories(episodes, model, cache_dir, settings, keep), show_progress)
+    results = [ingest(e, target, face_size, False, interpolation, model=model, cache_dir=cache_dir, keep=keep,
+                      show_progress=show_progress, **options) for e, target in zip(episodes, targets)]
+    return results, report

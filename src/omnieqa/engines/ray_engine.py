@@ -46,6 +46,8 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> None:
         import ray
     except ImportError:
         raise EngineError("--engine ray needs Ray: pip install 'omnieqa[ray]'") from None
+    if address not in (None, "auto"):
+        _check_reachable(address)
     if ray.is_initialized():
         return
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -53,8 +55,6 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> None:
         ray.init(num_cpus=num_cpus, _node_ip_address="127.0.0.1", include_dashboard=False, log_to_driver=False,
                  configure_logging=False)
         return
-    if address != "auto":
-        _check_reachable(address)
     try:
         ray.init(address=address, log_to_driver=False, configure_logging=False)
     except (ConnectionError, RuntimeError) as exc:

@@ -1,0 +1,279 @@
+"""Engines: the pipelined local ingest and Ray (ingest and evaluation) build the same memories and predictions,
+survive a killed actor, and fail fast on a cluster nobody runs. One local Ray (2 CPUs, loopback only) serves all."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings as hsettings
+from hypothesis import strategies as st
+from safetensors import safe_open
+from typer.testing import CliRunner
+
+from chat_server import ChatServer, completion
+from omnieqa.cli import app
+from omnieqa.engines import plan_memories
+from omnieqa.engines.local import LocalEngine
+from omnieqa.engines.work import plan_chunks
+from omnieqa.episode import Frame, load_episode
+from omnieqa.evaluation.runs import read_predictions, record_key
+from omnieqa.images import read_image, write_image
+from omnieqa.memory import FramePlan, ProjectionSettings, build_memory
+from omnieqa.models import load_model
+
+from conftest import SAMPLE_EPISODE
+
+os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+runner = CliRunner()
+FACE = 32
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, _node_ip_address="127.0.0.1", include_dashboard=False, log_to_driver=False,
+             configure_logging=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory):
+    """Two small equirectangular episodes under one root; they share one frame file's content."""
+    root = tmp_path_factory.mktemp("episodes")
+    photos = [read_image(p)[::4, ::4] for p in sorted(SAMPLE_EPISODE.glob("*.jpg"))]  # 256x128
+    for e in range(2):
+        for i in range(5):
+            frame = photos[0] if i == 0 else np.roll(photos[(i + e) % 5], 37 * (i + 3 * e), axis=1)
+            write_image(root / "site" / f"walk{e}" / f"{i:03d}.png", np.ascontiguousarray(frame))
+    return root
+
+
+def _frames(cache: Path) -> dict[str, tuple[dict, dict]]:
+    """Every frame file of a cache: its tensors and metadata."""
+    out = {}
+    for path in sorted(cache.glob("*/frames/*.safetensors")):
+        with safe_open(path, "pt") as f:
+            out[path.name] = ({k: f.get_tensor(k) for k in f.keys()}, f.metadata())
+    return out
+
+
+def _same_frames(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(
+        a[n][1] == b[n][1] and a[n][0].keys() == b[n][0].keys()
+        and all(a[n][0][k].dtype == b[n][0][k].dtype and a[n][0][k].equal(b[n][0][k]) for k in a[n][0])
+        for n in a)
+
+
+def _manifests(cache: Path) -> dict[str, dict]:
+    return {p.name: json.loads(p.read_text()) for p in sorted(cache.glob("*/episodes/*.json"))}
+
+
+@hsettings(max_examples=60, deadline=None)
+@given(st.lists(st.lists(st.integers(0, 6), max_size=9), min_size=1, max_size=4), st.integers(1, 4),
+       st.lists(st.sampled_from("ab"), min_size=4, max_size=4))
+def test_chunks_cover_every_missing_frame_once_in_order(todo_hashes, batch, keys):
+    plans = [FramePlan(None, None, "all", keys[i], Path("/x"), [],
+                       [(Frame(j, Path(f"{i}/{j}")), f"h{h}") for j, h in enumerate(hashes)], ())
+             for i, hashes in enumerate(todo_hashes)]
+    chunks = plan_chunks(plans, batch)
+    assert all(1 <= len(c.frames) <= batch for c in chunks)
+    got = [(plans[c.plan].key, h) for c in chunks for h in c.hashes]
+    expected = list(dict.fromkeys((p.key, h) for p in plans for _, h in p.todo))
+    assert got == expected  # each (key, hash) once, first occurrence first
+    for c in chunks:
+        todo = dict((h, f) for f, h in reversed(plans[c.plan].todo))
+        assert [todo[h] for h in c.hashes] == list(c.frames)
+
+
+def test_local_engine_memory_equals_serial_build(episodes, tiny_blip2, tmp_path):
+    model = load_model(f"blip2:{tiny_blip2}", device="cpu")
+    folders = [episodes / "site" / "walk0", episodes / "site" / "walk1"]
+    eps = [load_episode(f) for f in folders]
+    settings = ProjectionSettings("cube", FACE)
+    for e in eps:
+        build_memory(e, model, tmp_path / "serial", settings, show_progress=False)
+    plans = plan_memories(eps, model, tmp_path / "piped", [settings] * 2)
+    report = LocalEngine(model, batch_frames=8, workers=2, prefetch=1).encode(plans)
+    assert report.frames == 9 and report.chunks == 2  # the shared frame is encoded once
+    assert set(report.stages) >= {"decode", "project", "encode", "write"}
+    assert all(not p.todo for p in plan_memories(eps, model, tmp_path / "piped", [settings] * 2))
+    assert _same_frames(_frames(tmp_path / "piped"), _frames(tmp_path / "serial"))
+
+
+def _ingest_args(folders, out, cache, spec, *extra):
+    return ["ingest", *map(str, folders), "--out", str(out), "--cache", str(cache), "--model", spec,
+            "--face-size", str(FACE), "--device", "cpu", "-q", *extra]
+
+
+def test_ray_ingest_of_many_episodes_equals_local(ray_cluster, episodes, tiny_blip2, tmp_path):
+    spec = f"blip2:{tiny_blip2}"
+    local = runner.invoke(app, _ingest_args([], tmp_path / "out_local", tmp_path / "local", spec,
+                                            "--episodes-root", str(episodes)))
+    assert local.exit_code == 0, local.output
+    assert "encoded 9 frames" in local.output and "local engine" in local.output
+    on_ray = runner.invoke(app, _ingest_args([episodes / "site" / "walk0", episodes / "site" / "walk1"],
+                                             tmp_path / "out_ray", tmp_path / "ray", spec, "--engine", "ray",
+                                             "--actors", "2"))
+    assert on_ray.exit_code == 0, on_ray.output
+    assert "encoded 9 frames" in on_ray.output and "ray engine" in on_ray.output
+    assert _same_frames(_frames(tmp_path / "ray"), _frames(tmp_path / "local"))
+    assert len(_frames(tmp_path / "ray")) == 9
+    strip = lambda m: {k: v for k, v in m.items() if k != "frames"} | {  # noqa: E731
+        "hashes": [f["hash"] for f in m["frames"]]}
+    assert {k: strip(m) for k, m in _manifests(tmp_path / "ray").items()} == \
+        {k: strip(m) for k, m in _manifests(tmp_path / "local").items()}
+    for walk in ("walk0", "walk1"):  # --episodes-root names outputs by path, explicit folders by name
+        summary = json.loads((tmp_path / "out_local" / "site" / walk / "ingest.json").read_text())
+        assert summary["frames"] == 5 and summary["memory_key"] and summary["view_ids"][0] == "000000/front"
+        assert (tmp_path / "out_ray" / walk / "contact_sheet.png").is_file()
+    again = runner.invoke(app, _ingest_args([episodes / "site" / "walk0"], tmp_path / "out_again",
+                                            tmp_path / "ray", spec, "--engine", "ray"))
+    assert again.exit_code == 0 and "encoded 0 frames" in again.output, again.output
+    assert (tmp_path / "out_again" / "ingest.json").is_file()  # one episode: outputs in --out itself
+
+
+def _worker_pids(name: str) -> set[int]:
+    """Processes whose title Ray set to `ray::<name>...` (its actors)."""
+    found = set()
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if (entry / "cmdline").read_bytes().startswith(f"ray::{name}".encode()):
+                    found.add(int(entry.name))
+            except OSError:
+                continue
+    return found
+
+
+def _kill_when(condition, name: str, timeout: float = 60.0) -> dict:
+    """In a thread: once condition() holds, SIGKILL every actor process called `name`; returns what it saw."""
+    seen: dict = {}
+
+    def watch():
+        deadline = time.time() + timeout
+        while time.time() < deadline and not condition():
+            time.sleep(0.02)
+        seen["pids"] = _worker_pids(name)
+        seen["at"] = condition()
+        for pid in seen["pids"]:
+            os.kill(pid, signal.SIGKILL)
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    seen["thread"] = thread
+    return seen
+
+
+def test_ray_ingest_redoes_the_work_of_a_killed_actor(ray_cluster, episodes, tiny_blip2, tmp_path):
+    from omnieqa.engines.ray_engine import RayEngine
+
+    spec = f"blip2:{tiny_blip2}"
+    model = load_model(spec, device="cpu")
+    eps = [load_episode(episodes / "site" / w) for w in ("walk0", "walk1")]
+    settings = [ProjectionSettings("cube", FACE)] * 2
+    LocalEngine(model, batch_frames=1).encode(plan_memories(eps, model, tmp_path / "reference", settings))
+    cache = tmp_path / "killed"
+    written = lambda: len(list(cache.glob("*/frames/*.safetensors")))  # noqa: E731
+    seen = _kill_when(lambda: written() >= 1, "MapWorker")
+    report = RayEngine(spec, "cpu", batch_frames=1, actors=1).encode(plan_memories(eps, model, cache, settings))
+    seen["thread"].join()
+    assert seen["pids"] and 1 <= seen["at"] < 9, seen  # killed mid-run
+    assert report.frames == 9 and written() == 9
+    assert not list(cache.glob("*/frames/.*.tmp"))
+    assert _same_frames(_frames(cache), _frames(tmp_path / "reference"))
+
+
+@pytest.fixture(scope="module")
+def openeqa(episodes, tmp_path_factory):
+    """Three OpenEQA-layout episodes with poses and two questions each."""
+    root = tmp_path_factory.mktemp("openeqa_engines")
+    records = []
+    for e, name in enumerate(["000-hm3d-A", "001-hm3d-B", "002-hm3d-C"]):
+        folder = root / "frames" / "hm3d-v0" / name
+        for i, src in enumerate(sorted((episodes / "site" / f"walk{e % 2}").glob("*.png"))):
+            image = read_image(src)
+            write_image(folder / f"{i:05d}-rgb.png", np.ascontiguousarray(np.roll(image, 11 * e, axis=1)))
+            pose = np.eye(4)
+            pose[0, 3] = 0.5 * (i // 2)
+            np.savetxt(folder / f"{i:05d}.txt", pose)
+        for j, thing in enumerate(["sofa", "bed"]):
+            records.append({"question": f"Where is the {thing}?", "answer": "here", "category": "object recognition",
+                            "question_id": f"q{e}{j}", "episode_history": f"hm3d-v0/{name}"})
+    (root / "questions.json").write_text(json.dumps(records))
+    return root
+
+
+def _eval_args(openeqa, tiny_blip2, url, out, *extra):
+    return ["eval", "run", "--frames-root", str(openeqa / "frames"), "--questions", str(openeqa / "questions.json"),
+            "--answerer", "openai:test-vlm", "--base-url", url, "--out", str(out), "--k", "1,2",
+            "--setting", "original", "--setting", "no-rotation", "--cache", str(openeqa / "cache"),
+            "--device", "cpu", "-q", "--method", f"ours:model=blip2:{tiny_blip2},face_size={FACE}",
+            "--method", f"rag-blip-cube:model=blip2:{tiny_blip2},face_size={FACE}", *extra]
+
+
+def _comparable(path):
+    return [{k: v for k, v in r.items() if k != "seconds"} for r in read_predictions([path])]
+
+
+def test_eval_on_ray_equals_local_and_survives_a_killed_actor(ray_cluster, openeqa, tiny_blip2, tmp_path):
+    with ChatServer([(200, completion("by the wall"), 0.05)]) as server:
+        local = runner.invoke(app, _eval_args(openeqa, tiny_blip2, server.url, tmp_path / "local.jsonl"))
+        assert local.exit_code == 0, local.output
+        reference = _comparable(tmp_path / "local.jsonl")
+        assert len(reference) == 3 * 2 * 2 * 2 * 2  # episodes x questions x methods x K x settings
+        on_ray = runner.invoke(app, _eval_args(openeqa, tiny_blip2, server.url, tmp_path / "ray.jsonl",
+                                               "--engine", "ray", "--actors", "2"))
+        assert on_ray.exit_code == 0, on_ray.output
+        assert _comparable(tmp_path / "ray.jsonl") == reference  # same records, same order
+
+        out = tmp_path / "killed.jsonl"
+        lines = lambda: out.read_text().count("\n") if out.exists() else 0  # noqa: E731
+        seen = _kill_when(lambda: lines() >= 1, "_ThreadedWorker")
+        killed = runner.invoke(app, _eval_args(openeqa, tiny_blip2, server.url, out, "--engine", "ray"))
+        seen["thread"].join()
+        assert killed.exit_code == 0, killed.output
+        assert seen["pids"] and 1 <= seen["at"] < len(reference), seen
+        assert _comparable(out) == reference
+        keys = [record_key(r) for r in read_predictions([out])]
+        assert len(keys) == len(set(keys))
+        resumed = runner.invoke(app, _eval_args(openeqa, tiny_blip2, server.url, out, "--engine", "ray",
+                                                "--shard", "0/1"))
+        assert resumed.exit_code == 0 and f"0 predictions written, {len(reference)} already done" in resumed.output
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_unreachable_cluster_and_misused_options_are_one_line_errors(episodes, tmp_path):
+    address = f"127.0.0.1:{_free_port()}"
+    start = time.perf_counter()
+    result = runner.invoke(app, ["ingest", str(episodes / "site" / "walk0"), "--out", str(tmp_path), "--model",
+                                 "lite", "--engine", "ray", "--ray-address", address])
+    assert result.exit_code == 2 and f"--ray-address {address}: no Ray cluster answers there" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    result = runner.invoke(app, ["eval", "run", "--frames-root", str(tmp_path), "--answerer", "blind:x", "--out",
+                                 str(tmp_path / "p.jsonl"), "--engine", "ray", "--ray-address", address])
+    assert result.exit_code == 2 and "no Ray cluster answers there" in result.output
+    result = runner.invoke(app, ["ingest", str(episodes / "site" / "walk0"), "--ray-address", address])
+    assert result.exit_code == 2 and "only with --engine ray" in result.output
+    result = runner.invoke(app, ["ingest", str(episodes / "site" / "walk0"), "--engine", "spark"])
+    assert result.exit_code == 2 and "--engine must be one of local, ray, not 'spark'" in result.output
+    twins = tmp_path / "twins"
+    for side in ("a", "b"):
+        shutil.copytree(episodes / "site" / "walk0", twins / side / "walk")
+    result = runner.invoke(app, ["ingest", str(twins / "a" / "walk"), str(twins / "b" / "walk"), "--out",
+                                 str(tmp_path / "o")])
+    assert result.exit_code == 2 and "would both write to" in result.output
