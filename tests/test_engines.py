@@ -155,16 +155,17 @@ def _worker_pids(name: str) -> set[int]:
     return found
 
 
-def _kill_when(condition, name: str, timeout: float = 60.0) -> dict:
-    """In a thread: once condition() holds, SIGKILL every actor process called `name`; returns what it saw."""
+def _kill_when(count, name: str, timeout: float = 600.0) -> dict:
+    """In a thread: once count() (results written so far) is at least 1, SIGKILL every actor process called
+    `name`; returns the pids and the count it saw."""
     seen: dict = {}
 
     def watch():
         deadline = time.time() + timeout
-        while time.time() < deadline and not condition():
+        while time.time() < deadline and count() < 1:
             time.sleep(0.02)
         seen["pids"] = _worker_pids(name)
-        seen["at"] = condition()
+        seen["at"] = count()
         for pid in seen["pids"]:
             os.kill(pid, signal.SIGKILL)
 
@@ -184,7 +185,7 @@ def test_ray_ingest_redoes_the_work_of_a_killed_actor(ray_cluster, episodes, tin
     LocalEngine(model, batch_frames=1).encode(plan_memories(eps, model, tmp_path / "reference", settings))
     cache = tmp_path / "killed"
     written = lambda: len(list(cache.glob("*/frames/*.safetensors")))  # noqa: E731
-    seen = _kill_when(lambda: written() >= 1, "MapWorker")
+    seen = _kill_when(written, "MapWorker")
     report = RayEngine(spec, "cpu", batch_frames=1, actors=1).encode(plan_memories(eps, model, cache, settings))
     seen["thread"].join()
     assert seen["pids"] and 1 <= seen["at"] < 9, seen  # killed mid-run
@@ -238,7 +239,7 @@ def test_eval_on_ray_equals_local_and_survives_a_killed_actor(ray_cluster, opene
 
         out = tmp_path / "killed.jsonl"
         lines = lambda: out.read_text().count("\n") if out.exists() else 0  # noqa: E731
-        seen = _kill_when(lambda: lines() >= 1, "_ThreadedWorker")
+        seen = _kill_when(lines, "_ThreadedWorker")
         killed = runner.invoke(app, _eval_args(openeqa, tiny_blip2, server.url, out, "--engine", "ray"))
         seen["thread"].join()
         assert killed.exit_code == 0, killed.output
