@@ -21,7 +21,7 @@ from typer.testing import CliRunner
 
 from chat_server import ChatServer, completion
 from omnieqa.cli import app
-from omnieqa.engines import plan_memories
+from omnieqa.engines import default_batch_frames, plan_memories
 from omnieqa.engines.local import LocalEngine
 from omnieqa.engines.work import plan_chunks
 from omnieqa.episode import Frame, load_episode
@@ -82,6 +82,7 @@ def _manifests(cache: Path) -> dict[str, dict]:
 @given(st.lists(st.lists(st.integers(0, 6), max_size=9), min_size=1, max_size=4), st.integers(1, 4),
        st.lists(st.sampled_from("ab"), min_size=4, max_size=4))
 def test_chunks_cover_every_missing_frame_once_in_order(todo_hashes, batch, keys):
+    assert default_batch_frames("cpu") == default_batch_frames(None) == 8 and default_batch_frames("cuda:1") == 16
     plans = [FramePlan(None, None, "all", keys[i], Path("/x"), [],
                        [(Frame(j, Path(f"{i}/{j}")), f"h{h}") for j, h in enumerate(hashes)], ())
              for i, hashes in enumerate(todo_hashes)]
@@ -278,3 +279,31 @@ def test_unreachable_cluster_and_misused_options_are_one_line_errors(episodes, t
     result = runner.invoke(app, ["ingest", str(twins / "a" / "walk"), str(twins / "b" / "walk"), "--out",
                                  str(tmp_path / "o")])
     assert result.exit_code == 2 and "would both write to" in result.output
+
+
+def test_local_engine_decodes_a_bounded_number_of_chunks_ahead(episodes, tiny_blip2, tmp_path, monkeypatch):
+    import omnieqa.engines.local as local
+
+    model = load_model(f"blip2:{tiny_blip2}", device="cpu")
+    eps = [load_episode(episodes / "site" / w) for w in ("walk0", "walk1")]
+    events, lock = [], threading.Lock()
+    real_prepare, real_encode = local.prepare, local.encode_chunk
+
+    def prepare(*args):
+        out = real_prepare(*args)
+        with lock:
+            events.append(+1)
+        return out
+
+    def encode_chunk(model_, prepared, *args):
+        with lock:
+            events.extend([-1] * len(prepared))
+        return real_encode(model_, prepared, *args)
+
+    monkeypatch.setattr(local, "prepare", prepare)
+    monkeypatch.setattr(local, "encode_chunk", encode_chunk)
+    plans = plan_memories(eps, model, tmp_path, [ProjectionSettings("cube", FACE)] * 2)
+    LocalEngine(model, batch_frames=1, workers=2, prefetch=2).encode(plans)
+    ahead = np.cumsum(events)
+    assert events.count(-1) == 9 and ahead[-1] == 0
+    assert ahead.max() <= 3 and ahead.max() >= 2  # the chunk being encoded and two decoded ahead, never more
