@@ -136,6 +136,7 @@ def test_ray_ingest_of_many_episodes_equals_local(ray_cluster, episodes, tiny_bl
     for walk in ("walk0", "walk1"):  # --episodes-root names outputs by path, explicit folders by name
         summary = json.loads((tmp_path / "out_local" / "site" / walk / "ingest.json").read_text())
         assert summary["frames"] == 5 and summary["memory_key"] and summary["view_ids"][0] == "000000/front"
+        assert summary["engine"]["name"] == "LocalEngine" and summary["engine"]["frames_encoded"] == 9
         assert (tmp_path / "out_ray" / walk / "contact_sheet.png").is_file()
     again = runner.invoke(app, _ingest_args([episodes / "site" / "walk0"], tmp_path / "out_again",
                                             tmp_path / "ray", spec, "--engine", "ray"))

@@ -50,9 +50,9 @@ def sheet_frames(n: int, rows: int) -> set[int]:
 def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None = None, no_rotation: bool = False,
            interpolation: str = "bilinear", save_faces: bool = False, sheet_rows: int = 24,
            show_progress: bool = True, model=None, cache_dir: str | Path | None = None, keep: str = "all",
-           device: str | None = None) -> IngestResult:
+           device: str | None = None, extra: dict | None = None) -> IngestResult:
     """Ingest an equirectangular episode; see the module docstring. `model`: a spec string or a RelevanceModel
-    (None: project only)."""
+    (None: project only); `extra`: more entries for ingest.json."""
     if not isinstance(episode, Episode):
         episode = load_episode(episode)
     if episode.kind != "equirect":
@@ -93,7 +93,7 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
     summary = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(result).items()}
     summary.update(root=str(episode.root), interpolation=interpolation, no_rotation=no_rotation,
                    model=memory.model.spec if memory else None, memory_key=memory.key if memory else None,
-                   keep=keep if memory else None, view_ids=[v.id for v in views])
+                   keep=keep if memory else None, view_ids=[v.id for v in views], **(extra or {}))
     (out / "ingest.json").write_text(json.dumps(summary, indent=2) + "\n")
     return result
 
@@ -147,6 +147,9 @@ def ingest_many(folders: Sequence[str | Path], out: str | Path, model=None, engi
 
         settings = [ProjectionSettings("cube", face_size or auto_face_size(e), interpolation) for e in episodes]
         report = engine.encode(plan_memories(episodes, model, cache_dir, settings, keep), show_progress)
+    # the engine's work is shared by the episodes: each ingest.json records all of it
+    extra = {"engine": {"name": type(engine).__name__, "episodes": len(episodes), "frames_encoded": report.frames,
+                        "seconds": round(report.seconds, 3)}} if report is not None else None
     results = [ingest(e, target, face_size, False, interpolation, model=model, cache_dir=cache_dir, keep=keep,
-                      show_progress=show_progress, **options) for e, target in zip(episodes, targets)]
+                      show_progress=show_progress, extra=extra, **options) for e, target in zip(episodes, targets)]
     return results, report

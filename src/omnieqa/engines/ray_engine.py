@@ -190,6 +190,9 @@ class RayEngine:
     def run_groups(self, worker_args: tuple, groups: Iterable) -> Iterator:
         """`EpisodeWorker(*worker_args).run(group)` on a pool of `actors` actors, at most two groups in flight per
         actor, yielded in the groups' order."""
+        groups = list(groups)
+        if not groups:  # a finished run starts no actors (they would load the models for nothing)
+            return
         connect(self.address, self.num_cpus)
         import ray
 
