@@ -15,6 +15,8 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Iterable, Iterator, Sequence
 
+import cv2
+
 from ..memory import FramePlan
 from ..models.base import RelevanceModel
 from ..progress import progress_bar
@@ -42,6 +44,17 @@ class LocalEngine:
         report = EncodeReport(frames=sum(len(c.frames) for c in chunks), chunks=len(chunks))
         on_device = device_projection(self.projection, getattr(self.model, "device", "cpu"))
         start = time.perf_counter()
+        cv2_threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)  # the workers are the parallelism; OpenCV's own pool on top would oversubscribe
+        try:
+            self._run(plans, chunks, on_device, report, show_progress)
+        finally:
+            cv2.setNumThreads(cv2_threads)
+        report.seconds = time.perf_counter() - start
+        return report
+
+    def _run(self, plans: Sequence[FramePlan], chunks: list[Chunk], on_device: bool, report: EncodeReport,
+             show_progress: bool) -> None:
         with ThreadPoolExecutor(self.workers or default_workers(), thread_name_prefix="decode") as pool, \
                 ThreadPoolExecutor(1, thread_name_prefix="write") as writer:
             ahead: deque[tuple[Chunk, list[Future]]] = deque()
@@ -75,8 +88,6 @@ class LocalEngine:
                     writes.popleft().result()
             for future in writes:
                 future.result()
-        report.seconds = time.perf_counter() - start
-        return report
 
     def run_groups(self, worker_args: tuple, groups: Iterable) -> Iterator:
         """`EpisodeWorker(*worker_args).run(group)` for each group in turn, with one worker (models loaded once)."""
