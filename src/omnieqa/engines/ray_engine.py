@@ -16,7 +16,7 @@ import os
 import socket
 import time
 from collections import defaultdict, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Iterable, Iterator, Sequence
 
 from ..memory import FramePlan
@@ -136,7 +136,6 @@ class RayEngine:
     projection: str = "auto"
     num_cpus: int | None = None  # of a local Ray started here
     read_cpus: float = 0.25
-    _started: float = field(default=0.0, init=False)
 
     @property
     def gpus(self) -> float:
