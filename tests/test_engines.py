@@ -23,11 +23,11 @@ from chat_server import ChatServer, completion
 from omnieqa.cli import app
 from omnieqa.engines import default_batch_frames, plan_memories
 from omnieqa.engines.local import LocalEngine
-from omnieqa.engines.work import plan_chunks
+from omnieqa.engines.work import FramePlan, plan_chunks
 from omnieqa.episode import Frame, load_episode
 from omnieqa.evaluation.runs import read_predictions, record_key
 from omnieqa.images import read_image, write_image
-from omnieqa.memory import FramePlan, ProjectionSettings, build_memory
+from omnieqa.memory import ProjectionSettings, build_memory
 from omnieqa.models import load_model
 
 from conftest import SAMPLE_EPISODE
@@ -83,7 +83,7 @@ def _manifests(cache: Path) -> dict[str, dict]:
        st.lists(st.sampled_from("ab"), min_size=4, max_size=4))
 def test_chunks_cover_every_missing_frame_once_in_order(todo_hashes, batch, keys):
     assert default_batch_frames("cpu") == default_batch_frames(None) == 8 and default_batch_frames("cuda:1") == 16
-    plans = [FramePlan(None, None, "all", keys[i], Path("/x"), [],
+    plans = [FramePlan(None, None, "all", keys[i], Path("/x"),
                        [(Frame(j, Path(f"{i}/{j}")), f"h{h}") for j, h in enumerate(hashes)], ())
              for i, hashes in enumerate(todo_hashes)]
     chunks = plan_chunks(plans, batch)

@@ -225,6 +225,12 @@ class EpisodeMemory:
         questions = [questions] if isinstance(questions, str) else list(questions)
         return self.model.score(self.scoring_features(), questions)
 
+    def missing(self) -> list[tuple[Frame, str]]:
+        """(frame, hash) of the frames whose file is missing or incomplete (what an engine has to encode)."""
+        store = FrameStore(self.root)
+        return [(f, h) for f, h in zip(self.episode.frames, self.frame_hashes)
+                if not store.looks_complete(h, self.key)]
+
     def disk_bytes(self) -> int:
         store = FrameStore(self.root)
         return sum(store.path(h).stat().st_size for h in set(self.frame_hashes))
@@ -300,36 +306,23 @@ def _describe(settings: dict) -> str:
     return f"{settings.get('model')} ({where}, keep {settings.get('keep')})"
 
 
-@dataclass
-class FramePlan:
-    """What building an episode's memory has to encode: the seam that ingest engines (`omnieqa.engines`) use to
-    encode the frames of many episodes elsewhere (threads, Ray actors) into the same frame files."""
+def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path | None = None,
+                 settings: ProjectionSettings = ProjectionSettings(), keep: Keep = "all", batch_frames: int = 8,
+                 show_progress: bool = True, must_exist: bool = False, encode: bool = True) -> EpisodeMemory:
+    """Build (or update, or simply open) the memory of an episode; see the module docstring.
 
-    episode: Episode
-    settings: ProjectionSettings  # resolved
-    keep: Keep
-    key: str
-    root: Path
-    hashes: list[str]              # every frame's content hash, in frame order
-    todo: list[tuple[Frame, str]]  # (frame, hash) of the frames whose file is missing or incomplete
-    stored_keys: tuple[str, ...]
-
-    @property
-    def store(self) -> FrameStore:
-        return FrameStore(self.root)
-
-    @property
-    def manifest_path(self) -> Path:
-        return self.root / "episodes" / f"{_episode_id(self.episode)}.json"
-
-    def write(self, frame_hash: str, features: Features) -> None:
-        """Store one encoded frame (atomic, so concurrent writers of the same frame are safe)."""
-        self.store.write(frame_hash, features, self.key)
-
-
-def plan_frames(episode: Episode, model: RelevanceModel, cache_dir: str | Path | None,
-                settings: ProjectionSettings, keep: Keep = "all", show_progress: bool = False) -> FramePlan:
-    """Hash the episode's frames and list those still to encode under these settings (`settings` resolved)."""
+    Frames are decoded, projected and encoded `batch_frames` at a time and written as they are done, so peak RAM
+    does not grow with the episode and a killed build resumes where it stopped. With `must_exist`, nothing is
+    encoded: a memory missing any frame raises MemoryNotFoundError naming the memories that do exist. With
+    `encode=False` the memory is opened and its manifest written but nothing encoded: an engine
+    (`omnieqa.engines`) encodes its `missing()` frames elsewhere.
+    """
+    if keep not in ("all", "embeddings"):
+        raise ValueError(f"keep must be 'all' or 'embeddings', not {keep!r}")
+    settings = settings.resolved(episode)
+    if settings.candidates == "cube" and episode.kind != "equirect":
+        raise EpisodeError(episode.root, "frames are perspective; cube-face candidates need equirectangular "
+                                         "frames (use candidates='frames')")
     key = settings_key(model, settings, keep)
     root = Path(cache_dir or default_cache_dir()) / key
     store = FrameStore(root)
@@ -338,27 +331,6 @@ def plan_frames(episode: Episode, model: RelevanceModel, cache_dir: str | Path |
     hashes = [known.get(_stat_key(f.path)) or file_hash(f.path)
               for f in progress_bar(episode.frames, len(episode), "hashing frames", enabled=show_progress)]
     todo = [(f, h) for f, h in zip(episode.frames, hashes) if not store.looks_complete(h, key)]
-    return FramePlan(episode, settings, keep, key, root, hashes, todo, _stored_keys(model, keep))
-
-
-def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path | None = None,
-                 settings: ProjectionSettings = ProjectionSettings(), keep: Keep = "all", batch_frames: int = 8,
-                 show_progress: bool = True, must_exist: bool = False) -> EpisodeMemory:
-    """Build (or update, or simply open) the memory of an episode; see the module docstring.
-
-    Frames are decoded, projected and encoded `batch_frames` at a time and written as they are done, so peak RAM
-    does not grow with the episode and a killed build resumes where it stopped. With `must_exist`, nothing is
-    encoded: a memory missing any frame raises MemoryNotFoundError naming the memories that do exist.
-    """
-    if keep not in ("all", "embeddings"):
-        raise ValueError(f"keep must be 'all' or 'embeddings', not {keep!r}")
-    settings = settings.resolved(episode)
-    if settings.candidates == "cube" and episode.kind != "equirect":
-        raise EpisodeError(episode.root, "frames are perspective; cube-face candidates need equirectangular "
-                                         "frames (use candidates='frames')")
-    plan = plan_frames(episode, model, cache_dir, settings, keep, show_progress)
-    key, root, store, hashes, todo = plan.key, plan.root, plan.store, plan.hashes, plan.todo
-    manifest_path = plan.manifest_path
     if must_exist and todo:
         others = [_describe(m) for m in existing_memories(episode, cache_dir) if m.get("fingerprint")]
         wanted = _describe({"model": model.spec, "projection": asdict(settings), "keep": keep})
@@ -372,8 +344,8 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     unique = list({h: f for f, h in todo}.items())  # identical frames are encoded once
     chunks = list(_batched_frames([f for _, f in unique], batch_frames))
     hash_of = {id(f): h for h, f in unique}
-    for chunk in progress_bar(chunks, len(chunks), f"encoding {len(unique)} frames ({model.spec})",
-                              enabled=show_progress and bool(chunks)):
+    for chunk in progress_bar(chunks if encode else [], len(chunks), f"encoding {len(unique)} frames ({model.spec})",
+                              enabled=show_progress and bool(chunks) and encode):
         for frame, features in zip(chunk, _encode_frames(model, episode, chunk, settings, _stored_keys(model, keep))):
             store.write(hash_of[id(frame)], features, key)
     views = candidate_views(episode, settings.candidates)

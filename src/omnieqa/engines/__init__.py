@@ -1,6 +1,6 @@
 """Engines: where the work of ingest and evaluation runs, behind one interface.
 
-- `encode(plans)`: encode the frames that `memory.plan_frames` lists as missing into their memories' frame files;
+- `encode(plans)`: encode the frames that the plans (`work.FramePlan`) list as missing into their memories' files;
 - `run_groups(worker_args, groups)`: run `evaluation.runs.EpisodeWorker` over episode groups, results in group order.
 
 `local` (`LocalEngine`) runs them in this process, decoding in threads ahead of the model; `ray`
@@ -16,9 +16,9 @@ from typing import Iterable, Iterator, Protocol, Sequence
 
 from ..episode import Episode
 from ..errors import OmniEQAError
-from ..memory import FramePlan, Keep, ProjectionSettings, plan_frames
+from ..memory import Keep, ProjectionSettings, build_memory
 from ..models.base import RelevanceModel
-from .work import EncodeReport, default_batch_frames
+from .work import EncodeReport, FramePlan, default_batch_frames
 
 ENGINES = ("local", "ray")
 
@@ -37,8 +37,9 @@ class Engine(Protocol):
 
 def plan_memories(episodes: Sequence[Episode], model: RelevanceModel, cache_dir: str | Path | None,
                   settings: Sequence[ProjectionSettings], keep: Keep = "all") -> list[FramePlan]:
-    """One plan per episode (settings resolved per episode)."""
-    return [plan_frames(e, model, cache_dir, s.resolved(e), keep) for e, s in zip(episodes, settings)]
+    """One plan per episode: its memory opened (manifest written, nothing encoded) and the frames it lacks."""
+    return [FramePlan.of(build_memory(e, model, cache_dir, s, keep, show_progress=False, encode=False))
+            for e, s in zip(episodes, settings)]
 
 
 def check_engine(name: str) -> str:
@@ -47,5 +48,5 @@ def check_engine(name: str) -> str:
     return name
 
 
-__all__ = ["ENGINES", "EncodeReport", "Engine", "EngineError", "check_engine", "default_batch_frames",
+__all__ = ["ENGINES", "EncodeReport", "Engine", "EngineError", "FramePlan", "check_engine", "default_batch_frames",
            "plan_memories"]

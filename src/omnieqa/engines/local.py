@@ -17,10 +17,9 @@ from typing import Iterable, Iterator, Sequence
 
 import cv2
 
-from ..memory import FramePlan
 from ..models.base import RelevanceModel
 from ..progress import progress_bar
-from .work import Chunk, EncodeReport, device_projection, encode_chunk, plan_chunks, prepare, write_chunk
+from .work import Chunk, EncodeReport, FramePlan, device_projection, encode_chunk, plan_chunks, prepare, write_chunk
 
 
 def default_workers() -> int:

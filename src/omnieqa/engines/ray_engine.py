@@ -19,9 +19,8 @@ from collections import defaultdict, deque
 from dataclasses import dataclass
 from typing import Iterable, Iterator, Sequence
 
-from ..memory import FramePlan
 from . import EngineError
-from .work import Chunk, EncodeReport, device_projection, encode_chunk, plan_chunks, prepare
+from .work import Chunk, EncodeReport, FramePlan, device_projection, encode_chunk, plan_chunks, prepare
 
 RESTARTS = 3  # an actor that keeps dying (out of memory, a bad GPU) fails the run after this many restarts
 

@@ -1,6 +1,8 @@
 """The work every ingest engine does, cut into stages that can run apart: decode, project, encode, write.
 
-The frames still to encode (`memory.plan_frames`) are cut into chunks, the model's batches, the same way by every
+A `FramePlan` says what an episode's memory still lacks (`memory.build_memory(..., encode=False)` opens the memory
+and writes its manifest; `EpisodeMemory.missing()` lists the frames without a complete file). The frames to encode
+are cut into chunks, the model's batches, the same way by every
 engine: frame order within each episode, a frame shared by episodes (same content, same settings) only once, at
 most `batch_frames` frames per chunk. A model's output may depend on its batch (and on its thread count), so equal
 chunks are what makes the memories of different engines bit-identical.
@@ -11,15 +13,39 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 from ..episode import Frame
-from ..memory import FramePlan, ProjectionSettings, split_per_frame
+from ..episode import Episode
+from ..memory import EpisodeMemory, FrameStore, Keep, ProjectionSettings, split_per_frame
 from ..models.base import Features, RelevanceModel
 from ..projection import FACES, equirect_to_cubemap
 from ..views import read_equirect_frame, read_frame
+
+
+@dataclass
+class FramePlan:
+    """What an engine has to encode for one memory: plain data, sent to Ray workers as it is."""
+
+    episode: Episode
+    settings: ProjectionSettings  # resolved
+    keep: Keep
+    key: str
+    root: Path
+    todo: list[tuple[Frame, str]]  # (frame, hash) of the frames whose file is missing or incomplete
+    stored_keys: tuple[str, ...]
+
+    @classmethod
+    def of(cls, memory: EpisodeMemory) -> "FramePlan":
+        return cls(memory.episode, memory.settings, memory.keep, memory.key, memory.root, memory.missing(),
+                   memory.stored_keys)
+
+    def write(self, frame_hash: str, features: Features) -> None:
+        """Store one encoded frame (atomic, so concurrent writers of the same frame are safe)."""
+        FrameStore(self.root).write(frame_hash, features, self.key)
 
 
 @dataclass(frozen=True)
