@@ -31,7 +31,9 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=1024)
     parser.add_argument("--cpus", type=int, default=os.cpu_count() or 2, help="CPUs of the local Ray")
     args = parser.parse_args()
-    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+    from omnieqa.engines.ray_engine import loopback_only
+
+    loopback_only()
     import ray
 
     from omnieqa.engines import plan_memories

@@ -3,6 +3,7 @@ survive a killed actor, and fail fast on a cluster nobody runs. One local Ray (2
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import os
 import shutil
@@ -32,18 +33,66 @@ from omnieqa.models import load_model
 
 from conftest import SAMPLE_EPISODE
 
-os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
 runner = CliRunner()
 FACE = 32
 
 
 @pytest.fixture(scope="session")
 def ray_cluster():
-    ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, _node_ip_address="127.0.0.1", include_dashboard=False, log_to_driver=False,
-             configure_logging=False)
+    pytest.importorskip("ray")
+    import ray
+
+    from omnieqa.engines.ray_engine import connect
+
+    connect(num_cpus=2)  # 127.0.0.1 only: the test below checks every Ray server's address
     yield ray
     ray.shutdown()
+
+
+def _listening(pids: set[int]) -> set[str]:
+    """ip:port of every TCP socket these processes listen on (IPv4-mapped IPv6 addresses as IPv4)."""
+    inodes = {}
+    for pid in pids:
+        try:
+            for fd in Path(f"/proc/{pid}/fd").iterdir():
+                target = os.readlink(fd)
+                if target.startswith("socket:["):
+                    inodes[target[8:-1]] = pid
+        except OSError:
+            continue
+    found = set()
+    for table, width in (("/proc/net/tcp", 8), ("/proc/net/tcp6", 32)):
+        for line in Path(table).read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] == "0A" and fields[9] in inodes:  # LISTEN
+                host, port = fields[1].split(":")
+                raw = b"".join(bytes.fromhex(host[i:i + 8])[::-1] for i in range(0, width, 8))  # little-endian words
+                ip = ipaddress.ip_address(raw)
+                found.add(f"{getattr(ip, 'ipv4_mapped', None) or ip}:{int(port, 16)}")
+    return found
+
+
+def _descendants(root: int) -> set[int]:
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry.name))
+    out, todo = set(), [root]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.add(child)
+            todo.append(child)
+    return out
+
+
+def test_local_ray_listens_on_loopback_only(ray_cluster):
+    addresses = _listening(_descendants(os.getpid()) | {os.getpid()})
+    assert addresses, "the Ray processes started here listen somewhere"
+    assert all(ipaddress.ip_address(a.rsplit(":", 1)[0]).is_loopback for a in addresses), sorted(addresses)
 
 
 @pytest.fixture(scope="module")
@@ -145,15 +194,14 @@ def test_ray_ingest_of_many_episodes_equals_local(ray_cluster, episodes, tiny_bl
 
 
 def _worker_pids(name: str) -> set[int]:
-    """Processes whose title Ray set to `ray::<name>...` (its actors)."""
+    """Processes of this test's Ray whose title Ray set to `ray::<name>...` (its actors)."""
     found = set()
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                if (entry / "cmdline").read_bytes().startswith(f"ray::{name}".encode()):
-                    found.add(int(entry.name))
-            except OSError:
-                continue
+    for pid in _descendants(os.getpid()):
+        try:
+            if Path(f"/proc/{pid}/cmdline").read_bytes().startswith(f"ray::{name}".encode()):
+                found.add(pid)
+        except OSError:
+            continue
     return found
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import socket
+import sys
 import time
 from collections import defaultdict, deque
 from dataclasses import dataclass
@@ -38,15 +39,29 @@ def _check_reachable(address: str, timeout: float = 3.0) -> None:
                           "start one with `ray start --head` or leave the option out for a local Ray") from None
 
 
+def loopback_only() -> None:
+    """Make a local Ray advertise and bind 127.0.0.1 only. Ray resolves `_node_ip_address="127.0.0.1"` to the
+    machine's outward address unless it believes clusters are off (its switch for laptops), so that switch is set:
+    for this process (also when Ray is imported already) and, through the environment, for every process it
+    starts."""
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    constants = sys.modules.get("ray._private.ray_constants")
+    if constants is not None:
+        constants.ENABLE_RAY_CLUSTER = False
+
+
 def connect(address: str | None = None, num_cpus: int | None = None) -> None:
     """Join the Ray cluster at `address`, or start a local one bound to 127.0.0.1 (no dashboard, no usage stats).
     Nothing happens when this process is connected already."""
+    if address not in (None, "auto"):
+        _check_reachable(address)
+    if address is None:
+        loopback_only()
     try:
         import ray
     except ImportError:
         raise EngineError("--engine ray needs Ray: pip install 'omnieqa[ray]'") from None
-    if address not in (None, "auto"):
-        _check_reachable(address)
     if ray.is_initialized():
         return
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
