@@ -212,6 +212,12 @@ class EpisodeMemory:
         questions = [questions] if isinstance(questions, str) else list(questions)
         return self.model.score(self.scoring_features(), questions)
 
+    def missing(self) -> list[tuple[Frame, str]]:
+        """(frame, hash) of the frames whose file is missing or incomplete (what an engine has to encode)."""
+        store = FrameStore(self.root)
+        return [(f, h) for f, h in zip(self.episode.frames, self.frame_hashes)
+                if not store.looks_complete(h, self.key)]
+
     def disk_bytes(self) -> int:
         store = FrameStore(self.root)
         return sum(store.path(h).stat().st_size for h in set(self.frame_hashes))
@@ -232,8 +238,14 @@ def _encode_frames(model: RelevanceModel, episode: Episode, frames: Sequence[Fra
     """Encode the views of `frames` in one batch; split back per frame, keeping the features named by `keys`."""
     views = [v for f in frames for v in _frame_views(f, settings)]
     encoded = model.encode(materialize(episode, views, settings.face_size or 0, settings.interpolation))
-    per_frame = len(views) // len(frames)
-    return [{k: encoded[k][i * per_frame:(i + 1) * per_frame].clone() for k in keys} for i in range(len(frames))]
+    return split_per_frame(encoded, len(frames), keys)
+
+
+def split_per_frame(encoded: Features, n_frames: int, keys: Sequence[str]) -> list[Features]:
+    """Features of a batch of `n_frames` frames' views (frame by frame, equally many each) split back per frame,
+    keeping the features named by `keys`."""
+    per_frame = next(iter(encoded.values())).shape[0] // n_frames
+    return [{k: encoded[k][i * per_frame:(i + 1) * per_frame].clone() for k in keys} for i in range(n_frames)]
 
 
 def _model_description(model: RelevanceModel) -> dict:
@@ -285,12 +297,14 @@ def _describe(settings: dict) -> str:
 
 def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path | None = None,
                  settings: ProjectionSettings = ProjectionSettings(), keep: Keep = "all", batch_frames: int = 8,
-                 show_progress: bool = True, must_exist: bool = False) -> EpisodeMemory:
+                 show_progress: bool = True, must_exist: bool = False, encode: bool = True) -> EpisodeMemory:
     """Build (or update, or simply open) the memory of an episode; see the module docstring.
 
     Frames are decoded, projected and encoded `batch_frames` at a time and written as they are done, so peak RAM
     does not grow with the episode and a killed build resumes where it stopped. With `must_exist`, nothing is
-    encoded: a memory missing any frame raises MemoryNotFoundError naming the memories that do exist.
+    encoded: a memory missing any frame raises MemoryNotFoundError naming the memories that do exist. With
+    `encode=False` the memory is opened and its manifest written but nothing encoded: an engine
+    (`omnieqa.engines`) encodes its `missing()` frames elsewhere.
     """
     check_choice(keep, KEEPS, "keep")
     settings = settings.resolved(episode)
@@ -322,8 +336,8 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     unique = list({h: f for f, h in todo}.items())  # identical frames are encoded once
     chunks = list(_batched_frames([f for _, f in unique], batch_frames))
     hash_of = {id(f): h for h, f in unique}
-    for chunk in progress_bar(chunks, len(chunks), f"encoding {len(unique)} frames ({model.spec})",
-                              enabled=show_progress and bool(chunks)):
+    for chunk in progress_bar(chunks if encode else [], len(chunks), f"encoding {len(unique)} frames ({model.spec})",
+                              enabled=show_progress and bool(chunks) and encode):
         for frame, features in zip(chunk, _encode_frames(model, episode, chunk, settings, _stored_keys(model, keep))):
             store.write(hash_of[id(frame)], features, key)
     views = candidate_views(episode, settings.candidates)
