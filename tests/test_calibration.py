@@ -83,5 +83,5 @@ def test_clip_probability_is_its_calibrated_cosine(tiny_clip, tmp_path):
     (folder / "omnieqa_calibration.json").write_text(json.dumps(cal.to_json()))
     model = load_model(f"clip:{folder}", device="cpu")
     scores = model.score(model.encode(views), ["a bed", "a sofa"])
-    assert model.has_probability and model.fingerprint != plain.fingerprint
+    assert model.has_probability and model.describe() != plain.describe()
     np.testing.assert_allclose(scores.probability, 1 / (1 + np.exp(-(8.0 * scores.score + 0.5))), rtol=1e-5)

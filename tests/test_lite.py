@@ -124,15 +124,15 @@ def test_fingerprint_follows_weight_bytes_vocabulary_and_calibration(lite, tmp_p
     assert files_digest([weights]) != before_bytes
     with monkeypatch.context() as mp:
         mp.setattr(lite_module, "weights_path", lambda: weights)
-        assert load_model("lite", device="cpu").fingerprint != lite.fingerprint
+        assert load_model("lite", device="cpu").describe() != lite.describe()
     names, owner = vocabulary()
     with monkeypatch.context() as mp:
         mp.setattr(lite_module, "vocabulary", lambda: (names[:-1], owner[:-1]))
-        assert load_model("lite", device="cpu").fingerprint != lite.fingerprint
+        assert load_model("lite", device="cpu").describe() != lite.describe()
     from omnieqa.models.calibration import Calibration
 
-    assert load_model("lite", device="cpu", calibration=Calibration(1.0, 0.0, "log")).fingerprint != lite.fingerprint
-    assert load_model("lite", device="cpu").fingerprint == lite.fingerprint
+    assert load_model("lite", device="cpu", calibration=Calibration(1.0, 0.0, "log")).describe() != lite.describe()
+    assert load_model("lite", device="cpu").describe() == lite.describe()
 
 
 def test_lite_text_embedding_equals_sentence_transformers(lite):

@@ -144,14 +144,10 @@ class LiteRelevance:
         h.update((self.calibration.key() if self.calibration else "uncalibrated").encode())
         self._fingerprint = h.hexdigest()[:16]
 
-    @property
-    def fingerprint(self) -> str:
-        return self._fingerprint
-
     def describe(self) -> dict:
-        """`RelevanceModel.describe`: the packaged weights as identified above, fp32 on this device type."""
+        """`RelevanceModel.describe`: everything hashed above, fp32 on this device type."""
         return {"kind": "lite", "weights": self._fingerprint, "dtype": "float32", "device": self.device.type,
-                "feature_format": 1}
+                "feature_format": FEATURE_FORMAT}
 
     @property
     def vision(self):
