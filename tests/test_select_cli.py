@@ -96,7 +96,7 @@ def test_user_errors_exit_2(base_args, sample_episode_dir, tmp_path):
 def test_no_ingest_lists_existing_memories(base_args, tmp_path):
     assert runner.invoke(app, ["select", *base_args, "--json"]).exit_code == 0
     result = runner.invoke(app, ["select", *base_args, "--no-ingest", "--face-size", "40"])
-    assert result.exit_code == 2 and "64px faces" in result.output and "omnieqa ingest" in result.output
+    assert result.exit_code == 2 and "64px bilinear faces" in result.output and "omnieqa ingest" in result.output
     assert runner.invoke(app, ["select", *base_args, "--no-ingest"]).exit_code == 0
 
 
