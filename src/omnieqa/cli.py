@@ -630,8 +630,8 @@ def render_openeqa_cmd(
     scenes_root: Path = typer.Option(..., help="Folder holding the hm3d-val-glb-v0.2 scenes (searched for "
                                                "<scene>.glb)."),
     out: Path = typer.Option(..., "--out", "-o", help="Frames root to write hm3d-v0/<episode>/ into."),
-    episode: list[str] = typer.Option([], "--episode", help="hm3d-v0/<episode>; repeatable [default: all HM3D "
-                                                          "episodes of the question set]."),
+    episode: Optional[list[str]] = typer.Option(None, "--episode", help="hm3d-v0/<episode>; repeatable "
+                                                "[default: all HM3D episodes of the question set]."),
     shard: str = typer.Option("0/1", help="i/n: this machine's share of the episodes."),
     width: int = _WIDTH, up: str = _UP, perspective: Optional[str] = _PERSPECTIVE, hfov: float = _HFOV,
     gpu: bool = _GPU, quiet: bool = _QUIET,
@@ -640,7 +640,7 @@ def render_openeqa_cmd(
     from .render.openeqa import render_openeqa
     from .render.scene import check_up
 
-    summary = render_openeqa(states_root, scenes_root, out, _frame_spec(width, perspective, hfov), episode,
+    summary = render_openeqa(states_root, scenes_root, out, _frame_spec(width, perspective, hfov), episode or [],
                              _shard(shard), check_up(up), gpu, show_progress=not quiet and sys.stderr.isatty(),
                              report=lambda m: err.print(f"[yellow]{m}[/]", highlight=False, soft_wrap=True))
     typer.echo(f"{summary.episodes} episodes: {summary.written} frames rendered, {summary.skipped} already there, "
@@ -677,25 +677,26 @@ def serve(
     model: str = typer.Option("lite", "--model", "-m", help="Relevance model spec kept loaded."),
     method: str = _METHOD,
     answerer: Optional[str] = typer.Option(None, "--answerer", "-a", help="hf:..., openai:... or blind:... for "
-                                           "/ask.", show_default="none: /ask refuses"),
-    base_url: Optional[str] = typer.Option(None, help="openai: server URL.", show_default="$OPENAI_BASE_URL"),
-    face_size: Optional[int] = typer.Option(None, help="Cube face size in px.", show_default="frame width / 4"),
-    cache: Optional[Path] = typer.Option(None, "--cache", help="Cache folder: memories and the streamed episodes.",
-                                         show_default="$OMNIEQA_CACHE or ~/.cache/omnieqa"),
-    data: list[Path] = typer.Option([], "--data", help="A folder whose episodes may be opened by path, besides "
-                                    "the cache; repeatable.", show_default="none"),
+                                           "/ask [default: none: /ask refuses]."),
+    base_url: Optional[str] = typer.Option(None, help="openai: server URL [default: $OPENAI_BASE_URL]."),
+    face_size: Optional[int] = typer.Option(None, help="Cube face size in px [default: frame width / 4]."),
+    cache: Optional[Path] = typer.Option(None, "--cache", help="Cache folder: memories and the streamed "
+                                         "episodes [default: $OMNIEQA_CACHE or ~/.cache/omnieqa]."),
+    data: Optional[list[Path]] = typer.Option(None, "--data", help="A folder whose episodes may be opened by path, "
+                                              "besides the cache; repeatable."),
     token: Optional[str] = typer.Option(None, "--token", envvar="OMNIEQA_TOKEN", help="Bearer token every route "
-                                        "but /healthz requires; required off loopback.", show_default="none"),
+                                        "but /healthz requires; required off loopback [default: none]."),
     max_upload_mb: float = typer.Option(32.0, help="Largest request body in MB."),
     batch_frames: int = typer.Option(8, min=1, help="Frames encoded per published memory snapshot."),
-    device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:1 ...", show_default="cuda when available"),
+    device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when "
+                                                      "available]."),
 ):
     """Serve episodes over HTTP: stream frames in, ask questions any time (API docs at /docs, a page at /)."""
     from .memory import default_cache_dir
     from .service import ServeConfig, serve as run_server
 
     config = ServeConfig(model=model, method=method, face_size=face_size, cache=cache or default_cache_dir(),
-                         data=tuple(data), answerer=answerer, base_url=base_url, device=device,
+                         data=tuple(data or ()), answerer=answerer, base_url=base_url, device=device,
                          batch_frames=batch_frames)
     err.print(f"omnieqa serve: http://{host}:{port}/ (API docs at /docs), cache {config.cache}", highlight=False)
     run_server(config, host, port, token, int(max_upload_mb * (1 << 20)))
