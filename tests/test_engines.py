@@ -315,7 +315,10 @@ def test_unreachable_cluster_and_misused_options_are_one_line_errors(episodes, t
                                  "lite", "--engine", "ray", "--ray-address", address])
     assert result.exit_code == 2 and f"--ray-address {address}: no Ray cluster answers there" in result.output
     assert len(result.output.strip().splitlines()) == 1
-    result = runner.invoke(app, ["eval", "run", "--frames-root", str(tmp_path), "--answerer", "blind:x", "--out",
+    from omnieqa.evaluation.openeqa import load_questions
+
+    (tmp_path / load_questions("hm3d")[0].episode_history).mkdir(parents=True)  # a run with work to do
+    result = runner.invoke(app, ["eval", "run", "--frames-root", str(tmp_path), "--answerer", "blind:openai:x", "--out",
                                  str(tmp_path / "p.jsonl"), "--engine", "ray", "--ray-address", address])
     assert result.exit_code == 2 and "no Ray cluster answers there" in result.output
     result = runner.invoke(app, ["ingest", str(episodes / "site" / "walk0"), "--ray-address", address])

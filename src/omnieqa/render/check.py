@@ -11,6 +11,7 @@ import numpy as np
 
 from ..episode import load_openeqa
 from ..images import read_image
+from ..errors import ParameterError
 from .errors import RenderError
 from .openeqa import find_scene, index_scenes, scene_name
 from .poses import POSE_FILE, check_rigid, read_state
@@ -75,7 +76,7 @@ def check_episode(episode: str | Path, scenes_root: str | Path, frames: int = 5,
                   hfov: float = 90.0, gpu: bool = False) -> list[FrameCheck]:
     """PSNR and SSIM of `frames` evenly spaced frames of an OpenEQA episode against renders at their poses."""
     if frames < 1:
-        raise ValueError(f"--frames must be at least 1, not {frames}")
+        raise ParameterError(f"--frames must be at least 1, not {frames}")
     ep = load_openeqa(episode, kind="perspective")
     posed = [f for f in ep.frames if f.pose is not None]
     if not posed:

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..projection import FACE_ANGLES, FACES, cubemap_to_equirect
 from ..projection.geometry import camera_rotation
+from ..errors import ParameterError
 from .errors import RenderError
 from .scene import Scene
 
@@ -131,7 +132,7 @@ class Rasterizer:
     def render(self, camera_to_world: np.ndarray, width: int, height: int, hfov_deg: float = 90.0) -> np.ndarray:
         """(height, width, 3) uint8 RGB pinhole view (horizontal field of view hfov_deg, square pixels)."""
         if not 0.0 < hfov_deg < 180.0:
-            raise ValueError(f"--hfov must be in (0, 180) degrees, not {hfov_deg}")
+            raise ParameterError(f"--hfov must be in (0, 180) degrees, not {hfov_deg}")
         fbo = self._target(width, height)
         fbo.use()
         fbo.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
@@ -166,7 +167,7 @@ def parse_size(text: str) -> tuple[int, int]:
     """"1920x1080" -> (1920, 1080)."""
     w, x, h = text.lower().partition("x")
     if not (x and w.isdigit() and h.isdigit() and int(w) > 0 and int(h) > 0):
-        raise ValueError(f"--perspective takes WIDTHxHEIGHT (e.g. 1920x1080), got {text!r}")
+        raise ParameterError(f"--perspective takes WIDTHxHEIGHT (e.g. 1920x1080), got {text!r}")
     return int(w), int(h)
 
 
@@ -180,9 +181,9 @@ class FrameSpec:
 
     def __post_init__(self):
         if self.perspective is None and (self.width < 4 or self.width % 2):
-            raise ValueError(f"--width must be an even number of pixels >= 4, not {self.width}")
+            raise ParameterError(f"--width must be an even number of pixels >= 4, not {self.width}")
         if not 0.0 < self.hfov < 180.0:
-            raise ValueError(f"--hfov must be in (0, 180) degrees, not {self.hfov}")
+            raise ParameterError(f"--hfov must be in (0, 180) degrees, not {self.hfov}")
 
     def render(self, rasterizer: Rasterizer, camera_to_world: np.ndarray) -> np.ndarray:
         if self.perspective is not None:

@@ -15,6 +15,7 @@ from typing import Literal
 
 import numpy as np
 
+from ..errors import ParameterError
 from .errors import RenderError
 
 Up = Literal["z", "y"]
@@ -50,7 +51,7 @@ class Scene:
 
 def check_up(up: str) -> str:
     if up not in UP_TO_WORLD:
-        raise ValueError(f"--up must be z (HM3D's stored axes) or y (standard glTF), not {up!r}")
+        raise ParameterError(f"--up must be z (HM3D's stored axes) or y (standard glTF), not {up!r}")
     return up
 
 
