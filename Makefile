@@ -48,7 +48,7 @@ test: $(STAMP) chromium
 	$(PY) -m pytest -q
 
 $(VENV)/.omnieqa-bench: $(STAMP)
-	@$(PIP) install -e ".[test,ray,bench]" 2>&1 | grep -v "^WARNING: Location" || true
+	@$(PIP) install -e ".[test,render,serve,ray,bench]" 2>&1 | grep -v "^WARNING: Location" || true
 	@touch $@
 
 bench: $(VENV)/.omnieqa-bench
