@@ -216,7 +216,7 @@ def _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, inte
     (config, episode, pipeline)."""
     import warnings
 
-    from .checks import check_choice, check_folder
+    from .checks import check_folder
     from .config import load_preset
     from .episode import load_episode
     from .models import parse_spec
@@ -224,7 +224,6 @@ def _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, inte
 
     config = load_preset(method).override(model=model, k=k, gamma=gamma, tau=tau, face_size=face_size,
                                           candidates=candidates, interpolation=interpolation)
-    check_choice(keep, ("all", "embeddings"), "--keep")
     if config.model is not None:
         parse_spec(config.model)
     if out is not None:
@@ -396,18 +395,15 @@ def eval_run(
     from .checks import check_at_least, check_choice
     from .evaluation.openeqa import load_questions
     from .evaluation.runs import check_run, run_evaluation
-    from .projection.maps import check_interpolation
 
     check_choice(source, ("hm3d", "scannet", "all"), "--source")
     check_at_least(limit, 1, "--limit")
     check_answerer_spec(answerer)
-    check_choice(keep, ("all", "embeddings"), "--keep")
-    if interpolation is not None:
-        check_interpolation(interpolation)
     _ray_options(engine, ray_address, actors)
     qs = load_questions(source, subset, questions)[:limit]
     k_values, share = _int_list(ks), _shard(shard)
-    check_run(qs, method, k_values, setting, frames_root, out, share, cache, device)  # before any model loads
+    check_run(qs, method, k_values, setting, frames_root, out, share, cache, device, keep,  # before any model loads
+              interpolation)
     runner = None
     if engine == "ray":
         from .engines.ray_engine import RayEngine, connect

@@ -27,10 +27,11 @@ from ..config import MethodConfig, PresetError, load_preset
 from ..checks import check_at_least, check_choice, check_device, check_folder, check_output_file
 from ..errors import EpisodeError, ParameterError
 from ..jsonl import append_jsonl, read_jsonl
-from ..memory import default_cache_dir
+from ..memory import KEEPS, default_cache_dir
 from ..models import Scores, load_model
 from ..pipeline import MemoryPool, Pipeline
 from ..progress import progress_bar
+from ..projection.maps import check_interpolation
 from .openeqa import SETTINGS, Question, by_episode, load_setting
 
 Key = tuple[str, str, int, str]  # question_id, method, k, setting
@@ -142,14 +143,19 @@ def shard_episodes(episodes: Sequence[str], shard: tuple[int, int]) -> list[str]
 
 def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequence[int], settings: Sequence[str],
               frames_root: str | Path, out: str | Path, shard: tuple[int, int] = (0, 1),
-              cache_dir: str | Path | None = None, device: str | None = None) -> list[MethodConfig]:
+              cache_dir: str | Path | None = None, device: str | None = None, keep: str = "all",
+              interpolation: str | None = None) -> list[MethodConfig]:
     """Check a run's settings and that it has something to do, before any model loads (the method configs are
-    returned): an error when no episode of this shard is under `frames_root` and no prediction is done yet."""
+    returned, with `interpolation` applied): an error when no episode of this shard is under `frames_root` and no
+    prediction is done yet."""
     for setting in settings:
         check_choice(setting, SETTINGS, "setting")
     for k in ks:
         check_at_least(k, 1, "k")
-    configs = [parse_method(m) for m in methods]
+    check_choice(keep, KEEPS, "keep")
+    if interpolation is not None:
+        check_interpolation(interpolation)
+    configs = [parse_method(m).override(interpolation=interpolation) for m in methods]
     check_device(device)
     check_folder(cache_dir or default_cache_dir(), "the memory cache")
     check_output_file(out, "the predictions file")
@@ -245,8 +251,8 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
     missing episode folder (once per episode, with the number of questions it affects). `keep` and
     `interpolation` (None: each method's own) are the memory settings of `omnieqa.memory.build_memory`. `engine`
     (an `omnieqa.engines` engine, default local) runs the selections; answers and the predictions file stay here."""
-    configs = {c.name: c.override(interpolation=interpolation)
-               for c in check_run(questions, methods, ks, settings, frames_root, out, shard, cache_dir, device)}
+    configs = {c.name: c for c in check_run(questions, methods, ks, settings, frames_root, out, shard, cache_dir,
+                                            device, keep, interpolation)}
     if engine is None:
         from ..engines.local import LocalEngine
 
