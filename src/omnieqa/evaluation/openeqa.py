@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, PrivateAttr, ValidationError, field_
 from ..episode import Episode, drop_rotation_frames, load_episode
 from ..checks import check_choice
 from ..config import _first_error
-from ..errors import EpisodeError, FileError
+from ..errors import EpisodeError, FileError, ParameterError
 
 Setting = Literal["original", "no-rotation"]
 SETTINGS: tuple[str, ...] = ("original", "no-rotation")
@@ -123,6 +123,14 @@ def by_episode(questions: Iterable[Question]) -> dict[str, list[Question]]:
     for q in questions:
         groups[q.episode_history].append(q)
     return dict(groups)
+
+
+def shard_episodes(episodes: Iterable[str], shard: tuple[int, int]) -> list[str]:
+    """Machine i's share of n (shard = (i, n)): every n-th episode in sorted order, starting at the i-th."""
+    i, n = shard
+    if not (n >= 1 and 0 <= i < n):
+        raise ParameterError(f"shard {i}/{n}: must be i/n with 0 <= i < n")
+    return [e for j, e in enumerate(sorted(episodes)) if j % n == i]
 
 
 def category_counts(questions: Iterable[Question]) -> Counter:

@@ -32,7 +32,7 @@ from ..models import Scores, load_model
 from ..pipeline import MemoryPool, Pipeline
 from ..progress import progress_bar
 from ..projection.maps import check_interpolation
-from .openeqa import SETTINGS, Question, by_episode, load_setting
+from .openeqa import SETTINGS, Question, by_episode, load_setting, shard_episodes
 
 Key = tuple[str, str, int, str]  # question_id, method, k, setting
 
@@ -132,13 +132,6 @@ class RunSummary:
     written: int = 0
     skipped: int = 0
     missing_episodes: dict[str, int] = field(default_factory=dict)  # episode -> questions affected
-
-
-def shard_episodes(episodes: Sequence[str], shard: tuple[int, int]) -> list[str]:
-    i, n = shard
-    if not (n >= 1 and 0 <= i < n):
-        raise ParameterError(f"shard {i}/{n}: must be i/n with 0 <= i < n")
-    return [e for j, e in enumerate(sorted(episodes)) if j % n == i]
 
 
 def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequence[int], settings: Sequence[str],

@@ -12,8 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
-from ..evaluation.openeqa import by_episode, load_questions
-from ..evaluation.runs import shard_episodes
+from ..evaluation.openeqa import by_episode, load_questions, shard_episodes
 from ..progress import progress_bar
 from .episode_writer import frame_path, write_frame
 from .errors import RenderError
