@@ -193,7 +193,7 @@ def test_judge_and_report(full_run, tmp_path):
     assert (report_dir / "llm_match_vs_k.png").stat().st_size > 1000
     assert len((report_dir / "missing.txt").read_text().splitlines()) == 2 * 2 * 2 * 2
     s4 = (report_dir / "table_s4.csv").read_text().splitlines()
-    assert s4[0] == "method,setting,ingest,scoring,selection,materialization,answer,total"
+    assert s4[0] == "method,setting,ingest,scoring,selection,refinement,materialization,answer,total"
 
 
 def test_tables_equal_a_direct_computation(tmp_path):
@@ -461,3 +461,29 @@ def test_eval_judge_strict_marks_flag(full_run, tmp_path):
         strict = runner.invoke(app, [*args, "--out", str(tmp_path / "b.jsonl"), "--strict-marks"])
         assert strict.exit_code == 0 and "0 judged" in strict.output, strict.output
     assert "--strict-marks" in runner.invoke(app, ["eval", "judge", "--help"]).output
+
+
+def test_layouts_and_refinement_are_methods_of_a_run(openeqa, tiny_blip2, qwen_path, tmp_path):
+    """A GPU user measures the new layouts and refinement with the paper's command: they run, are recorded with
+    where every view looks, and get their own rows in the tables."""
+    out = tmp_path / "layouts.jsonl"
+    args = _run_args(openeqa, tiny_blip2, qwen_path, out, methods=("ours-refine", "ours"),
+                     extra=",candidates=ring:8")
+    args[args.index("--k") + 1] = "2"
+    result = runner.invoke(app, args[:args.index("--setting") + 2] + args[args.index("--setting") + 4:])
+    assert result.exit_code == 0, result.output
+    records = read_predictions([out])
+    assert {r["method"].split(":")[0] for r in records} == {"ours-refine", "ours"} and len(records) == 2 * 4
+    for r in records:
+        assert r["candidates"] == 5 * 10 and len(r["selection"]["views"]) == 2  # ring:8: 10 views per frame
+        refined = r["method"].startswith("ours-refine")
+        assert ("refined_from" in r["selection"]) == refined and ("refinement" in r["seconds"]) == refined
+        if refined:
+            assert all(v.split("/")[0] == f.split("/")[0] for v, f in zip(r["selection"]["views"],
+                                                                       r["selection"]["refined_from"]))
+    assert parse_method("ours:candidates=ring:8,refine=true").refine is not None
+    assert parse_method("ours-refine:refine=false").refine is None
+    report = runner.invoke(app, ["eval", "report", str(out), "--out", str(tmp_path / "report")])
+    assert report.exit_code == 0, report.output
+    table3 = (tmp_path / "report" / "table3.md").read_text()
+    assert "ours-refine:" in table3 and "| ours:" in table3

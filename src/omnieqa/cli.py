@@ -103,6 +103,8 @@ def ingest(
     out: Path = typer.Option(Path("runs/ingest"), "--out", "-o", help="Output folder (with several episodes: one "
                                                                       "subfolder each)."),
     face_size: Optional[int] = typer.Option(None, help="Cube face size in px [default: frame width / 4]."),
+    candidates: str = typer.Option("cube", help="The memory's candidate layout: cube, ring:N, views:..., or a "
+                                                "layout .json file (as `select --candidates`)."),
     no_rotation: bool = typer.Option(False, "--no-rotation", help="Drop frames turned in place (needs poses)."),
     interpolation: str = typer.Option("bilinear", help="nearest, bilinear or bicubic."),
     save_faces: bool = typer.Option(False, "--save-faces", help="Also write every face as a PNG."),
@@ -125,7 +127,8 @@ def ingest(
     folders = list(episodes or []) + (find_episodes(episodes_root) if episodes_root else [])
     if not folders:
         raise typer.BadParameter("give at least one EPISODE folder or --episodes-root")
-    check_ingest([load_episode(f) for f in folders], out, face_size, interpolation, keep, device, model, cache)
+    check_ingest([load_episode(f) for f in folders], out, face_size, interpolation, keep, device, model, cache,
+                 candidates)
     relevance = runner = None
     if model is not None:
         from .engines import default_batch_frames
@@ -144,7 +147,7 @@ def ingest(
             runner = LocalEngine(relevance, default_batch_frames(device))
     results, report = ingest_many(folders, out, relevance, runner, episodes_root, face_size, no_rotation,
                                   interpolation, cache, keep, show_progress=not quiet and sys.stderr.isatty(),
-                                  save_faces=save_faces)
+                                  candidates=candidates, save_faces=save_faces)
     if report is not None:
         typer.echo(f"encoded {report.frames} frames in {report.seconds:.2f} s ({report.frames_per_second:.1f} "
                    f"frames/s, {engine} engine)")
@@ -195,8 +198,13 @@ _GAMMA = typer.Option(None, help="DAGS threshold on the match probability (the r
                                  "preset's].")
 _TAU = typer.Option(None, help="DAGS similarity threshold [default: the preset's].")
 _FACE_SIZE = typer.Option(None, help="Cube face size in px [default: frame width / 4].")
-_CANDIDATES = typer.Option(None, help="cube or frames, overriding the preset's (perspective episodes always use "
-                                      "frames) [default: the preset's].")
+_CANDIDATES = typer.Option(None, help="Candidate layout, overriding the preset's: cube, ring:N (N horizontal "
+                                      "90-degree views and top and bottom), views:y45p0f90,... , a layout .json "
+                                      "file, or frames (perspective episodes always use frames); part of the "
+                                      "memory's key [default: the preset's, cube].")
+_REFINE = typer.Option(None, "--refine/--no-refine", help="Refine each selected view's direction and field of view "
+                                                         "towards the question (coarse to fine; preset "
+                                                         "ours-refine) [default: the preset's].")
 _INTERPOLATION = typer.Option(None, help="nearest, bilinear or bicubic, overriding the preset's; part of the "
                                          "memory's key, as in `ingest` [default: the preset's, bilinear].")
 _KEEP = typer.Option("all", help="all, or embeddings: a disk budget that recomputes vision states on demand; part "
@@ -210,8 +218,8 @@ _DEVICE = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when ava
 _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 
 
-def _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, interpolation, keep, cache, device, quiet,
-              as_json, no_ingest, out):
+def _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine, interpolation, keep, cache,
+              device, quiet, as_json, no_ingest, out):
     """The shared set-up of `select` and `ask`, every setting checked before any model loads:
     (config, episode, pipeline)."""
     import warnings
@@ -223,7 +231,7 @@ def _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, inte
     from .pipeline import Pipeline
 
     config = load_preset(method).override(model=model, k=k, gamma=gamma, tau=tau, face_size=face_size,
-                                          candidates=candidates, interpolation=interpolation)
+                                          candidates=candidates, refine=refine, interpolation=interpolation)
     if config.model is not None:
         parse_spec(config.model)
     if out is not None:
@@ -251,14 +259,14 @@ def _report(out, config, ep, result, pixels, extra=None):
 def select(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METHOD, model: Optional[str] = _MODEL,
            k: Optional[int] = _K, gamma: Optional[float] = _GAMMA, tau: Optional[float] = _TAU,
            face_size: Optional[int] = _FACE_SIZE, candidates: Optional[str] = _CANDIDATES,
-           interpolation: Optional[str] = _INTERPOLATION, keep: str = _KEEP,
+           refine: Optional[bool] = _REFINE, interpolation: Optional[str] = _INTERPOLATION, keep: str = _KEEP,
            out: Optional[Path] = _OUT, as_json: bool = _JSON, scores: bool = _SCORES, no_ingest: bool = _NO_INGEST,
            cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET):
     """Choose the K views of an episode that best answer a question, and show why."""
     import json as json_lib
 
-    config, ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, interpolation,
-                                     keep, cache, device, quiet, as_json, no_ingest, out)
+    config, ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine,
+                                     interpolation, keep, cache, device, quiet, as_json, no_ingest, out)
     result = pipeline.select(ep, question)
     pixels = pipeline.materialize(ep, result) if out else None
     report = _report(out, config, ep, result, pixels) if out else None
@@ -281,7 +289,7 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
                                               "multi-frame prompt]."),
         k: Optional[int] = _K, gamma: Optional[float] = _GAMMA, tau: Optional[float] = _TAU,
         face_size: Optional[int] = _FACE_SIZE, candidates: Optional[str] = _CANDIDATES,
-        interpolation: Optional[str] = _INTERPOLATION, keep: str = _KEEP,
+        refine: Optional[bool] = _REFINE, interpolation: Optional[str] = _INTERPOLATION, keep: str = _KEEP,
         out: Optional[Path] = _OUT, as_json: bool = _JSON, scores: bool = _SCORES, no_ingest: bool = _NO_INGEST,
         cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET):
     """Select views as `select` does, then answer the question from them with a VLM."""
@@ -292,8 +300,8 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
 
     check_answerer_spec(answerer)
     template = Prompt.from_file(prompt) if prompt else None
-    config, ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, interpolation,
-                                     keep, cache, device, quiet, as_json, no_ingest, out)
+    config, ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine,
+                                     interpolation, keep, cache, device, quiet, as_json, no_ingest, out)
     vlm = load_answerer(answerer, prompt=template, base_url=base_url, device=device)
     result = pipeline.select(ep, question)
     pixels = pipeline.materialize(ep, result)
@@ -314,12 +322,18 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
 def _print_selection(result) -> None:
     from rich.table import Table
 
+    rows = result.to_json()["selected"]
+    refined = result.refined is not None
     table = Table(title=f"{result.method}: {result.question}", title_justify="left")
-    for column in ("#", "view", "frame", "face", "score", "probability"):
-        table.add_column(column, justify="right" if column in ("#", "frame", "score", "probability") else "left")
-    for rank, row in enumerate(result.to_json()["selected"], 1):
-        fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
-        table.add_row(str(rank), row["view"], str(row["frame"]), row["face"] or "-", fmt(row["score"]),
+    columns = ("#", "view", "yaw", "pitch", "fov", *(("refined from",) if refined else ()), "score", "probability")
+    for column in columns:
+        left = column in ("view", "refined from")
+        table.add_column(column, justify="left" if left else "right", no_wrap=left)
+    fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
+    angle = lambda v: "-" if v is None else f"{v:g}"  # noqa: E731
+    for rank, row in enumerate(rows, 1):
+        table.add_row(str(rank), row["view"], angle(row["yaw_deg"]), angle(row["pitch_deg"]),
+                      angle(row["fov_deg"]), *((row["refined_from"],) if refined else ()), fmt(row["score"]),
                       fmt(row["probability"]))
     console = Console()
     console.print(table)

@@ -10,9 +10,10 @@ import json
 from importlib import resources
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import OmniEQAError
+from .layouts import check_candidates
 
 
 class PresetError(OmniEQAError, ValueError):
@@ -37,13 +38,45 @@ class SelectorConfig(BaseModel):
         "indices (floor and ceiling faces included) and breaks ties by index")
 
 
+class RefineConfig(BaseModel):
+    """Question-conditioned refinement of the selected views (`omnieqa.refine`): each view's direction and field
+    of view are searched around where it looks, coarse to fine. At every step size s of `steps` the view is turned
+    by -s, 0 or +s in yaw and pitch or its fov changed by +-s (kept in `fov_range`); the best move by match
+    probability is taken when it gains more than `min_gain`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    steps: tuple[float, ...] = Field((30.0, 15.0, 7.5), min_length=1, description="step sizes in degrees, "
+                                     "coarse to fine")
+    fov_range: tuple[float, float] = Field((60.0, 120.0), description="smallest and largest fov, degrees")
+    min_gain: float = Field(0.0, ge=0.0, description="a move must raise the match probability by more than this")
+
+    @field_validator("steps")
+    @classmethod
+    def _positive(cls, steps):
+        if any(s <= 0 for s in steps):
+            raise ValueError(f"refinement steps must be positive degrees, got {list(steps)}")
+        return steps
+
+    @field_validator("fov_range")
+    @classmethod
+    def _fov_range(cls, fov):
+        if not 1.0 <= fov[0] <= fov[1] <= 179.0:
+            raise ValueError(f"fov_range must be two degrees with 1 <= low <= high <= 179, got {list(fov)}")
+        return fov
+
+
+_NO_REFINE = object()
+
+
 class MethodConfig(BaseModel):
-    """One method: how candidates are made, which relevance model scores them, which selector picks K."""
+    """One method: how candidates are made, which relevance model scores them, which selector picks K, and
+    whether the chosen views are then refined."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     name: str
     description: str = ""
-    candidates: Literal["cube", "frames"] = "cube"
+    candidates: str = Field("cube", description="cube, ring:N, views:NAME,..., a layout .json file "
+                            "(`omnieqa.layouts`), or frames")
     face_size: int | None = Field(None, ge=1, description="cube face px; None: a quarter of the frame width")
     interpolation: Literal["nearest", "bilinear", "bicubic"] = Field("bilinear", description="how faces sample "
                                                                      "the panorama (part of the memory key)")
@@ -51,10 +84,18 @@ class MethodConfig(BaseModel):
     fine_tuned: bool = Field(False, description="the paper runs it with the fine-tuned BLIP-2 adapter")
     selector: SelectorConfig
     k: int = Field(5, ge=1)
+    refine: RefineConfig | None = Field(None, description="refine the selected views (None: as selected)")
+
+    @field_validator("candidates")
+    @classmethod
+    def _candidates(cls, candidates: str) -> str:
+        return check_candidates(candidates)
 
     def override(self, **changes) -> "MethodConfig":
         """A copy with top-level fields (name, model, k, ...) or selector fields (gamma, tau, lam, threshold_on)
-        replaced; None values are ignored."""
+        replaced; None values are ignored; refine=True/False turns the default refinement on or off."""
+        if isinstance(changes.get("refine"), bool):  # --refine / --no-refine: the default search, or none
+            changes["refine"] = RefineConfig().model_dump() if changes["refine"] else _NO_REFINE
         changes = {key: value for key, value in changes.items() if value is not None}
         selector_fields = set(SelectorConfig.model_fields) - {"name"}
         selector = {key: changes.pop(key) for key in list(changes) if key in selector_fields}
@@ -63,6 +104,8 @@ class MethodConfig(BaseModel):
         data = self.model_dump()
         data["selector"].update(selector)
         data.update(changes)
+        if data.get("refine") is _NO_REFINE:
+            data["refine"] = None
         try:
             return MethodConfig.model_validate(data)
         except ValidationError as exc:

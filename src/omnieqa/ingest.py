@@ -26,6 +26,7 @@ from .episode import Episode, drop_rotation_frames, load_episode
 from .errors import EpisodeError, OmniEQAError
 from .images import IMAGE_SUFFIXES
 from .images import write_image
+from .layouts import parse_layout
 from .memory import KEEPS, ProjectionSettings, build_memory, default_cache_dir
 from .models.spec import parse_spec
 from .progress import progress_bar
@@ -53,9 +54,11 @@ def sheet_frames(n: int, rows: int) -> set[int]:
 
 def check_ingest(episodes: Sequence[Episode], out: str | Path, face_size: int | None = None,
                  interpolation: str = "bilinear", keep: str = "all", device: str | None = None, model=None,
-                 cache_dir: str | Path | None = None) -> None:
+                 cache_dir: str | Path | None = None, candidates: str = "cube") -> None:
     """Check every setting of an ingest before a model loads or a frame is projected: the episodes are
-    equirectangular, the face size fits their frames, the options are known and the folders are usable."""
+    equirectangular, the face size fits their frames, the layout and the options are known and the folders are
+    usable."""
+    parse_layout(candidates)
     for episode in episodes:
         if episode.kind != "equirect":
             raise EpisodeError(episode.root, f"frames are {episode.size[0]}x{episode.size[1]}, not "
@@ -74,11 +77,12 @@ def check_ingest(episodes: Sequence[Episode], out: str | Path, face_size: int | 
 def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None = None, no_rotation: bool = False,
            interpolation: str = "bilinear", save_faces: bool = False, sheet_rows: int = 24,
            show_progress: bool = True, model=None, cache_dir: str | Path | None = None, keep: str = "all",
-           device: str | None = None, extra: dict | None = None) -> IngestResult:
+           device: str | None = None, extra: dict | None = None, candidates: str = "cube") -> IngestResult:
     """Ingest an equirectangular episode; see the module docstring. `model`: a spec string or a RelevanceModel
-    (None: project only); `extra`: more entries for ingest.json."""
+    (None: project only); `candidates`: the memory's layout (`omnieqa.layouts`; the contact sheet shows cube
+    faces whatever it is); `extra`: more entries for ingest.json."""
     episode = load_episode(episode) if not isinstance(episode, Episode) else episode
-    check_ingest([episode], out, face_size, interpolation, keep, device, model, cache_dir)
+    check_ingest([episode], out, face_size, interpolation, keep, device, model, cache_dir, candidates)
     if no_rotation:
         episode = drop_rotation_frames(episode).episode
     face_size = face_size or auto_face_size(episode)
@@ -90,7 +94,7 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
         from .models import load_model
 
         relevance = load_model(model, device=device) if isinstance(model, str) else model
-        memory = build_memory(episode, relevance, cache_dir, ProjectionSettings("cube", face_size, interpolation),
+        memory = build_memory(episode, relevance, cache_dir, ProjectionSettings(candidates, face_size, interpolation),
                               keep=keep, show_progress=show_progress)
     shown = sheet_frames(len(episode), sheet_rows)
     wanted = episode.frames if save_faces else [f for i, f in enumerate(episode.frames) if i in shown]
@@ -107,11 +111,12 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
     seconds = time.perf_counter() - start
     title = f"{episode.name}: {len(rows)} of {len(episode)} frames, {face_size}px faces"
     sheet = write_image(out / "contact_sheet.png", assemble_sheet(rows, title))
-    views = candidate_views(episode, "cube")
+    views = candidate_views(episode, candidates)
     result = IngestResult(episode.name, len(episode), len(views), face_size, round(seconds, 3), out, sheet,
                           memory.root if memory else None, memory.disk_bytes() if memory else 0)
     summary = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(result).items()}
-    summary.update(root=str(episode.root), interpolation=interpolation, no_rotation=no_rotation,
+    summary.update(root=str(episode.root), candidates=parse_layout(candidates).spec, interpolation=interpolation,
+                   no_rotation=no_rotation,
                    model=memory.model.spec if memory else None, memory_key=memory.key if memory else None,
                    keep=keep if memory else None, view_ids=[v.id for v in views], **(extra or {}))
     (out / "ingest.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -147,25 +152,25 @@ def output_folders(folders: Sequence[Path], out: Path, root: Path | None = None)
 def ingest_many(folders: Sequence[str | Path], out: str | Path, model=None, engine=None, episodes_root=None,
                 face_size: int | None = None, no_rotation: bool = False, interpolation: str = "bilinear",
                 cache_dir: str | Path | None = None, keep: str = "all", show_progress: bool = True,
-                **options) -> tuple[list[IngestResult], object]:
+                candidates: str = "cube", **options) -> tuple[list[IngestResult], object]:
     """Ingest several episodes; their frames are encoded by `engine` (an `omnieqa.engines` engine holding the
     model) before each episode's outputs are written. `model`: a RelevanceModel, used for the memories' keys.
     Returns the results and the engine's EncodeReport (None without a model)."""
     from .memory import ProjectionSettings
 
     episodes = [load_episode(folder) for folder in folders]
-    check_ingest(episodes, out, face_size, interpolation, keep, options.get("device"), model, cache_dir)
+    check_ingest(episodes, out, face_size, interpolation, keep, options.get("device"), model, cache_dir, candidates)
     episodes = [drop_rotation_frames(e).episode if no_rotation else e for e in episodes]
     targets = output_folders([e.root for e in episodes], Path(out), Path(episodes_root) if episodes_root else None)
     report = None
     if model is not None:
         from .engines import plan_memories
 
-        settings = [ProjectionSettings("cube", face_size or auto_face_size(e), interpolation) for e in episodes]
+        settings = [ProjectionSettings(candidates, face_size or auto_face_size(e), interpolation) for e in episodes]
         report = engine.encode(plan_memories(episodes, model, cache_dir, settings, keep), show_progress)
     # the engine's work is shared by the episodes: each ingest.json records all of it
     extra = {"engine": {"name": type(engine).__name__, "episodes": len(episodes), "frames_encoded": report.frames,
                         "seconds": round(report.seconds, 3)}} if report is not None else None
     results = [ingest(e, target, face_size, False, interpolation, model=model, cache_dir=cache_dir, keep=keep,
-                      show_progress=show_progress, extra=extra, **options) for e, target in zip(episodes, targets)]
+                      show_progress=show_progress, extra=extra, candidates=candidates, **options) for e, target in zip(episodes, targets)]
     return results, report

@@ -40,7 +40,7 @@ from .errors import EpisodeError, OmniEQAError
 from .hashing import atomic_write, default_cache_dir, hash_recorded
 from .models.base import Features, RelevanceModel, Scores, concat_features, description_key
 from .progress import progress_bar
-from .projection import FACES
+from .layouts import Layout, check_candidates, parse_layout
 from .projection.maps import check_interpolation
 from .views import CandidateView, auto_face_size, candidate_views, materialize
 
@@ -55,14 +55,16 @@ class MemoryNotFoundError(OmniEQAError):
 
 @dataclass(frozen=True)
 class ProjectionSettings:
-    """How candidates are made: cube faces (face_size px, None = a quarter of the frame width) or whole frames."""
+    """How candidates are made: the views of a layout (`omnieqa.layouts`: cube, ring:N, views:..., a JSON file),
+    face_size px square each (None = a quarter of the frame width), or whole frames ("frames"). `candidates` is
+    kept in its canonical spelling, so a layout file's views, not its path, enter the memory key."""
 
-    candidates: Literal["cube", "frames"] = "cube"
+    candidates: str = "cube"
     face_size: int | None = None
     interpolation: str = "bilinear"
 
     def __post_init__(self):
-        check_choice(self.candidates, ("cube", "frames"), "candidates")
+        object.__setattr__(self, "candidates", check_candidates(self.candidates))
         check_at_least(self.face_size, 1, "face size", " px")
         check_interpolation(self.interpolation)
 
@@ -70,7 +72,17 @@ class ProjectionSettings:
         if self.candidates == "frames":
             return ProjectionSettings("frames", None, self.interpolation)
         check_face_size(self.face_size, episode.size[0])
-        return ProjectionSettings("cube", self.face_size or auto_face_size(episode), self.interpolation)
+        return ProjectionSettings(self.candidates, self.face_size or auto_face_size(episode), self.interpolation)
+
+    @property
+    def layout(self) -> Layout | None:
+        return None if self.candidates == "frames" else parse_layout(self.candidates)
+
+    @property
+    def decode_fov(self) -> float:
+        """The fov whose sampling density frames are decoded for (`views.materialize`): the layout's narrowest,
+        at most 90 degrees. Views outside the layout (refined ones) are decoded the same way."""
+        return min([90.0, *(v.fov_deg for v in self.layout.views)]) if self.layout else 90.0
 
 
 def _tensor_checksum(tensors: dict[str, torch.Tensor]) -> str:
@@ -85,17 +97,19 @@ def _tensor_checksum(tensors: dict[str, torch.Tensor]) -> str:
 def _frame_views(frame: Frame, settings: ProjectionSettings) -> list[CandidateView]:
     if settings.candidates == "frames":
         return [CandidateView(frame.index)]
-    return [CandidateView(frame.index, face) for face in FACES]
+    return [CandidateView(frame.index, name) for name in settings.layout.names]
 
 
 class FrameStore:
-    """The frame files of one settings key: write, check and read per-frame features."""
+    """The frame files of one settings key: write, check and read per-frame features. With folder="views" it
+    holds single views outside the layout (refined views), named "<frame hash>-<view name>"."""
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, folder: str = "frames"):
         self.root = root
+        self.folder = folder
 
     def path(self, frame_hash: str) -> Path:
-        return self.root / "frames" / f"{frame_hash}.safetensors"
+        return self.root / self.folder / f"{frame_hash}.safetensors"
 
     def write(self, frame_hash: str, features: Features, settings_key: str) -> None:
         tensors = {k: v.contiguous() for k, v in features.items()}
@@ -212,6 +226,30 @@ class EpisodeMemory:
         questions = [questions] if isinstance(questions, str) else list(questions)
         return self.model.score(self.scoring_features(), questions)
 
+    def view_features(self, views: Sequence[CandidateView]) -> Features:
+        """All features (`model.feature_keys`) of views of this episode's frames that need not be in the layout
+        (refined views), in the given order. Each is read from the memory's view store, or encoded and stored
+        there when missing (what the disk budget keeps, as for layout views), at the memory's face size,
+        interpolation and decoding resolution."""
+        store = FrameStore(self.root, "views")
+        hash_of = dict(zip((f.index for f in self.episode.frames), self.frame_hashes))
+        name = {v: f"{hash_of[v.frame]}-{v.face}" for v in views}
+        wanted = tuple(self.model.feature_keys)
+        found: dict[CandidateView, Features] = {}
+        for view in dict.fromkeys(views):
+            part = store.read(name[view], self.key, self.stored_keys)
+            if part is not None and set(part) == set(wanted):
+                found[view] = part
+        todo = [v for v in dict.fromkeys(views) if v not in found]
+        if todo:
+            pixels = materialize(self.episode, todo, self.settings.face_size, self.settings.interpolation,
+                                 self.settings.decode_fov)
+            encoded = self.model.encode(pixels)
+            for i, view in enumerate(todo):
+                found[view] = {k: encoded[k][i:i + 1].clone() for k in wanted}
+                store.write(name[view], {k: found[view][k] for k in self.stored_keys}, self.key)
+        return concat_features([found[v] for v in views])
+
     def missing(self) -> list[tuple[Frame, str]]:
         """(frame, hash) of the frames whose file is missing or incomplete (what an engine has to encode)."""
         store = FrameStore(self.root)
@@ -237,7 +275,8 @@ def _encode_frames(model: RelevanceModel, episode: Episode, frames: Sequence[Fra
                    keys: Sequence[str]) -> list[Features]:
     """Encode the views of `frames` in one batch; split back per frame, keeping the features named by `keys`."""
     views = [v for f in frames for v in _frame_views(f, settings)]
-    encoded = model.encode(materialize(episode, views, settings.face_size or 0, settings.interpolation))
+    encoded = model.encode(materialize(episode, views, settings.face_size or 0, settings.interpolation,
+                                       settings.decode_fov))
     return split_per_frame(encoded, len(frames), keys)
 
 
@@ -288,8 +327,8 @@ def existing_memories(episode: Episode, cache_dir: str | Path | None = None) -> 
 
 def _describe(settings: dict) -> str:
     projection = settings.get("projection", {})
-    where = (f"{projection.get('face_size')}px {projection.get('interpolation')} faces"
-             if projection.get("candidates") == "cube" else "whole frames")
+    where = (f"{projection.get('candidates')} views of {projection.get('face_size')}px "
+             f"{projection.get('interpolation')}" if projection.get("candidates") != "frames" else "whole frames")
     model = settings.get("description", {})
     return (f"{settings.get('model')} ({where}, keep {settings.get('keep')}, "
             f"{model.get('dtype')} on {model.get('device')})")
@@ -308,9 +347,9 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     """
     check_choice(keep, KEEPS, "keep")
     settings = settings.resolved(episode)
-    if settings.candidates == "cube" and episode.kind != "equirect":
-        raise EpisodeError(episode.root, "frames are perspective; cube-face candidates need equirectangular "
-                                         "frames (use candidates='frames')")
+    if settings.candidates != "frames" and episode.kind != "equirect":
+        raise EpisodeError(episode.root, f"frames are perspective; {settings.candidates} candidates need "
+                                         "equirectangular frames (use candidates='frames')")
     key = settings_key(model, settings, keep)
     root = Path(cache_dir or default_cache_dir()) / key
     store = FrameStore(root)

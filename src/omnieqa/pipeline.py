@@ -21,6 +21,7 @@ from .episode import Episode
 from .errors import OmniEQAError
 from .memory import KEEPS, EpisodeMemory, ProjectionSettings, build_memory, default_cache_dir
 from .models import Scores, load_model
+from .refine import refine_views
 from .selection import Selection, dags, mmr, top_k, uniform
 from .views import CandidateView, auto_face_size, candidate_views, materialize, view_layout
 
@@ -59,25 +60,61 @@ class SelectionResult:
     relevance: np.ndarray | None = None    # (N,) what the selector used
     relevance_on: str | None = None        # "probability" or "score": which of the two `relevance` is
     seconds: dict[str, float] = field(default_factory=dict)
+    refined: RefinedViews | None = None    # the selected views after refinement, when the method refines
+
+    @property
+    def chosen(self) -> list[CandidateView]:
+        """The selector's choice, in selection order (before any refinement)."""
+        return [self.views[i] for i in self.selection.indices]
 
     @property
     def selected(self) -> list[CandidateView]:
-        return [self.views[i] for i in self.selection.indices]
+        """The views the answerer gets, in selection order: refined when the method refines."""
+        return list(self.refined.views) if self.refined else self.chosen
 
     def _row(self, i: int) -> dict:
-        view = self.views[i]
-        return {"view": view.id, "frame": view.frame, "face": view.face,
-                "score": None if self.score is None else float(self.score[i]),
-                "probability": None if self.probability is None else float(self.probability[i])}
+        return _view_row(self.views[i], None if self.score is None else self.score[i],
+                         None if self.probability is None else self.probability[i])
+
+    def _selected_rows(self) -> list[dict]:
+        if self.refined is None:
+            return [self._row(i) for i in self.selection.indices]
+        r = self.refined
+        return [{**_view_row(v, None if r.score is None else r.score[j],
+                             None if r.probability is None else r.probability[j]), "refined_from": c.id}
+                for j, (v, c) in enumerate(zip(r.views, self.chosen))]
 
     def to_json(self, candidates: bool = False) -> dict:
-        """The JSON object of `omnieqa select --json`; all candidates with `candidates`."""
+        """The JSON object of `omnieqa select --json`; all candidates with `candidates`. Every view carries where
+        it looks (yaw_deg, pitch_deg, fov_deg; None for whole frames); refined views name the view they were
+        refined from."""
         out = {"question": self.question, "method": self.method, "k": self.k, "fallback": self.selection.fallback,
-               "selected": [self._row(i) for i in self.selection.indices]}
+               "selected": self._selected_rows()}
+        if self.refined is not None:
+            out["refinement"] = {"moves": self.refined.moves, "probed": self.refined.probed}
         if candidates:
             out["candidates"] = [self._row(i) for i in range(len(self.views))]
         out["seconds"] = {key: round(value, 6) for key, value in self.seconds.items()}
         return out
+
+
+@dataclass(frozen=True)
+class RefinedViews:
+    """Refined views in selection order with their raw scores and probabilities (K,), as `SelectionResult`'s are
+    for candidates; `moves` and `probed` as in `refine.Refinement`."""
+
+    views: tuple[CandidateView, ...]
+    score: np.ndarray | None
+    probability: np.ndarray | None
+    moves: int
+    probed: int
+
+
+def _view_row(view: CandidateView, score, probability) -> dict:
+    yaw, pitch, fov = (None, None, None) if view.spec is None else view.spec.angles
+    return {"view": view.id, "frame": view.frame, "face": view.face, "yaw_deg": yaw, "pitch_deg": pitch,
+            "fov_deg": fov, "score": None if score is None else float(score),
+            "probability": None if probability is None else float(probability)}
 
 
 class MemoryPool:
@@ -188,12 +225,45 @@ class Pipeline:
                 seconds = {"ingest": (opened - start) if q == 0 and kk == ks[0] else 0.0,
                            "scoring": per_question_scoring if kk == ks[0] else 0.0,
                            "selection": time.perf_counter() - t0}
-                results.append(SelectionResult(
+                result = SelectionResult(
                     question, self.config.name, kk, selection, views,
                     score=None if scores is None else scores.score[q],
                     probability=None if scores is None or scores.probability is None else scores.probability[q],
-                    relevance=relevance, relevance_on=relevance_on, seconds=seconds))
+                    relevance=relevance, relevance_on=relevance_on, seconds=seconds)
+                if self.config.refine is not None and memory is not None:
+                    t1 = time.perf_counter()
+                    result.refined = self._refine(memory, result, embeddings)
+                    seconds["refinement"] = time.perf_counter() - t1
+                results.append(result)
         return results
+
+    def _refine(self, memory: EpisodeMemory, result: SelectionResult, embeddings: np.ndarray) -> RefinedViews:
+        """`omnieqa.refine` of the result's chosen views; probes that are candidates reuse their scores."""
+        index = {v: i for i, v in enumerate(result.views)}
+        known: dict[CandidateView, tuple] = {}
+        on = self.config.selector.threshold_on
+
+        def score(probes: Sequence[CandidateView]) -> tuple[np.ndarray, np.ndarray]:
+            outside = [v for v in dict.fromkeys(probes) if v not in index and v not in known]
+            if outside:
+                features = memory.view_features(outside)
+                fresh = memory.model.score(memory.model.prepare(features), [result.question])
+                for j, (view, emb) in enumerate(zip(outside, memory.model.embed(features))):
+                    known[view] = (fresh.score[0, j], None if fresh.probability is None else fresh.probability[0, j],
+                                   fresh.relevance(on)[0, j], emb)
+            rows = [known[v] if v in known else (result.score[index[v]], None if result.probability is None else
+                                                 result.probability[index[v]], result.relevance[index[v]],
+                                                 embeddings[index[v]]) for v in probes]
+            return np.array([r[2] for r in rows]), np.stack([r[3] for r in rows])
+
+        chosen = list(result.selection.indices)
+        refined = refine_views(result.chosen, result.relevance[chosen], embeddings[chosen], score,
+                               self.config.refine, self.config.selector.tau)
+        final = [known.get(v) or (result.score[index[v]], None if result.probability is None else
+                                  result.probability[index[v]]) for v in refined.views]
+        return RefinedViews(refined.views, np.array([f[0] for f in final]),
+                            None if result.probability is None else np.array([f[1] for f in final]),
+                            refined.moves, refined.probed)
 
     def _scores(self, memory: EpisodeMemory, questions: list[str], cache) -> Scores:
         if cache is None:
@@ -210,9 +280,10 @@ class Pipeline:
         return Scores.stack(rows)
 
     def materialize(self, episode: Episode, result: SelectionResult) -> list[np.ndarray]:
-        """The selected views' pixels, in selection order, at answer resolution (faces of the configured size and
-        interpolation, or whole frames)."""
+        """The selected (refined, when the method refines) views' pixels, in selection order, at answer resolution
+        (views of the configured size and interpolation, decoded as the memory decodes them, or whole frames)."""
         start = time.perf_counter()
-        pixels = materialize(episode, result.selected, self.face_size(episode), self.config.interpolation)
+        pixels = materialize(episode, result.selected, self.face_size(episode), self.config.interpolation,
+                             self.settings(episode).decode_fov)
         result.seconds["materialization"] = time.perf_counter() - start
         return pixels

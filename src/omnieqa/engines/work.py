@@ -22,8 +22,7 @@ from ..episode import Frame
 from ..episode import Episode
 from ..memory import EpisodeMemory, FrameStore, Keep, ProjectionSettings, split_per_frame
 from ..models.base import Features, RelevanceModel
-from ..projection import FACES, equirect_to_cubemap
-from ..views import read_equirect_frame, read_frame
+from ..views import decode_size, project_views, read_equirect_frame, read_frame
 
 
 @dataclass
@@ -95,18 +94,17 @@ def plan_chunks(plans: Sequence[FramePlan], batch_frames: int) -> list[Chunk]:
 
 
 def decode(frame: Frame, settings: ProjectionSettings) -> np.ndarray:
-    """The decoded frame as `views.materialize` reads it: JPEG cube sources at the smallest size the faces allow."""
+    """The decoded frame as `views.materialize` reads it: JPEG sources at the smallest size the views allow."""
     if settings.candidates == "frames":
         return read_frame(frame)
-    return read_equirect_frame(frame, settings.face_size)
+    return read_equirect_frame(frame, decode_size(settings.face_size, settings.decode_fov))
 
 
 def project(image: np.ndarray, settings: ProjectionSettings) -> list[np.ndarray]:
-    """One frame's candidate views in view order (FACES order, or the frame itself), OpenCV on the CPU."""
+    """One frame's candidate views in view order (layout order, or the frame itself), OpenCV on the CPU."""
     if settings.candidates == "frames":
         return [image]
-    faces = equirect_to_cubemap(image, settings.face_size, settings.interpolation)
-    return [faces[f] for f in FACES]
+    return project_views(image, settings.layout.names, settings.face_size, settings.interpolation)
 
 
 def project_on_device(images: Sequence[np.ndarray], settings: ProjectionSettings, device) -> list[np.ndarray]:
@@ -119,7 +117,8 @@ def project_on_device(images: Sequence[np.ndarray], settings: ProjectionSettings
     if settings.candidates == "frames":
         return list(images)
     batch = torch.from_numpy(np.stack(images)).to(device)
-    faces = project_cubemap_batch(batch, settings.face_size, settings.interpolation)
+    faces = project_cubemap_batch(batch, settings.face_size, settings.interpolation,
+                                  tuple(v.angles for v in settings.layout.views))
     pixels = faces.round_().clamp_(0, 255).to(torch.uint8).permute(0, 1, 3, 4, 2).cpu().numpy()
     return [face for frame in pixels for face in frame]
 

@@ -288,17 +288,18 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
 
 
 def _record(q: Question, config: MethodConfig, setting: str, frames: int, result, reply, answerer: str) -> dict:
-    picked = list(result.selection.indices)
+    rows = result.to_json()["selected"]
+    selection = {"views": [r["view"] for r in rows],
+                 "scores": None if result.score is None else [r["score"] for r in rows],
+                 "probabilities": None if result.probability is None else [r["probability"] for r in rows],
+                 "fallback": result.selection.fallback}
+    if result.refined is not None:
+        selection["refined_from"] = [r["refined_from"] for r in rows]
     return {
         "question_id": q.question_id, "method": config.name, "k": result.k, "setting": setting,
         "episode": q.episode_history, "category": q.category, **q.verbatim,  # the judge sends them as they are
         "prediction": reply.text, "answerer": answerer, "model": config.model,
-        "frames": frames, "candidates": len(result.views),
-        "selection": {"views": [result.views[i].id for i in picked],
-                      "scores": None if result.score is None else [float(result.score[i]) for i in picked],
-                      "probabilities": None if result.probability is None else
-                      [float(result.probability[i]) for i in picked],
-                      "fallback": result.selection.fallback},
+        "frames": frames, "candidates": len(result.views), "selection": selection,
         "tokens": {"prompt": reply.prompt_tokens, "completion": reply.completion_tokens},
         "seconds": {k: round(v, 6) for k, v in result.seconds.items()},
     }

@@ -27,7 +27,7 @@ from .judge import llm_match
 from .openeqa import CATEGORIES, load_questions
 from .runs import Key, record_key
 
-STAGES = ("ingest", "scoring", "selection", "materialization", "answer")
+STAGES = ("ingest", "scoring", "selection", "refinement", "materialization", "answer")
 
 
 @dataclass

@@ -5,11 +5,11 @@ The NumPy/OpenCV functions are imported here; the torch batch path (`project_cub
 """
 
 from .._exports import lazy_getattr
-from .equirect import cubemap_to_equirect, equirect_to_cubemap, equirect_to_perspective
+from .equirect import cubemap_to_equirect, equirect_to_cubemap, equirect_to_perspective, equirect_to_views
 from .geometry import FACE_ANGLES, FACES
-from .maps import INTERPOLATIONS, cubemap_map, perspective_map
+from .maps import INTERPOLATIONS, cubemap_map, perspective_map, views_map
 
 __all__ = ["FACES", "FACE_ANGLES", "INTERPOLATIONS", "cubemap_map", "cubemap_to_equirect", "equirect_to_cubemap",
-           "equirect_to_perspective", "perspective_map", "project_cubemap_batch"]
+           "equirect_to_perspective", "equirect_to_views", "perspective_map", "project_cubemap_batch", "views_map"]
 
 __getattr__ = lazy_getattr(__name__, {"project_cubemap_batch": ".batch"})

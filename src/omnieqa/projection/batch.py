@@ -1,6 +1,7 @@
-"""Torch path: project a batch of equirectangular frames to cube faces on any device with `grid_sample`.
+"""Torch path: project a batch of equirectangular frames to cube faces (or any layout's views) on any device with
+`grid_sample`.
 
-It samples the same cached map as the OpenCV path (`maps.cubemap_map`), so both agree up to rounding.
+It samples the same cached map as the OpenCV path (`maps.views_map`), so both agree up to rounding.
 """
 
 from __future__ import annotations
@@ -10,16 +11,16 @@ from functools import lru_cache
 import torch
 import torch.nn.functional as F
 
-from .maps import check_interpolation, cubemap_map
+from .maps import CUBE_ANGLES, check_interpolation, views_map
 
 _MODES = {"nearest": "nearest", "bilinear": "bilinear", "bicubic": "bicubic"}
 _PAD = 2  # columns wrapped onto each side: enough for the 4-tap bicubic kernel at the seam
 
 
 @lru_cache(maxsize=16)
-def _grid(src_h: int, src_w: int, face_size: int, interpolation: str, device: torch.device,
+def _grid(src_h: int, src_w: int, angles: tuple, face_size: int, interpolation: str, device: torch.device,
           dtype: torch.dtype) -> torch.Tensor:
-    smap = cubemap_map(src_h, src_w, face_size, interpolation)
+    smap = views_map(src_h, src_w, angles, face_size, interpolation)
     x = torch.from_numpy(smap.x.copy())
     y = torch.from_numpy(smap.y.copy())
     # grid_sample with align_corners=False puts pixel k's centre at (2k + 1) / n - 1.
@@ -28,12 +29,14 @@ def _grid(src_h: int, src_w: int, face_size: int, interpolation: str, device: to
     return torch.stack([gx, gy], dim=-1)[None].to(device=device, dtype=dtype)
 
 
-def project_cubemap_batch(frames: torch.Tensor, face_size: int, interpolation: str = "bilinear") -> torch.Tensor:
-    """Cube faces of a batch of 2:1 equirectangular frames, on the frames' device.
+def project_cubemap_batch(frames: torch.Tensor, face_size: int, interpolation: str = "bilinear",
+                          angles: tuple[tuple[float, float, float], ...] = CUBE_ANGLES) -> torch.Tensor:
+    """Cube faces (or the square views of `angles`, (yaw, pitch, fov) degrees each) of a batch of 2:1
+    equirectangular frames, on the frames' device.
 
     frames: (B, H, W, C) uint8 (the NumPy layout) or (B, C, H, W) floating point.
-    Returns (B, 6, C, face_size, face_size) float32 (or the input's floating dtype) in the input's value range,
-    faces in FACES order.
+    Returns (B, V, C, face_size, face_size) float32 (or the input's floating dtype) in the input's value range,
+    V = len(angles), views in the order of `angles` (FACES order by default).
     """
     check_interpolation(interpolation)
     if frames.ndim != 4:
@@ -46,6 +49,7 @@ def project_cubemap_batch(frames: torch.Tensor, face_size: int, interpolation: s
     if w != 2 * h:
         raise ValueError(f"equirectangular frames must be twice as wide as high, got {w}x{h}")
     padded = F.pad(frames, (_PAD, _PAD, 0, 0), mode="circular")
-    grid = _grid(h, w, int(face_size), interpolation, frames.device, frames.dtype).expand(b, -1, -1, -1)
+    angles = tuple((float(y), float(p), float(f)) for y, p, f in angles)
+    grid = _grid(h, w, angles, int(face_size), interpolation, frames.device, frames.dtype).expand(b, -1, -1, -1)
     out = F.grid_sample(padded, grid, mode=_MODES[interpolation], padding_mode="border", align_corners=False)
-    return out.view(b, c, 6, face_size, face_size).permute(0, 2, 1, 3, 4)
+    return out.view(b, c, len(angles), face_size, face_size).permute(0, 2, 1, 3, 4)

@@ -7,7 +7,7 @@ import numpy as np
 from ..checks import check_face_size
 from ..errors import ParameterError
 from .geometry import FACES
-from .maps import cube_to_equirect_map, cubemap_map, perspective_map
+from .maps import cube_to_equirect_map, cubemap_map, perspective_map, views_map
 
 
 def _check_image(image: np.ndarray, name: str = "image") -> np.ndarray:
@@ -42,6 +42,17 @@ def equirect_to_cubemap(image: np.ndarray, face_size: int,
     check_face_size(face_size, image.shape[1])
     stacked = cubemap_map(image.shape[0], image.shape[1], int(face_size), interpolation).remap(image)
     return {face: stacked[k * face_size:(k + 1) * face_size] for k, face in enumerate(FACES)}
+
+
+def equirect_to_views(image: np.ndarray, angles, size: int, interpolation: str = "bilinear") -> list[np.ndarray]:
+    """Square (size, size, C) pinhole views of a 2:1 equirectangular uint8 image, one per (yaw, pitch, fov) in
+    degrees of `angles`, rendered by a single remap (views into one buffer). Each equals `equirect_to_perspective`
+    of its angles."""
+    _check_equirect(image)
+    check_face_size(size, image.shape[1])
+    angles = tuple((float(y), float(p), float(f)) for y, p, f in angles)
+    stacked = views_map(image.shape[0], image.shape[1], angles, int(size), interpolation).remap(image)
+    return [stacked[k * size:(k + 1) * size] for k in range(len(angles))]
 
 
 def equirect_to_perspective(image: np.ndarray, yaw_deg: float, pitch_deg: float, fov_deg: float,

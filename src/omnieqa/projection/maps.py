@@ -89,14 +89,24 @@ def perspective_map(src_h: int, src_w: int, yaw_deg: float, pitch_deg: float, fo
 
 
 @lru_cache(maxsize=16)
+def views_map(src_h: int, src_w: int, angles: tuple[tuple[float, float, float], ...], size: int,
+              interpolation: str = "bilinear") -> SamplingMap:
+    """Map of square (size, size) pinhole views, (yaw, pitch, fov) degrees each, stacked top to bottom: a
+    (len(angles) * size, size) output, so one remap renders every view of a frame."""
+    check_interpolation(interpolation)
+    directions = np.concatenate([view_directions(yaw, pitch, fov, size, size) for yaw, pitch, fov in angles])
+    return _equirect_map(directions, src_h, src_w, interpolation)
+
+
+CUBE_ANGLES: tuple[tuple[float, float, float], ...] = tuple((*FACE_ANGLES[f], 90.0) for f in FACES)
+
+
 def cubemap_map(src_h: int, src_w: int, face_size: int, interpolation: str = "bilinear") -> SamplingMap:
     """Map of the six faces stacked top to bottom in FACES order: a (6 * face_size, face_size) output.
 
     Each face's rows are exactly the 90-degree perspective view of its FACE_ANGLES, so one remap renders all six.
     """
-    check_interpolation(interpolation)
-    directions = np.concatenate([view_directions(*FACE_ANGLES[f], 90.0, face_size, face_size) for f in FACES])
-    return _equirect_map(directions, src_h, src_w, interpolation)
+    return views_map(src_h, src_w, CUBE_ANGLES, face_size, interpolation)
 
 
 @lru_cache(maxsize=8)

@@ -1,0 +1,103 @@
+"""Question-conditioned view refinement: move each selected view towards where the question's evidence is.
+
+The six fixed faces split objects at their seams and rarely point where a question needs to look (the paper's
+stated limitation). After selection, each chosen view's yaw, pitch and field of view are searched near where it
+looks, coarse to fine: at every step size s (`RefineConfig.steps`, degrees) the view is first turned by -s, 0 or
++s in yaw and in pitch (8 turns), then its fov narrowed or widened by s (within `fov_range`). Each round's moved
+views of all K are encoded in one batch (kept in the memory's view store, so a view is encoded once per memory)
+and scored against the question, and each view takes its best move when that raises its match probability by
+more than `min_gain`. A move is taken only if it keeps DAGS's diversity constraint among the refined views: the
+moved view's cosine similarity to every other chosen view stays below tau, or at least no higher than it was (a
+relaxed DAGS selection may start above tau). Whole perspective frames cannot turn, and are kept as they are.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .config import RefineConfig
+from .layouts import ViewSpec
+from .views import CandidateView
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """The refined views in selection order, with their relevance (what the selector thresholds) and (K, D)
+    embeddings; `moves` counts the moves taken, `probed` the views scored."""
+
+    views: tuple[CandidateView, ...]
+    relevance: np.ndarray
+    embeddings: np.ndarray
+    moves: int
+    probed: int
+
+
+#: scores views: (relevance (P,), embeddings (P, D)) of the given views
+Scorer = Callable[[Sequence[CandidateView]], tuple[np.ndarray, np.ndarray]]
+
+
+def turns(spec: ViewSpec, step: float) -> list[ViewSpec]:
+    """The 8 views turned by -step, 0 or +step degrees in yaw and in pitch from `spec` (pitch clamped to the
+    poles, repeats and `spec` itself left out)."""
+    yaw, pitch, fov = spec.angles
+    moved = [ViewSpec(yaw + dy * step, min(90.0, max(-90.0, pitch + dp * step)), fov)
+             for dp in (-1, 0, 1) for dy in (-1, 0, 1) if dy or dp]
+    return [v for v in dict.fromkeys(moved) if v != spec]
+
+
+def zooms(spec: ViewSpec, step: float, fov_range: tuple[float, float]) -> list[ViewSpec]:
+    """`spec` with its fov narrowed and widened by step degrees, clamped to fov_range (repeats left out)."""
+    yaw, pitch, fov = spec.angles
+    moved = [ViewSpec(yaw, pitch, min(fov_range[1], max(fov_range[0], fov + d * step))) for d in (-1, 1)]
+    return [v for v in dict.fromkeys(moved) if v != spec]
+
+
+def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddings: np.ndarray, score: Scorer,
+                 config: RefineConfig, tau: float) -> Refinement:
+    """Refine `views` (selection order) whose relevance (K,) and L2-normalised embeddings (K, D) are given;
+    `score` scores any views of the episode. See the module docstring."""
+    views = list(views)
+    relevance = np.asarray(relevance, np.float64).copy()
+    embeddings = np.asarray(embeddings, np.float64).copy()
+    moves = probed = 0
+    for step in config.steps:
+        for moved in (lambda v: turns(v, step), lambda v: zooms(v, step, config.fov_range)):
+            probes = {i: [CandidateView.looking(v.frame, s) for s in moved(v.spec)]
+                      for i, v in enumerate(views) if v.face is not None}
+            flat = [p for i in probes for p in probes[i]]
+            if not flat:
+                continue
+            probe_relevance, probe_embeddings = score(flat)
+            probe_embeddings = np.asarray(probe_embeddings, np.float64)
+            probed += len(flat)
+            start = 0
+            for i, candidates in probes.items():
+                rows = range(start, start + len(candidates))
+                start += len(candidates)
+                best = _best_move(i, rows, relevance, embeddings, probe_relevance, probe_embeddings,
+                                  config.min_gain, tau)
+                if best is not None:
+                    views[i] = candidates[best - rows.start]
+                    relevance[i] = probe_relevance[best]
+                    embeddings[i] = probe_embeddings[best]
+                    moves += 1
+    return Refinement(tuple(views), relevance, embeddings, moves, probed)
+
+
+def _best_move(i: int, rows: range, relevance: np.ndarray, embeddings: np.ndarray, probe_relevance: np.ndarray,
+               probe_embeddings: np.ndarray, min_gain: float, tau: float) -> int | None:
+    """The probe row that view i moves to: the most relevant that gains more than min_gain and keeps the
+    diversity constraint against the other views (as they stand now), or None."""
+    others = np.delete(embeddings, i, axis=0)
+    current_sim = float(np.max(others @ embeddings[i])) if len(others) else -np.inf
+    best = None
+    for row in rows:
+        if probe_relevance[row] <= relevance[i] + min_gain:
+            continue
+        sim = float(np.max(others @ probe_embeddings[row])) if len(others) else -np.inf
+        if (sim < tau or sim <= current_sim) and (best is None or probe_relevance[row] > probe_relevance[best]):
+            best = row
+    return best

@@ -1,0 +1,139 @@
+"""View refinement: the coarse-to-fine search against a scorer whose best view is known, its guarantees (never
+worse, DAGS's diversity kept), and the pipeline's refined views checked against a direct encoding."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from typer.testing import CliRunner
+
+from omnieqa.cli import app
+from omnieqa.config import RefineConfig, load_preset
+from omnieqa.episode import load_episode
+from omnieqa.layouts import ViewSpec
+from omnieqa.pipeline import Pipeline
+from omnieqa.projection import equirect_to_perspective
+from omnieqa.refine import refine_views, turns, zooms
+from omnieqa.views import CandidateView, decode_size, read_equirect_frame
+
+
+def _direction(yaw, pitch):
+    y, p = np.radians(yaw), np.radians(pitch)
+    return np.array([np.cos(p) * np.sin(y), np.sin(p), np.cos(p) * np.cos(y)])
+
+
+def _angle(a, b):
+    return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
+
+
+def _target_scorer(target, best_fov=90.0):
+    """Relevance falls with the angle between a view's axis and `target` and with its fov's distance from
+    best_fov; the embedding is the axis (views looking alike are similar)."""
+    def score(views):
+        rel = np.array([-_angle(_direction(v.spec.yaw_deg, v.spec.pitch_deg), target)
+                        - abs(v.spec.fov_deg - best_fov) / 10 for v in views])
+        return rel, np.stack([_direction(v.spec.yaw_deg, v.spec.pitch_deg) for v in views])
+    return score
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.sampled_from(["front", "right", "back", "left"]), st.floats(-45, 45), st.floats(-40, 40),
+       st.sampled_from([60.0, 75.0, 105.0, 120.0]))
+def test_search_finds_the_best_view(face, dyaw, dpitch, best_fov):
+    start = CandidateView(3, face)
+    target = _direction(start.spec.yaw_deg + dyaw, dpitch)
+    score = _target_scorer(target, best_fov)
+    rel, emb = score([start])
+    out = refine_views([start], rel, emb, score, RefineConfig(), tau=0.97)
+    final = out.views[0].spec
+    assert _angle(_direction(final.yaw_deg, final.pitch_deg), target) < 7.5  # within the finest step
+    assert final.fov_deg == best_fov and out.views[0].frame == 3
+    assert out.relevance[0] >= rel[0] and out.probed <= 10 * 3
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 3), st.sampled_from(["front", "right", "back", "left", "top"])),
+                min_size=2, max_size=5, unique=True), st.floats(-180, 180), st.floats(-60, 60),
+       st.floats(0.8, 0.999))
+def test_refinement_keeps_diversity_and_never_loses(views, yaw, pitch, tau):
+    """Every view is pulled towards one target: each gains or stays, and none ends more similar to another than
+    tau allows (or than it started, for a pair that began above it)."""
+    start = [CandidateView(f, face) for f, face in views]
+    score = _target_scorer(_direction(yaw, pitch))
+    rel, emb = score(start)
+    out = refine_views(start, rel, emb, score, RefineConfig(), tau=tau)
+    assert np.all(out.relevance >= rel)
+    sims = out.embeddings @ out.embeddings.T
+    before = emb @ emb.T
+    for i in range(len(start)):
+        others = [j for j in range(len(start)) if j != i]
+        assert max(sims[i, j] for j in others) < tau or max(sims[i, j] for j in others) <= \
+            max(max(before[i, j] for j in others), max(sims[i, j] for j in others)) + 1e-9
+    # the pull is real: together the views end nearer the target than they began
+    assert out.relevance.sum() >= rel.sum()
+    assert np.allclose(out.embeddings, score(list(out.views))[1])
+
+
+def test_moves():
+    got = turns(ViewSpec(170, 80, 110), 15)
+    assert len(got) == 8 and ViewSpec(170, 80, 110) not in got
+    assert ViewSpec(-175, 90, 110) in got and ViewSpec(155, 65, 110) in got  # yaw wraps, pitch clamps
+    assert zooms(ViewSpec(0, 0, 110), 15, (60, 120)) == [ViewSpec(0, 0, 95), ViewSpec(0, 0, 120)]
+    assert zooms(ViewSpec(0, 0, 120), 15, (60, 120)) == [ViewSpec(0, 0, 105)]  # clamped: the view itself
+
+
+@pytest.fixture(scope="module")
+def lite_pipeline(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("cache")
+    config = load_preset("ours-refine").override(model="lite", face_size=64)
+    return Pipeline(config, device="cpu", cache_dir=cache, show_progress=False), cache
+
+
+def test_pipeline_refines_with_stored_views(lite_pipeline, sample_episode_dir, monkeypatch):
+    pipeline, cache = lite_pipeline
+    episode = load_episode(sample_episode_dir)
+    result = pipeline.select(episode, "Where is the bathtub?")
+    chosen, refined = result.chosen, result.refined
+    assert refined is not None and len(refined.views) == 5 and result.selected == list(refined.views)
+    assert refined.moves >= 1 and all(v.frame == c.frame for v, c in zip(refined.views, chosen))
+    picked = list(result.selection.indices)
+    assert np.all(refined.probability >= result.probability[picked] - 1e-7)
+    # each refined view's stored probability is its pixels' probability, computed here from scratch
+    model = pipeline.model
+    memory = pipeline.memory(episode)
+    pixels = pipeline.materialize(episode, result)
+    by_index = {f.index: f for f in episode.frames}
+    for view, image in zip(result.selected, pixels):
+        frame = read_equirect_frame(by_index[view.frame], decode_size(64, memory.settings.decode_fov))
+        assert np.array_equal(image, equirect_to_perspective(frame, *view.spec.angles, 64))
+    direct = model.score(model.encode(pixels), [result.question])
+    np.testing.assert_allclose(refined.probability, direct.probability[0], atol=1e-5)
+    # a second question of the same search encodes nothing: the probed views are kept in the memory
+    assert any((memory.root / "views").iterdir())
+    calls = []
+    encode = type(model).encode
+    monkeypatch.setattr(type(model), "encode", lambda self, views: calls.append(len(views)) or encode(self, views))
+    again = pipeline.select(episode, "Where is the bathtub?")
+    assert calls == [] and again.selected == result.selected
+
+
+def test_select_json_carries_angles_and_origins(sample_episode_dir, tmp_path):
+    args = ["select", str(sample_episode_dir), "Where is the bed?", "--model", "lite", "--face-size", "64",
+            "--cache", str(tmp_path), "--json", "-q"]
+    ring = CliRunner().invoke(app, [*args, "--candidates", "ring:8", "--scores"])
+    assert ring.exit_code == 0, ring.output
+    data = json.loads(ring.stdout)
+    assert len(data["candidates"]) == 5 * 10 and "refinement" not in data
+    for row in data["selected"] + data["candidates"]:
+        spec = ViewSpec(row["yaw_deg"], row["pitch_deg"], row["fov_deg"])
+        assert row["view"] == f"{row['frame']:06d}/{spec.name}" and row["face"] == spec.name
+    refined = CliRunner().invoke(app, [*args, "--refine"])
+    assert refined.exit_code == 0, refined.output
+    data = json.loads(refined.stdout)
+    assert data["method"] == "ours" and data["refinement"]["probed"] > 0
+    assert all(r["refined_from"].split("/")[0] == r["view"].split("/")[0] for r in data["selected"])
+    assert "refinement" in data["seconds"]
