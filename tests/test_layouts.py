@@ -136,3 +136,30 @@ def test_view_layout_marks_sideways_views():
     assert horizontal.tolist() == [True] * 8 + [False, False, True]
     assert view_layout([CandidateView(0, "y0p44.9f90"), CandidateView(0, "y0p-45f90")])[1].tolist() == [True,
                                                                                                         False]
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.tuples(st.floats(-540, 540), st.floats(-90, 90), st.floats(10, 150)))
+def test_footprint_is_what_the_view_samples(a):
+    """The report's footprint of any view: it holds every panorama pixel the view samples, and its solid angle is
+    the view's, 4 asin(sin^2(fov / 2)) for a square pinhole view."""
+    from omnieqa.projection.geometry import direction_to_equirect, equirect_directions, view_directions
+    from omnieqa.report import footprint_mask
+
+    spec = ViewSpec(*a)
+    h, w = 128, 256
+    mask = footprint_mask(spec.name, h, w)
+    x, y = direction_to_equirect(view_directions(*spec.angles, 24, 24)[6:-6, 6:-6], h, w)  # its inner half
+    assert mask[np.clip(np.round(y).astype(int), 0, h - 1), np.round(x).astype(int) % w].all()
+    weight = np.cos(np.arcsin(equirect_directions(h, w)[..., 1])) * (2 * np.pi / w) * (np.pi / h)
+    half = np.radians(spec.fov_deg) / 2
+    assert abs(weight[mask].sum() - 4 * np.arcsin(np.sin(half) ** 2)) < 0.06 + 0.02 * spec.fov_deg / 90
+
+
+def test_cube_footprints_tile_the_sphere():
+    from omnieqa.report import footprint_mask
+
+    masks = np.stack([footprint_mask(f, 64, 128) for f in FACES])
+    assert (masks.sum(axis=0) >= 1).all() and (masks.sum(axis=0) == 1).mean() > 0.95
+    assert masks[0, 32, 64] and masks[1, 32, 96] and masks[4, 0, 0] and masks[5, 63, 5]
+    assert footprint_mask(None, 8, 16).all()

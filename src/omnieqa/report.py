@@ -21,7 +21,9 @@ import numpy as np
 
 from .episode import Episode
 from .images import write_image
-from .projection import FACES, cubemap_to_equirect
+from .layouts import parse_view_name
+from .projection import in_view
+from .projection.geometry import equirect_directions
 from .views import CandidateView, read_frame
 
 THUMB_W = 512
@@ -29,12 +31,12 @@ _HIGHLIGHT = np.array([255, 196, 0], np.float32)
 
 
 def footprint_mask(face: str | None, height: int, width: int) -> np.ndarray:
-    """(height, width) bool: the pixels of an equirectangular image that a cube face shows (all for None)."""
+    """(height, width) bool: the pixels of an equirectangular image that a view (a cube face or any view named
+    as in `omnieqa.layouts`) shows; all of them for None (a whole frame)."""
     if face is None:
         return np.ones((height, width), bool)
-    n = 64
-    faces = {f: np.full((n, n, 1), 255 if f == face else 0, np.uint8) for f in FACES}
-    return cubemap_to_equirect(faces, height, width, "nearest")[..., 0] > 127
+    directions = equirect_directions(height, width).reshape(-1, 3)
+    return in_view(directions, *parse_view_name(face).angles).reshape(height, width)
 
 
 def footprint_thumbnail(frame_rgb: np.ndarray, face: str | None, width: int = THUMB_W) -> np.ndarray:
