@@ -5,11 +5,13 @@ The NumPy/OpenCV functions are imported here; the torch batch path (`project_cub
 """
 
 from .._exports import lazy_getattr
+from .coverage import contains_whole, face_fractions, in_view, visible_fraction
 from .equirect import cubemap_to_equirect, equirect_to_cubemap, equirect_to_perspective
 from .geometry import FACE_ANGLES, FACES
 from .maps import INTERPOLATIONS, cubemap_map, perspective_map
 
 __all__ = ["FACES", "FACE_ANGLES", "INTERPOLATIONS", "cubemap_map", "cubemap_to_equirect", "equirect_to_cubemap",
            "equirect_to_perspective", "perspective_map", "project_cubemap_batch"]
+__all__ += ["contains_whole", "face_fractions", "in_view", "visible_fraction"]
 
 __getattr__ = lazy_getattr(__name__, {"project_cubemap_batch": ".batch"})

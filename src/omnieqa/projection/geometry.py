@@ -67,15 +67,30 @@ def view_directions(yaw_deg: float, pitch_deg: float, fov_deg: float, height: in
     return a[None, :, None] * right + b[:, None, None] * up + forward
 
 
+def direction(yaw_deg: float, pitch_deg: float) -> np.ndarray:
+    """(3,) float64 unit direction a camera at (yaw, pitch) looks along (exact for multiples of 90 degrees)."""
+    return camera_rotation(yaw_deg, pitch_deg)[:, 2]
+
+
+def _longitude_latitude(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    x, y, z = directions[..., 0], directions[..., 1], directions[..., 2]
+    return np.arctan2(x, z), np.arctan2(y, np.hypot(x, z))  # = asin(y / |d|), accurate near the poles
+
+
+def yaw_pitch(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Yaw in [-180, 180] and pitch in [-90, 90], degrees, of directions (..., 3) of any length; the inverse of
+    `direction` (yaw is 0 straight up or down)."""
+    theta, phi = _longitude_latitude(np.asarray(directions, np.float64))
+    return np.degrees(theta), np.degrees(phi)
+
+
 def direction_to_equirect(directions: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
     """Pixel coordinates (x, y), float64, of directions (..., 3) in a height x width equirectangular image.
 
     x lies in [-0.5, width - 0.5] (the back seam at both ends), y in [-0.5, height - 0.5]; integer values are
     pixel centres.
     """
-    x, y, z = directions[..., 0], directions[..., 1], directions[..., 2]
-    theta = np.arctan2(x, z)
-    phi = np.arctan2(y, np.hypot(x, z))  # = asin(y / |d|), accurate near the poles
+    theta, phi = _longitude_latitude(directions)
     u = theta / (2.0 * np.pi) + 0.5
     v = 0.5 - phi / np.pi
     return u * width - 0.5, v * height - 0.5
