@@ -26,6 +26,12 @@ SURFACES: dict[str, tuple[tuple, tuple, tuple]] = {
 }
 
 
+#: the base colours of `surface_texture` (index % 8) and the words a question can name them by
+PALETTE: tuple[tuple[int, int, int], ...] = ((150, 90, 60), (70, 140, 90), (80, 90, 150), (150, 140, 70),
+                                             (120, 120, 120), (140, 80, 140), (90, 150, 150), (160, 110, 100))
+PALETTE_NAMES: tuple[str, ...] = ("brown", "green", "blue", "yellow", "grey", "purple", "teal", "pink")
+
+
 @dataclass(frozen=True)
 class Marker:
     """A solid-colour sphere: centre (3,) in the world (m), radius (m), RGB colour."""
@@ -39,8 +45,7 @@ def surface_texture(index: int, size: int = 64, split: bool = False) -> np.ndarr
     """(size, size, 3) uint8 smooth pattern with its own hue per surface; `split` makes the top half bright and
     the bottom half dark, so a flipped texture shows."""
     rng = np.random.default_rng(index)
-    base = np.array([[150, 90, 60], [70, 140, 90], [80, 90, 150], [150, 140, 70], [120, 120, 120],
-                     [140, 80, 140], [90, 150, 150], [160, 110, 100]][index % 8], np.float64)
+    base = np.array(PALETTE[index % len(PALETTE)], np.float64)
     t = np.linspace(0, 2 * np.pi, size)
     fx, fy, phase = rng.uniform(1, 3), rng.uniform(1, 3), rng.uniform(0, 2 * np.pi)
     wave = 25 * np.sin(fx * t[None, :] + phase) * np.cos(fy * t[:, None])
@@ -95,12 +100,7 @@ def box_room(path: str | Path, up: str = "z", markers: Sequence[Marker] = (), su
     """
     import trimesh
 
-    to_file = UP_TO_WORLD[up].T  # world -> file is the inverse of the loader's rotation
-    meshes = []
-    for k, (name, (origin, u, v)) in enumerate(SURFACES.items()):
-        vertices, uv, faces = _grid(origin, u, v, subdivisions)
-        image = _pil(surface_texture(k, texture_size, split=name == "wall_-z"), "PNG" if k % 2 == 0 else "JPEG")
-        meshes.append(_textured(trimesh, vertices, uv, faces, image))
+    meshes = room_meshes(trimesh, subdivisions=subdivisions, texture_size=texture_size)
     for m in markers:
         sphere = trimesh.creation.icosphere(subdivisions=3, radius=m.radius)
         sphere.apply_translation(m.centre)
@@ -113,6 +113,28 @@ def box_room(path: str | Path, up: str = "z", markers: Sequence[Marker] = (), su
         centre = rng.uniform([-HALF + 0.5, 0.3, -HALF + 0.5], [HALF - 0.5, HEIGHT - 0.3, HALF - 0.5])
         meshes.append(_textured(trimesh, *_sphere(trimesh, centre, rng.uniform(0.05, 0.25), 3),
                                 clutter_images[k % 8]))
+    return save_glb(trimesh, meshes, path, up)
+
+
+def room_meshes(trimesh, offset=(0.0, 0.0, 0.0), colour: int | None = None, subdivisions: int = 1,
+                texture_size: int = 64) -> list:
+    """The six textured surfaces of the room (world axes, m) moved by offset (3,): surface k textured with
+    `surface_texture(k)` (PNG and JPEG alternating, the -z wall split), or, given a PALETTE index `colour`, every
+    surface in that colour (each its own pattern, PNG)."""
+    meshes = []
+    for k, (name, (origin, u, v)) in enumerate(SURFACES.items()):
+        vertices, uv, faces = _grid(np.add(origin, offset), u, v, subdivisions)
+        if colour is None:
+            image = _pil(surface_texture(k, texture_size, split=name == "wall_-z"), "PNG" if k % 2 == 0 else "JPEG")
+        else:
+            image = _pil(surface_texture(colour + len(PALETTE) * (k + 1), texture_size), "PNG")
+        meshes.append(_textured(trimesh, vertices, uv, faces, image))
+    return meshes
+
+
+def save_glb(trimesh, meshes: list, path: str | Path, up: str = "z") -> Path:
+    """Write meshes given in the world (habitat's, y up) as a GLB stored with `up` as its up axis; returns the path."""
+    to_file = UP_TO_WORLD[up].T  # world -> file is the inverse of the loader's rotation
     for mesh in meshes:
         mesh.vertices = mesh.vertices @ to_file.T
     path = Path(path)
