@@ -256,6 +256,24 @@ def _settings(n_frames: int, seed: int, width: int, objects_per_frame: int) -> d
             "objects_per_frame": objects_per_frame}
 
 
+def seam_layout(n_frames: int = 6, seed: int = 0, objects_per_frame: int = 4) -> tuple[list[list[SeamQuestion]],
+                                                                                      list[np.ndarray]]:
+    """The objects of each frame and each frame's (4, 4) pose, as `seam_episode` renders them (nothing written)."""
+    if not 1 <= n_frames <= len(PALETTE_NAMES):
+        raise ParameterError(f"n_frames {n_frames}: each frame is a room named by its colour, so 1 to "
+                             f"{len(PALETTE_NAMES)} frames")
+    if not 1 <= objects_per_frame <= 5:
+        raise ParameterError(f"objects_per_frame {objects_per_frame}: 1 to 5 objects fit across a frame's seams")
+    rng = np.random.default_rng(seed)
+    instance: dict[str, int] = {}
+    frames, poses = [], []
+    for k in range(n_frames):
+        names = [KINDS[(k * objects_per_frame + i) % len(KINDS)] for i in range(objects_per_frame)]
+        frames.append(place_frame(rng, k, names, instance, PALETTE_NAMES[k]))
+        poses.append(frame_pose(k, float(rng.uniform(-180, 180))))
+    return frames, poses
+
+
 def seam_episode(out_folder: str | Path, n_frames: int = 6, seed: int = 0, width: int = 1024,
                  objects_per_frame: int = 4, samples: str | Path = SAMPLES, gpu: bool = False,
                  show_progress: bool = False) -> list[SeamQuestion]:
@@ -266,12 +284,8 @@ def seam_episode(out_folder: str | Path, n_frames: int = 6, seed: int = 0, width
     each frame holds objects_per_frame objects of distinct kinds, the kinds taken in turn over the episode.
     Deterministic in (n_frames, seed, width, objects_per_frame); a re-run renders only missing frames.
     """
-    if not 1 <= n_frames <= len(PALETTE_NAMES):
-        raise ParameterError(f"n_frames {n_frames}: each frame is a room named by its colour, so 1 to "
-                             f"{len(PALETTE_NAMES)} frames")
-    if not 1 <= objects_per_frame <= 5:
-        raise ParameterError(f"objects_per_frame {objects_per_frame}: 1 to 5 objects fit across a frame's seams")
     spec = FrameSpec(width=width)
+    frames, poses = seam_layout(n_frames, seed, objects_per_frame)
     out = Path(out_folder)
     settings = _settings(n_frames, seed, width, objects_per_frame)
     questions_file = out / "questions.json"
@@ -283,13 +297,6 @@ def seam_episode(out_folder: str | Path, n_frames: int = 6, seed: int = 0, width
         if previous != settings:
             raise FileError(questions_file, f"holds a seam episode made with {previous}, not {settings}; "
                                             "write the new one into another folder")
-    rng = np.random.default_rng(seed)
-    instance: dict[str, int] = {}
-    frames, poses = [], []
-    for k in range(n_frames):
-        names = [KINDS[(k * objects_per_frame + i) % len(KINDS)] for i in range(objects_per_frame)]
-        frames.append(place_frame(rng, k, names, instance, PALETTE_NAMES[k]))
-        poses.append(frame_pose(k, float(rng.uniform(-180, 180))))
     scene = write_rooms(out / "scene" / "seam_rooms.glb", frames, poses, Path(samples))
     (out / "scene" / "poses").mkdir(parents=True, exist_ok=True)
     for k, pose in enumerate(poses):
