@@ -17,8 +17,8 @@ from omnieqa.images import read_image
 from omnieqa.projection import FACE_ANGLES, equirect_to_perspective, in_view
 from omnieqa.projection.geometry import direction, equirect_directions, yaw_pitch
 from omnieqa.render.check import psnr
-from omnieqa.render.seams import (CROPS, KINDS, MIN_FACE_SHARE, SeamQuestion, load_seam_questions, overlaps,
-                                  place, seam_episode, seam_layout)
+from omnieqa.render.seams import (CROPS, KINDS, MIN_FACE_SHARE, load_seam_questions, overlaps, place,
+                                  seam_episode, seam_layout)
 from omnieqa.render.synthetic import PALETTE, PALETTE_NAMES
 
 WIDTH = 512
@@ -29,12 +29,6 @@ RING8 = [(float(y), 0.0) for y in range(0, 360, 45)] + [(0.0, 90.0), (0.0, -90.0
 def episode(tmp_path_factory):
     out = tmp_path_factory.mktemp("seams") / "episode"
     return out, seam_episode(out, n_frames=2, seed=3, width=WIDTH)
-
-
-def widened(q: SeamQuestion, margin_deg: float) -> tuple[float, float, float, float]:
-    """The object's cone grown (or shrunk, margin < 0) by margin_deg on every side, as a view."""
-    w, h = q.width_deg / 2 + margin_deg, q.height_deg / 2 + margin_deg
-    return q.yaw_deg, q.pitch_deg, 2 * w, math.tan(math.radians(h)) / math.tan(math.radians(w))
 
 
 def test_each_crop_is_rendered_where_its_corners_say(episode):
@@ -59,11 +53,11 @@ def test_around_each_object_is_its_rooms_wall_colour(episode):
         objects = [q for q in questions if q.frame == frame]
         near = np.zeros(len(d), bool)
         for q in objects:
-            ring = in_view(d, *widened(q, 4.0)) & ~in_view(d, *widened(q, 1.5))
-            inside = in_view(d, *widened(q, -1.5))
+            ring = in_view(d, *q.cone(4.0)) & ~in_view(d, *q.cone(1.5))
+            inside = in_view(d, *q.cone(-1.5))
             assert wall[ring].mean() > 0.97, (q.name, wall[ring].mean())
             assert wall[inside].mean() < 0.6, (q.name, wall[inside].mean())
-            near |= in_view(d, *widened(q, 1.5))
+            near |= in_view(d, *q.cone(1.5))
         assert wall[~near].mean() > 0.99
 
 
@@ -114,8 +108,12 @@ def test_placed_corners_span_the_stated_angles(yaw, pitch, width, kind):
     assert angle(edges[2], edges[3]) == pytest.approx(q.height_deg, abs=1e-6)
     mid_yaw, mid_pitch = yaw_pitch(q.corners.sum(axis=0))
     assert float(mid_pitch) == pytest.approx(pitch, abs=1e-6)
+    assert (float(mid_yaw) - yaw + 180) % 360 - 180 == pytest.approx(0, abs=1e-6)
     assert math.tan(math.radians(q.height_deg) / 2) == pytest.approx(crop.aspect * math.tan(math.radians(width) / 2))
-    assert q.distance * np.abs(q.corners).max() < 1.5  # inside the room around the camera (1.5 m to the ceiling)
+    # the corners' points (on the quad's plane, q.distance ahead) stay inside the room: 1.5 m to the ceiling
+    points = q.distance * q.corners / (q.corners @ direction(yaw, pitch))[:, None]
+    assert np.linalg.norm(points, axis=1).max() < 1.5
+    assert in_view(q.corners, *q.cone(1e-3)).all() and not in_view(q.corners, *q.cone(-1e-3)).any()
 
 
 def test_questions_file_loads_back_and_the_episode_loads(episode):
@@ -137,6 +135,7 @@ def test_questions_file_loads_back_and_the_episode_loads(episode):
     (lambda tmp: place("refrigerator", CROPS["refrigerator"][0], 0, 0.0, 0.0, 168.0, "blue"), ParameterError,
      "171 degrees high"),
     (lambda tmp: seam_layout(n_frames=9), ParameterError, "n_frames 9"),
+    (lambda tmp: seam_layout(1, 0, 1)[0][0][0].cone(-40.0), ParameterError, "margin_deg -40"),
     (lambda tmp: seam_layout(objects_per_frame=6), ParameterError, "objects_per_frame 6"),
     (lambda tmp: load_seam_questions(tmp), FileError, "questions.json: not found"),
     (lambda tmp: seam_episode(tmp / "e", n_frames=1, width=64, samples=tmp), FileError, "sample panorama not found"),

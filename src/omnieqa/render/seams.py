@@ -83,8 +83,8 @@ CROPS: dict[str, tuple[Crop, ...]] = {
 }
 KINDS: tuple[str, ...] = tuple(CROPS)
 #: the seams an object is placed across: (kind, yaw) of a vertical seam, or of the side face whose top / bottom edge
-SEAMS: tuple[tuple[str, float], ...] = tuple((k, y) for k in ("vertical",) for y in (45.0, 135.0, -135.0, -45.0)) + \
-    tuple((k, y) for k in ("top", "bottom") for y in (0.0, 90.0, 180.0, -90.0))
+SEAMS: tuple[tuple[str, float], ...] = (*[("vertical", y) for y in (45.0, 135.0, -135.0, -45.0)],
+                                         *[(k, y) for k in ("top", "bottom") for y in (0.0, 90.0, 180.0, -90.0)])
 
 
 def question_text(name: str, room: str) -> str:
@@ -119,10 +119,14 @@ class SeamQuestion:
         """View ids ("000003/front") of the cube faces the object overlaps, largest share first."""
         return tuple(f"{self.frame:06d}/{f}" for f in sorted(self.faces, key=lambda f: -self.faces[f]))
 
-    @property
-    def aspect(self) -> float:
-        """tan(height / 2) / tan(width / 2): the object is the view (yaw, pitch, width, aspect) itself."""
-        return math.tan(math.radians(self.height_deg) / 2) / math.tan(math.radians(self.width_deg) / 2)
+    def cone(self, margin_deg: float = 0.0) -> tuple[float, float, float, float]:
+        """The object as a view (yaw, pitch, fov, aspect) for `projection.in_view`: the directions it covers, grown
+        (or shrunk, margin_deg < 0) by margin_deg on every side."""
+        w, h = self.width_deg / 2 + margin_deg, self.height_deg / 2 + margin_deg
+        if not (0.0 < w < 90.0 and 0.0 < h < 90.0):
+            raise ParameterError(f"margin_deg {margin_deg}: the {self.name}'s cone would be {2 * w:g} x {2 * h:g} "
+                                 "degrees; it must stay between 0 and 180")
+        return self.yaw_deg, self.pitch_deg, 2 * w, math.tan(math.radians(h)) / math.tan(math.radians(w))
 
     def contained_by(self, yaw_deg: float, pitch_deg: float, fov_deg: float, aspect: float = 1.0) -> bool:
         """Whether a view of this frame sees the whole object."""
@@ -176,15 +180,9 @@ def place(name: str, crop: Crop, frame: int, yaw_deg: float, pitch_deg: float, w
                         distance=min(DISTANCE, limit))
 
 
-def _cone(q: SeamQuestion, margin_deg: float) -> tuple[float, float, float, float]:
-    """The object's cone widened by margin_deg on every side, as a view (yaw, pitch, fov, aspect)."""
-    w, h = q.width_deg / 2 + margin_deg, q.height_deg / 2 + margin_deg
-    return q.yaw_deg, q.pitch_deg, 2 * w, math.tan(math.radians(h)) / math.tan(math.radians(w))
-
-
 def overlaps(a: SeamQuestion, b: SeamQuestion, margin_deg: float = MARGIN_DEG) -> bool:
     """Whether two objects of one frame come within margin_deg of each other (in view)."""
-    return visible_fraction(a.corners, *_cone(b, margin_deg)) > 0.0
+    return visible_fraction(a.corners, *b.cone(margin_deg)) > 0.0
 
 
 def _candidate(rng: np.random.Generator, seam: tuple[str, float], name: str, crop: Crop, frame: int,
