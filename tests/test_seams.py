@@ -82,6 +82,8 @@ def test_default_episode_layout():
     kinds = [q.name for q in questions]
     assert {k: kinds.count(k) for k in KINDS} == {k: 3 for k in KINDS}  # several of each kind
     assert len({q.question for q in questions}) == 24  # each question names one object
+    assert all(40 <= q.width_deg <= 70 and len(q.faces) >= 2 and min(q.faces.values()) >= MIN_FACE_SHARE
+               for q in questions)
     for objects in frames:
         assert len({q.name for q in objects}) == len(objects) == 4
         for a in objects:
@@ -114,6 +116,19 @@ def test_placed_corners_span_the_stated_angles(yaw, pitch, width, kind):
     points = q.distance * q.corners / (q.corners @ direction(yaw, pitch))[:, None]
     assert np.linalg.norm(points, axis=1).max() < 1.5
     assert in_view(q.corners, *q.cone(1e-3)).all() and not in_view(q.corners, *q.cone(-1e-3)).any()
+
+
+def test_the_cli_renders_the_same_frames_from_the_stored_scene_and_poses(episode, tmp_path):
+    from typer.testing import CliRunner
+
+    from omnieqa.cli import app
+
+    out, _ = episode
+    result = CliRunner().invoke(app, ["render", "scene", str(out / "scene" / "seam_rooms.glb"), "--poses",
+                                      str(out / "scene" / "poses"), "--out", str(tmp_path), "--width", str(WIDTH)])
+    assert result.exit_code == 0, result.output
+    for k in range(2):
+        np.testing.assert_array_equal(read_image(tmp_path / f"{k:05d}-rgb.png"), read_image(out / f"{k:05d}-rgb.png"))
 
 
 def test_questions_file_loads_back_and_the_episode_loads(episode):

@@ -10,9 +10,9 @@ bottom face) and share at least MIN_FACE_SHARE of their area with every face the
 ring:8 and some not, and no two overlap (MARGIN_DEG apart at least).
 
 All rooms go into one GLB (stored z-up as HM3D), 12 m apart; `render.openeqa.render_scene` (what `omnieqa render
-scene` runs) renders it at the frames' poses, so `omnieqa render scene --scene OUT/scene/seam_rooms.glb --poses
-OUT/scene/poses --out OUT` reproduces the frames. `questions.json` beside them lists every object with its
-question, frame, corners and evidence faces; `load_seam_questions` reads it back.
+scene` runs) renders it at the frames' poses, so `omnieqa render scene OUT/scene/seam_rooms.glb --poses
+OUT/scene/poses --out COPY --width W` renders the same frames again. `questions.json` beside the frames lists
+every object with its question, frame, corners and evidence faces; `load_seam_questions` reads it back.
 """
 
 from __future__ import annotations
