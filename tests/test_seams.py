@@ -73,6 +73,10 @@ def test_objects_straddle_seams_and_a_centred_view_sees_them_whole(episode):
         assert q.contained_by(q.yaw_deg, q.pitch_deg, fov + 0.5)
         assert not q.contained_by(q.yaw_deg, q.pitch_deg, fov - 0.5)
         assert q.seen_fraction(q.yaw_deg, q.pitch_deg, fov - 0.5) > 0.9
+        assert q.seen_whole_by([(q.frame, q.yaw_deg, q.pitch_deg, fov + 0.5)])
+        assert not q.seen_whole_by([(q.frame + 1, q.yaw_deg, q.pitch_deg, fov + 0.5)])  # another frame's view
+        assert not q.seen_whole_by([(q.frame, *FACE_ANGLES[f], 90.0) for f in FACE_ANGLES])
+        assert q.seen_whole_by([(q.frame, q.yaw_deg, q.pitch_deg, q.width_deg + 0.5, q.cone()[3])])
 
 
 def test_default_episode_layout():

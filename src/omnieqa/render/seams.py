@@ -21,7 +21,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -131,6 +131,11 @@ class SeamQuestion:
     def contained_by(self, yaw_deg: float, pitch_deg: float, fov_deg: float, aspect: float = 1.0) -> bool:
         """Whether a view of this frame sees the whole object."""
         return contains_whole(self.corners, yaw_deg, pitch_deg, fov_deg, aspect)
+
+    def seen_whole_by(self, views: Iterable[Sequence[float]]) -> bool:
+        """Whether any of views, each (frame, yaw_deg, pitch_deg, fov_deg[, aspect]), is of this object's frame and
+        sees the whole object: the whole-object metric of a selection."""
+        return any(int(v[0]) == self.frame and self.contained_by(*v[1:]) for v in views)
 
     def seen_fraction(self, yaw_deg: float, pitch_deg: float, fov_deg: float, aspect: float = 1.0) -> float:
         """The share of the object's area a view of this frame sees."""
