@@ -2,9 +2,9 @@
 same weights exported to ONNX and run by ONNX Runtime (conv+BN folded, fused kernels: the faster CPU path).
 
 Both return what `lite` keeps per view: ImageNet class probabilities (N, 1000) and the pooled features (N, 1280).
-The ONNX file is exported once per weights file into the cache folder, named by the weights' content hash, and
-checked against the torch forward on export (a wrong export is never used); `tests/test_lite.py` checks the two
-paths agree on real views.
+The ONNX file is exported once per weights file and input size into the cache folder, named by the weights'
+content hash and the size, and checked against the torch forward on export (a wrong export is never used);
+`tests/test_lite.py` checks the two paths agree on real views.
 """
 
 from __future__ import annotations
@@ -19,7 +19,11 @@ import torch
 
 from ..errors import OmniEQAError
 
-INPUT_SIZE = 224
+# 320 px, not the 224 px Lite0 was trained at: objects in a 90-degree face are small, and the larger input ranks the
+# evidence better on both halves of the evidence set (README, "The offline lite model") while the ONNX forward
+# still costs under half an eager 224 px one. A multiple of 32, so the static "same" padding of the stride-2
+# convolutions is the one the weights were trained with.
+INPUT_SIZE = 320
 _EXPORT_ATOL = 1e-4  # fp32 kernels differ in summation order only: probabilities agree to ~1e-6
 
 
@@ -58,13 +62,14 @@ def _threads() -> int:
     return max(1, torch.get_num_threads())
 
 
-def export_onnx(model: _Head, path: Path) -> Path:
-    """Export `model` to `path` (atomically), verified against its own torch output on random and flat inputs."""
+def export_onnx(model: _Head, path: Path, size: int = INPUT_SIZE) -> Path:
+    """Export `model` for (N, 3, size, size) inputs to `path` (atomically), verified against its own torch output
+    on random and flat inputs."""
     import onnxruntime as ort
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    probe = torch.cat([torch.randn(2, 3, INPUT_SIZE, INPUT_SIZE, generator=torch.Generator().manual_seed(0)),
-                       torch.zeros(1, 3, INPUT_SIZE, INPUT_SIZE)])
+    probe = torch.cat([torch.randn(2, 3, size, size, generator=torch.Generator().manual_seed(0)),
+                       torch.zeros(1, 3, size, size)])
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".onnx.tmp")
     os.close(fd)
     try:
@@ -87,7 +92,8 @@ def export_onnx(model: _Head, path: Path) -> Path:
 
 
 class OnnxModel:
-    """The exported model in an ONNX Runtime session; called like the torch head, on (N, 3, 224, 224) floats."""
+    """The exported model in an ONNX Runtime session; called like the torch head, on (N, 3, S, S) floats of the
+    size it was exported for."""
 
     def __init__(self, path: Path, threads: int | None = None):
         import onnxruntime as ort
@@ -113,14 +119,16 @@ def onnx_available() -> bool:
     return True
 
 
-def load_vision(device: torch.device, weights_digest: str, cache_dir: Path, backend: str = "auto"):
-    """The image model for `backend`: "torch", "onnx", or "auto" (ONNX Runtime on the CPU when installed)."""
+def load_vision(device: torch.device, weights_digest: str, cache_dir: Path, backend: str = "auto",
+                size: int = INPUT_SIZE):
+    """The image model for `backend`: "torch", "onnx", or "auto" (ONNX Runtime on the CPU when installed), for
+    (N, 3, size, size) inputs."""
     if backend not in ("auto", "torch", "onnx"):
         raise ValueError(f"lite backend must be auto, torch or onnx, not {backend!r}")
     use_onnx = backend == "onnx" or (backend == "auto" and device.type == "cpu" and onnx_available())
     if not use_onnx:
         return torch_model(device)
-    path = cache_dir / "lite" / f"efficientnet-lite0-{weights_digest}.onnx"
+    path = cache_dir / "lite" / f"efficientnet-lite0-{weights_digest}-{size}px.onnx"
     if not path.is_file():
-        export_onnx(torch_model("cpu"), path)
+        export_onnx(torch_model("cpu"), path, size)
     return OnnxModel(path)
