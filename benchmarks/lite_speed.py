@@ -3,13 +3,14 @@
     python benchmarks/lite_speed.py [--frames 12] [--repeats 3]
 
 1. Ingest: lite's whole cost per cube face (JPEG decode, projection, preprocessing, every forward: what
-   `omnieqa ingest --model lite` does, the ONNX export and class-name cache already made) against one eager
-   EfficientNet-Lite0 forward at 224 px (torch, batches of 8, per view; and batch 1). Goal: at most 0.5.
+   `omnieqa ingest --model lite` does at lite's input size, the ONNX export and class-name cache already made)
+   against one eager EfficientNet-Lite0 forward at 224 px (torch, batches of 8, per view; and batch 1). Goal: at
+   most 0.5.
 2. Start-up: `omnieqa select EPISODE Q --model lite --no-ingest` on an existing memory (a fresh process each
    time) against `python -c "import torch, transformers"`. Goal: at most 1.5.
-3. The forward alone on one thread, eager torch against ONNX Runtime (batches of 8, per view): on a loaded
-   machine two-thread torch loses time to its threads waiting for each other, which flatters section 1's ratio;
-   one thread shows the kernels' own difference.
+3. The forward alone on one thread, eager torch at 224 px against ONNX Runtime at lite's input size (batches of
+   8, per view): on a loaded machine two-thread torch loses time to its threads waiting for each other, which
+   flatters section 1's ratio; one thread shows the kernels' own difference.
 Medians of --repeats runs, wall clock and CPU time (user + sys) both: on a shared machine the CPU-time ratio is
 the steadier one.
 """
@@ -27,6 +28,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+REFERENCE_SIZE = 224  # the goal's reference: one eager forward at EfficientNet-Lite0's own resolution
 
 
 def timed(fn) -> tuple[float, float]:
@@ -68,7 +70,7 @@ def main(argv=None) -> int:
     from omnieqa.episode import load_episode
     from omnieqa.memory import ProjectionSettings, build_memory
     from omnieqa.models.lite import LiteRelevance
-    from omnieqa.models.lite_vision import INPUT_SIZE, OnnxModel, torch_model
+    from omnieqa.models.lite_vision import OnnxModel, torch_model
 
     tmp = Path(tempfile.mkdtemp())
     cache = tmp / "cache"
@@ -80,7 +82,7 @@ def main(argv=None) -> int:
           f"{episode.size[0]}x{episode.size[1]} ({views} cube faces of {episode.size[0] // 4} px)")
 
     eager = torch_model("cpu")
-    x8, x1 = torch.randn(8, 3, INPUT_SIZE, INPUT_SIZE), torch.randn(1, 3, INPUT_SIZE, INPUT_SIZE)
+    x8, x1 = (torch.randn(n, 3, REFERENCE_SIZE, REFERENCE_SIZE) for n in (8, 1))
     with torch.inference_mode():
         eager(x8)
         eager8 = median_pair([timed(lambda: eager(x8)) for _ in range(args.repeats * 2)])
@@ -95,12 +97,14 @@ def main(argv=None) -> int:
                                                show_progress=False)))
     ingest = median_pair(runs)
     per_view = (ingest[0] / views, ingest[1] / views)
-    print("\n1. ingest, per cube face           wall ms    CPU ms")
-    print(f"   eager Lite0 forward, batch 8    {per8[0] * 1e3:8.1f}  {per8[1] * 1e3:8.1f}")
-    print(f"   eager Lite0 forward, batch 1    {eager1[0] * 1e3:8.1f}  {eager1[1] * 1e3:8.1f}")
-    print(f"   lite's whole ingest ({type(model.vision).__name__:>9})  {per_view[0] * 1e3:7.1f}  {per_view[1] * 1e3:8.1f}")
-    print(f"   ratio to the batch-8 forward    {per_view[0] / per8[0]:8.2f}  {per_view[1] / per8[1]:8.2f}   (goal <= 0.5)")
-    print(f"   ratio to the batch-1 forward    {per_view[0] / eager1[0]:8.2f}  {per_view[1] / eager1[1]:8.2f}")
+    print(f"\n1. ingest, per cube face ({model.input_size} px input)   wall ms    CPU ms")
+    print(f"   eager Lite0 forward at 224, batch 8    {per8[0] * 1e3:8.1f}  {per8[1] * 1e3:8.1f}")
+    print(f"   eager Lite0 forward at 224, batch 1    {eager1[0] * 1e3:8.1f}  {eager1[1] * 1e3:8.1f}")
+    print(f"   lite's whole ingest ({type(model.vision).__name__:>9})         {per_view[0] * 1e3:7.1f}  "
+          f"{per_view[1] * 1e3:8.1f}")
+    print(f"   ratio to the batch-8 forward           {per_view[0] / per8[0]:8.2f}  {per_view[1] / per8[1]:8.2f}"
+          "   (goal <= 0.5)")
+    print(f"   ratio to the batch-1 forward           {per_view[0] / eager1[0]:8.2f}  {per_view[1] / eager1[1]:8.2f}")
 
     omnieqa = str(Path(sys.executable).with_name("omnieqa"))
     build_memory(episode, model, cache, ProjectionSettings(), show_progress=False)
@@ -118,12 +122,14 @@ def main(argv=None) -> int:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     onnx = OnnxModel(next((cache / "lite").glob("*.onnx")), threads=1)
+    lite_x8 = torch.randn(8, 3, model.input_size, model.input_size)
     with torch.inference_mode():
-        eager(x8), onnx(x8)
-        one = [median_pair([timed(lambda: fn(x8)) for _ in range(args.repeats * 2)]) for fn in (eager, onnx)]
+        eager(x8), onnx(lite_x8)
+        one = [median_pair([timed(lambda: fn(x)) for _ in range(args.repeats * 2)])
+               for fn, x in ((eager, x8), (onnx, lite_x8))]
     torch.set_num_threads(threads)
     print("\n3. forward alone, one thread, per view    wall ms    CPU ms")
-    for name, (wall, cpu) in zip(("eager torch", "ONNX Runtime"), one):
+    for name, (wall, cpu) in zip(("eager torch at 224 px", f"ONNX Runtime at {model.input_size} px"), one):
         print(f"   {name:<36} {wall / 8 * 1e3:8.1f}  {cpu / 8 * 1e3:8.1f}")
     print(f"   ratio                                  {one[1][0] / one[0][0]:8.2f}  {one[1][1] / one[0][1]:8.2f}")
     return 0

@@ -13,15 +13,17 @@ from omnieqa.cli import app
 from omnieqa.episode import load_episode
 from omnieqa.models import load_model
 from omnieqa.models import lite as lite_module
-from omnieqa.models.lite import cached_text_embeddings, content_words, files_digest, imagenet_classes, vocabulary
-from omnieqa.models.lite_vision import OnnxModel, torch_model
+from omnieqa.models.lite import (cached_text_embeddings, content_words, files_digest, imagenet_classes,
+                                 reference_prior, vocabulary)
+from omnieqa.models.lite_vision import INPUT_SIZE, OnnxModel, torch_model
 from omnieqa.views import candidate_views, materialize
 
 # Objects plainly visible in the sample episode, found by looking at every face (the sofa with red cushions, the
-# freestanding tub beside the basin, the twin beds, the suite's bed, the hotel's red bed).
+# bathroom's basin on its counter, the twin beds, the suite's bed, the hotel's red bed). Each is lite's first view
+# by a clear margin (the next non-evidence face scores at most 0.82 of it).
 VISIBLE = {
     "Where is the sofa?": {"000000/back", "000002/front", "000003/back"},
-    "Is there a bathtub?": {"000004/right"},
+    "Where is the washbasin?": {"000004/front", "000004/right"},
     "Where is the bed?": {"000001/front", "000002/left", "000003/right"},
 }
 
@@ -49,9 +51,14 @@ def sample_faces(sample_episode_dir):
 
 def test_visible_objects_rank_first(lite, sample_faces):
     views, pixels = sample_faces
-    scores = lite.score(lite.encode(pixels), list(VISIBLE))
+    features = lite.encode(pixels)
+    scores = lite.score(features, list(VISIBLE))
     ids = [v.id for v in views]
-    assert np.all(scores.score >= 0) and np.all(scores.score <= 1), "the score is a probability of coinciding labels"
+    # the lift, computed here in float64 from its parts: label match with the view over that with the reference
+    q = lite.question_labels(list(VISIBLE)).double().numpy()
+    prior, _ = reference_prior()
+    expected = (q @ features["probs"].double().numpy().T) / (q @ prior)[:, None]
+    np.testing.assert_allclose(scores.score, expected, rtol=1e-4)
     np.testing.assert_allclose(scores.probability, lite.calibration(scores.score), rtol=1e-6)
     for row, p, (question, faces) in zip(scores.score, scores.probability, VISIBLE.items()):
         best = int(np.argmax(row))
@@ -62,9 +69,13 @@ def test_visible_objects_rank_first(lite, sample_faces):
 def test_onnx_features_equal_eager_torch_on_real_views(lite, sample_faces):
     _, pixels = sample_faces
     assert isinstance(lite.vision, OnnxModel), "the CPU path runs ONNX Runtime"
+    assert lite.input_size == INPUT_SIZE == 320
+    assert lite.vision.session.get_inputs()[0].shape[2:] == [320, 320], "exported for lite's input size"
     got = lite.encode(pixels[:12])
+    x = lite.pixels(pixels[:12])
+    assert tuple(x.shape) == (12, 3, 320, 320)  # 256 px faces, enlarged
     with torch.inference_mode():
-        probs, pooled = torch_model("cpu")(lite.pixels(pixels[:12]))
+        probs, pooled = torch_model("cpu")(x)
     torch.testing.assert_close(got["probs"], probs, atol=2e-5, rtol=1e-4)
     torch.testing.assert_close(got["embedding"], pooled, atol=1e-4, rtol=1e-4)
     assert got["probs"].argmax(-1).tolist() == probs.argmax(-1).tolist()
@@ -132,7 +143,39 @@ def test_fingerprint_follows_weight_bytes_vocabulary_and_calibration(lite, tmp_p
     from omnieqa.models.calibration import Calibration
 
     assert load_model("lite", device="cpu", calibration=Calibration(1.0, 0.0, "log")).describe() != lite.describe()
+    assert load_model("lite", device="cpu", input_size=224).describe() != lite.describe()
+    prior, digest = reference_prior()
+    with monkeypatch.context() as mp:
+        mp.setattr(lite_module, "reference_prior", lambda: (prior, digest[::-1]))
+        assert load_model("lite", device="cpu").describe() != lite.describe()
     assert load_model("lite", device="cpu").describe() == lite.describe()
+
+
+def test_pixels_shrink_by_area_and_enlarge_bilinearly(lite):
+    rng = np.random.default_rng(1)
+    small, large = rng.integers(0, 256, (100, 100, 3), dtype=np.uint8), rng.integers(0, 256, (640, 640, 3), dtype=np.uint8)
+    x = lite.pixels([small, large]).numpy()
+    assert x.shape == (2, 3, 320, 320) and x.min() >= -127 / 128 and x.max() <= 1.0
+    # a 2x shrink by area is the mean of each 2x2 block; an enlargement keeps a flat image flat
+    blocks = large.reshape(320, 2, 320, 2, 3).astype(np.float64).mean(axis=(1, 3))
+    np.testing.assert_allclose(x[1].transpose(1, 2, 0), (blocks - 127) / 128, atol=0.5 / 128 + 1e-6)
+    flat = lite.pixels([np.full((64, 64, 3), 200, np.uint8)]).numpy()
+    np.testing.assert_allclose(flat, (200 - 127) / 128, atol=1e-6)
+
+
+def test_packaged_reference_is_what_the_reference_panoramas_give(lite):
+    """The shipped p_ref is reproducible: benchmarks/lite_reference.py's average over the reference set's faces."""
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parent.parent / "benchmarks" / "lite_reference.py"
+    spec = importlib.util.spec_from_file_location("lite_reference", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    computed, faces = module.reference_distribution(lite, module.IMAGES)
+    prior, _ = reference_prior()
+    assert faces == 12 and prior.sum() == pytest.approx(1.0, abs=1e-4)
+    np.testing.assert_allclose(prior, computed, rtol=1e-3, atol=1e-7)
 
 
 def test_lite_text_embedding_equals_sentence_transformers(lite):
@@ -189,7 +232,7 @@ def test_select_with_no_flags_finds_the_evidence_and_reuses_features(sample_epis
         raise AssertionError("select on an existing lite memory loaded the image model")
 
     monkeypatch.setattr(lite_module, "load_vision", no_image_model)
-    result = runner.invoke(app, ["select", str(sample_episode_dir), "Is there a bathtub?", "--model", "lite",
+    result = runner.invoke(app, ["select", str(sample_episode_dir), "Where is the washbasin?", "--model", "lite",
                                  "--method", "mmr", "--no-ingest", "--json", "--cache", cache])
     assert result.exit_code == 0, result.output
-    assert json.loads(result.stdout)["selected"][0]["view"] == "000004/right"
+    assert json.loads(result.stdout)["selected"][0]["view"] in VISIBLE["Where is the washbasin?"]
