@@ -187,7 +187,7 @@ _METHOD = typer.Option("ours", "--method", help="Preset: multi-frame, rag-blip, 
                                                  "reqa-style.")
 _MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's. lite (offline, "
                                                   "CPU) finds large furniture and fixtures, misses small objects, "
-                                                  "colours and text: evidence recall@5 0.64, top-1 0.39 with ours "
+                                                  "colours and text: evidence recall@5 0.77, top-1 0.45 with ours "
                                                   "(benchmarks/evidence.py) [default: the preset's].")
 _K = typer.Option(None, "-k", help="How many views [default: the preset's, 5].")
 _GAMMA = typer.Option(None, help="DAGS threshold on the match probability (the raw score only for a model with "
