@@ -237,7 +237,7 @@ def test_tables_equal_a_direct_computation(tmp_path):
     assert relaxed[3] == "4 (33.3%)" and relaxed[4] == pytest.approx(np.mean(hit))
     assert relaxed[5] == pytest.approx(np.mean(rest))
     s4 = summary["tables"]["table_s4"]
-    assert s4.rows[0][2:] == [0.0, 0.5, 0.0, 0.0, 1.0, 1.5]
+    assert s4.rows[0][2:] == [0.0, 0.5, 0.0, 0.0, 0.0, 1.0, 1.5]  # ingest ... refinement (none) ... answer, total
 
 
 @pytest.mark.parametrize("reply,mark", [

@@ -236,3 +236,17 @@ def test_select_with_no_flags_finds_the_evidence_and_reuses_features(sample_epis
                                  "--method", "mmr", "--no-ingest", "--json", "--cache", cache])
     assert result.exit_code == 0, result.output
     assert json.loads(result.stdout)["selected"][0]["view"] in VISIBLE["Where is the washbasin?"]
+
+
+def test_question_labels_are_kept_per_question(lite, monkeypatch):
+    """Refinement scores one question once per round: its label distribution is computed once, and the kept
+    rows are the ones a fresh computation gives."""
+    first = lite.question_labels(["Where is the sofa?", "Is there a bathtub?"])
+    texts = []
+    embed = lite.embed_text
+    monkeypatch.setattr(lite, "embed_text", lambda t: texts.extend(t) or embed(t))
+    again = lite.question_labels(["Is there a bathtub?", "Where is the stove?", "Where is the sofa?"])
+    assert texts == ["stove"]
+    assert torch.equal(again[0], first[1]) and torch.equal(again[2], first[0])
+    lite._question_labels.clear()
+    assert torch.allclose(lite.question_labels(["Where is the stove?"])[0], again[1])

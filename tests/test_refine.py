@@ -48,7 +48,7 @@ def test_search_finds_the_best_view(face, dyaw, dpitch, best_fov):
     target = _direction(start.spec.yaw_deg + dyaw, dpitch)
     score = _target_scorer(target, best_fov)
     rel, emb = score([start])
-    out = refine_views([start], rel, emb, score, RefineConfig(), tau=0.97)
+    out = refine_views([start], rel, emb, score, RefineConfig(fov_range=(60.0, 120.0)), tau=0.97)
     final = out.views[0].spec
     assert _angle(_direction(final.yaw_deg, final.pitch_deg), target) < 7.5  # within the finest step
     assert final.fov_deg == best_fov and out.views[0].frame == 3

@@ -11,11 +11,12 @@ import pytest
 from typer.testing import CliRunner
 
 from omnieqa.cli import app
-from omnieqa.config import PresetError, load_preset, preset_names
+from omnieqa.config import PresetError, RefineConfig, load_preset, preset_names
 from omnieqa.episode import load_episode
 from omnieqa.memory import ProjectionSettings, build_memory
 from omnieqa.models import load_model
 from omnieqa.selection import dags
+from omnieqa.projection import FACE_ANGLES
 from omnieqa.views import view_layout
 
 runner = CliRunner()
@@ -37,8 +38,9 @@ def test_json_schema_and_dags_agreement(base_args, sample_episode_dir, tiny_blip
     assert len(data["candidates"]) == 30 and [c["view"] for c in data["candidates"]][:2] == ["000000/front",
                                                                                           "000000/right"]
     for row in data["selected"] + data["candidates"]:
-        assert set(row) == {"view", "frame", "face", "score", "probability"}
+        assert set(row) == {"view", "frame", "face", "yaw_deg", "pitch_deg", "fov_deg", "score", "probability"}
         assert re.fullmatch(r"\d{6}/(front|right|back|left|top|bottom)", row["view"])
+        assert (row["yaw_deg"], row["pitch_deg"], row["fov_deg"]) == (*FACE_ANGLES[row["face"]], 90.0)
         assert 0.0 <= row["probability"] <= 1.0
     episode = load_episode(sample_episode_dir)
     model = load_model(f"blip2:{tiny_blip2}", device="cpu")
@@ -102,7 +104,7 @@ def test_no_ingest_lists_existing_memories(base_args, tmp_path):
 
 
 def test_presets_build_and_override():
-    assert preset_names() == ["mmr", "multi-frame", "ours", "rag-blip", "rag-blip-cube", "reqa-style"]
+    assert preset_names() == ["mmr", "multi-frame", "ours", "ours-refine", "rag-blip", "rag-blip-cube", "reqa-style"]
     ours = load_preset("ours")
     assert (ours.candidates, ours.selector.name, ours.selector.gamma, ours.selector.tau, ours.k) == \
         ("cube", "dags", 0.1, 0.97, 5)
@@ -113,6 +115,15 @@ def test_presets_build_and_override():
     assert (changed.model, changed.k, changed.selector.gamma, changed.selector.tau) == ("lite", 3, 0.02, 0.97)
     with pytest.raises(PresetError, match="k"):
         ours.override(k=0)
+    refine = load_preset("ours-refine")
+    assert refine.refine == RefineConfig() and refine.model_dump(exclude={"name", "description", "refine"}) == \
+        ours.model_dump(exclude={"name", "description", "refine"})  # the paper's method, then refined
+    assert ours.override(refine=True).refine == RefineConfig() and refine.override(refine=False).refine is None
+    assert ours.override(candidates="ring:4").candidates == "cube"  # the same views: the same memory
+    with pytest.raises(PresetError, match="ring:N"):
+        ours.override(candidates="ring:x")
+    with pytest.raises(PresetError, match="steps"):
+        ours.override(refine={"steps": [30, -1]})
 
 
 def test_multi_frame_needs_no_model(sample_episode_dir, tmp_path):

@@ -47,7 +47,9 @@ class RefineConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     steps: tuple[float, ...] = Field((30.0, 15.0, 7.5), min_length=1, description="step sizes in degrees, "
                                      "coarse to fine")
-    fov_range: tuple[float, float] = Field((60.0, 120.0), description="smallest and largest fov, degrees")
+    fov_range: tuple[float, float] = Field((90.0, 120.0), description="smallest and largest fov, degrees (by "
+                                           "default never narrower than a cube face, so a refined view keeps a "
+                                           "face's context)")
     min_gain: float = Field(0.0, ge=0.0, description="a move must raise the match probability by more than this")
 
     @field_validator("steps")

@@ -327,8 +327,9 @@ def existing_memories(episode: Episode, cache_dir: str | Path | None = None) -> 
 
 def _describe(settings: dict) -> str:
     projection = settings.get("projection", {})
-    where = (f"{projection.get('candidates')} views of {projection.get('face_size')}px "
-             f"{projection.get('interpolation')}" if projection.get("candidates") != "frames" else "whole frames")
+    size = f"{projection.get('face_size')}px {projection.get('interpolation')}"
+    where = {"frames": "whole frames", "cube": f"{size} faces"}.get(projection.get("candidates"),
+                                                                    f"{projection.get('candidates')} views of {size}")
     model = settings.get("description", {})
     return (f"{settings.get('model')} ({where}, keep {settings.get('keep')}, "
             f"{model.get('dtype')} on {model.get('device')})")

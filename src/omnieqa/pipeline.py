@@ -240,27 +240,25 @@ class Pipeline:
     def _refine(self, memory: EpisodeMemory, result: SelectionResult, embeddings: np.ndarray) -> RefinedViews:
         """`omnieqa.refine` of the result's chosen views; probes that are candidates reuse their scores."""
         index = {v: i for i, v in enumerate(result.views)}
-        known: dict[CandidateView, tuple] = {}
         on = self.config.selector.threshold_on
+        # view -> (raw score, probability or None, relevance, embedding)
+        known = {v: (result.score[i], None if result.probability is None else result.probability[i],
+                     result.relevance[i], embeddings[i]) for v, i in index.items()}
 
         def score(probes: Sequence[CandidateView]) -> tuple[np.ndarray, np.ndarray]:
-            outside = [v for v in dict.fromkeys(probes) if v not in index and v not in known]
-            if outside:
-                features = memory.view_features(outside)
+            new = [v for v in dict.fromkeys(probes) if v not in known]
+            if new:
+                features = memory.view_features(new)
                 fresh = memory.model.score(memory.model.prepare(features), [result.question])
-                for j, (view, emb) in enumerate(zip(outside, memory.model.embed(features))):
+                for j, (view, emb) in enumerate(zip(new, memory.model.embed(features))):
                     known[view] = (fresh.score[0, j], None if fresh.probability is None else fresh.probability[0, j],
                                    fresh.relevance(on)[0, j], emb)
-            rows = [known[v] if v in known else (result.score[index[v]], None if result.probability is None else
-                                                 result.probability[index[v]], result.relevance[index[v]],
-                                                 embeddings[index[v]]) for v in probes]
-            return np.array([r[2] for r in rows]), np.stack([r[3] for r in rows])
+            return np.array([known[v][2] for v in probes]), np.stack([known[v][3] for v in probes])
 
         chosen = list(result.selection.indices)
         refined = refine_views(result.chosen, result.relevance[chosen], embeddings[chosen], score,
                                self.config.refine, self.config.selector.tau)
-        final = [known.get(v) or (result.score[index[v]], None if result.probability is None else
-                                  result.probability[index[v]]) for v in refined.views]
+        final = [known[v] for v in refined.views]
         return RefinedViews(refined.views, np.array([f[0] for f in final]),
                             None if result.probability is None else np.array([f[1] for f in final]),
                             refined.moves, refined.probed)

@@ -144,6 +144,7 @@ class LiteRelevance:
 
         self.device = pick_device(device)
         self.tau = tau
+        self._question_labels: dict[str, torch.Tensor] = {}
         self.backend = backend
         self.input_size = input_size
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
@@ -207,11 +208,18 @@ class LiteRelevance:
 
     def question_labels(self, questions: Sequence[str]) -> torch.Tensor:
         """(Q, 1000) MiniLM's zero-shot label distribution of each question's content words, each class matched
-        by its best name."""
-        sim = self.embed_text([content_words(x) for x in questions]) @ self.name_embeddings.T  # (Q, names)
-        best = torch.full((sim.shape[0], int(self.owner.max()) + 1), -1.0)
-        best.scatter_reduce_(1, torch.from_numpy(self.owner).expand(sim.shape[0], -1), sim, "amax")
-        return torch.softmax(best / self.tau, dim=-1)
+        by its best name. Kept per question text (the latest 256), since one question is scored many times
+        (refinement scores it once per round)."""
+        todo = [x for x in dict.fromkeys(questions) if x not in self._question_labels]
+        if todo:
+            sim = self.embed_text([content_words(x) for x in todo]) @ self.name_embeddings.T  # (Q, names)
+            best = torch.full((sim.shape[0], int(self.owner.max()) + 1), -1.0)
+            best.scatter_reduce_(1, torch.from_numpy(self.owner).expand(sim.shape[0], -1), sim, "amax")
+            for x, labels in zip(todo, torch.softmax(best / self.tau, dim=-1)):
+                self._question_labels[x] = labels
+            while len(self._question_labels) > 256:
+                self._question_labels.pop(next(iter(self._question_labels)))
+        return torch.stack([self._question_labels[x] for x in questions])
 
     def score(self, features: Features, questions: Sequence[str]) -> Scores:
         """`RelevanceModel.score`: the lift of the module docstring, (Q, N), and its calibrated probability."""

@@ -1,0 +1,183 @@
+"""Do the views follow the question? Six fixed faces against ring:8 and refinement, on evidence that straddles seams.
+
+    python benchmarks/adaptive.py                       # lite and the tiny BLIP-2, 3 seam episodes, all three parts
+    python benchmarks/adaptive.py --models lite --episodes 5 --keep runs/seam_episodes
+
+1. Whole objects: seam-room episodes (`omnieqa.render.seams`, rendered with the project's own renderer): real
+   object crops from the sample panoramas (a bed, a sofa, a bathtub, ...) placed across cube-face seams at known
+   directions, one question per object ("Where is the bed in the blue room?"). Each episode has two rooms of four
+   objects, eight kinds, so every object is the only one of its kind in its episode (as OpenEQA's questions are
+   mostly about one object; with repeated kinds the question would hinge on the room's colour, which no
+   offline model reads). Metric: the share of questions for
+   which some selected view of the object's frame contains the whole object (its four corners, so the whole
+   quad: `SeamQuestion.contained_by`); and how much of it the best selected view shows (mean visible share).
+2. Evidence recall on the labelled real panoramas of `benchmarks/evidence.py` (56 questions, six panoramas):
+   a view hits when it shows at least half of an evidence face (the labels are per face; a face is all of
+   itself), recall@1 and @5.
+3. Cost per question, same model, same episode, warm memory (built, and for refinement its probed views already
+   encoded by an earlier pass over the same questions): scoring + selection + refinement, median over the seam
+   questions, `ours-refine` (and ring:8) against `ours`, on an episode of OpenEQA's size (170 frames: the seam
+   rooms over and over, so the content-addressed memory encodes only the distinct ones; 1020 cube faces to score)
+   and on a seam episode itself (two frames, where the ~150 views refinement probes outnumber the 12 candidates).
+   The cold refinement (first pass on that episode, probes encoded) is printed beside it.
+
+Methods: `ours` (cube, the paper's), `ours:candidates=ring:8`, `ours-refine` (cube then refined), each with the
+model replaced and no other flag. The tiny BLIP-2 is randomly initialised: its rows show the mechanics and the
+cost, not quality.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import evidence  # noqa: E402  (the labelled set and its recall)
+
+METHODS = {"cube": "ours", "ring:8": "ours:candidates=ring:8", "refine": "ours-refine"}
+
+
+def faces_shown(view) -> list[str]:
+    """The cube face ids ("000003/right") of which a view shows at least half (the labels are per face); a whole
+    frame is its own id."""
+    from omnieqa.projection import FACE_ANGLES, FACES, visible_fraction
+    from omnieqa.projection.geometry import camera_rotation
+
+    if view.face is None or view.face in FACES:
+        return [view.id]
+    square = np.array([[-1, 1, 1], [1, 1, 1], [1, -1, 1], [-1, -1, 1]], np.float64)
+    return [f"{view.frame:06d}/{f}" for f in FACES
+            if visible_fraction(square @ camera_rotation(*FACE_ANGLES[f]).T, *view.spec.angles) >= 0.5 - 1e-6]
+
+
+def evidence_recall(results, questions, k: int) -> float:
+    """Share of questions whose first k selected views show at least half of an evidence face."""
+    return float(np.mean([any(e in q.evidence for v in r.selected[:k] for e in faces_shown(v))
+                          for r, q in zip(results, questions)]))
+
+
+def whole_object(results, questions) -> tuple[float, float]:
+    """(share of questions with a selected view of the object's frame containing it whole, mean over questions
+    of the largest visible share of the object in one selected view)."""
+    whole, shown = [], []
+    for result, q in zip(results, questions):
+        views = [v for v in result.selected if v.frame == q.frame and v.face is not None]
+        whole.append(any(q.contained_by(*v.spec.angles) for v in views))
+        shown.append(max([q.seen_fraction(*v.spec.angles) for v in views], default=0.0))
+    return float(np.mean(whole)), float(np.mean(shown))
+
+
+def pipelines(spec: str, model, cache: Path) -> dict:
+    from omnieqa.evaluation.runs import parse_method
+    from omnieqa.pipeline import MemoryPool, Pipeline
+
+    pool = MemoryPool(4)
+    out = {}
+    for name, method in METHODS.items():
+        config = parse_method(method).override(model=spec, name=name)
+        out[name] = Pipeline(config, model=model, cache_dir=cache, show_progress=False, memories=pool)
+    return out
+
+
+def per_question_seconds(pipeline, episode, questions) -> float:
+    """Median over questions of the question-dependent seconds (scoring, selection, refinement), one at a time."""
+    times = []
+    for q in questions:
+        result = pipeline.select(episode, q)
+        times.append(sum(result.seconds.get(k, 0.0) for k in ("scoring", "selection", "refinement")))
+    return statistics.median(times)
+
+
+def warm_seconds(spec: str, device: str, cache: Path, name: str, episode, questions) -> float:
+    """`per_question_seconds` with a freshly loaded model over a warm memory: the memory and the views earlier
+    passes probed are on disk, but no question has been seen by this model (lite keeps a question's labels)."""
+    from omnieqa.models import load_model
+
+    return per_question_seconds(pipelines(spec, load_model(spec, device=device), cache)[name], episode, questions)
+
+
+def long_episode(episodes, folder: Path, n: int = 170):
+    """An n-frame episode cycling through the frames of `episodes` (symbolic links named in time order)."""
+    from omnieqa.episode import load_episode
+
+    frames = [f.path for e in episodes for f in e.frames]
+    folder.mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        frame = frames[i % len(frames)]
+        link = folder / f"{i:05d}{frame.suffix}"
+        if not link.exists():
+            link.symlink_to(frame.resolve())
+    return load_episode(folder)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--models", nargs="+", default=["lite", "tiny-blip2"],
+                        help="relevance model specs; tiny-blip2 is a randomly initialised BLIP-2 made here")
+    parser.add_argument("--episodes", type=int, default=3, help="seam episodes (two rooms of four objects each)")
+    parser.add_argument("--width", type=int, default=1024, help="seam frames' width in px")
+    parser.add_argument("--device", default="cpu", help="where the models run (cuda for a real BLIP-2)")
+    parser.add_argument("--keep", type=Path, default=None, help="render the seam episodes here and keep them")
+    args = parser.parse_args(argv)
+
+    from omnieqa.episode import load_episode
+    from omnieqa.models import load_model
+    from omnieqa.render.seams import seam_episode
+    from omnieqa.testing import make_tiny_blip2
+
+    tmp = tempfile.TemporaryDirectory()
+    root = Path(tmp.name)
+    seam_root = args.keep or root / "seams"
+    seam_sets = []
+    for seed in range(args.episodes):
+        questions = seam_episode(seam_root / f"seed{seed}", n_frames=2, seed=seed, width=args.width)
+        seam_sets.append((load_episode(seam_root / f"seed{seed}"), questions))
+    n_questions = sum(len(qs) for _, qs in seam_sets)
+    frames, labelled = evidence.load_set()
+    real = load_episode(evidence.episode_folder(frames, root / "evidence"))
+    seams, seam_questions = seam_sets[0]
+    print(f"seam rooms: {args.episodes} episodes of 2 frames of {seams.size[0]}x{seams.size[1]}, {n_questions} objects "
+          f"across seams; evidence set: {len(labelled)} questions over {len(real)} panoramas; K=5")
+    long = long_episode([e for e, _ in seam_sets], root / "long")
+    header = (f"{'model':<11} {'method':<8} {'whole':>6} {'shown':>6} {'r@1':>5} {'r@5':>5} "
+              f"{'s/q 170fr':>10} {'x ours':>7} {'s/q seam':>9} {'x ours':>7} {'cold s':>7}")
+    print(header)
+    for spec in args.models:
+        if spec == "tiny-blip2":
+            spec = f"blip2:{make_tiny_blip2(root / 'tiny_blip2')}"
+            label = "tiny BLIP-2"
+        else:
+            label = spec
+        model = load_model(spec, device=args.device)
+        cache = root / f"cache-{label.replace(' ', '_')}"
+        runs = pipelines(spec, model, cache)
+        texts = [q.question for q in seam_questions]
+        base = {}
+        for name, pipeline in runs.items():
+            cold = per_question_seconds(pipeline, seams, texts)  # builds the memory and encodes the probes
+            cost = {}
+            for where, episode in (("long", long), ("seam", seams)):
+                per_question_seconds(pipeline, episode, texts)  # this episode's memory and probes, on disk
+                cost[where] = warm_seconds(spec, args.device, cache, name, episode, texts)
+            base = cost if name == "cube" else base
+            results = [r for ep, qs in seam_sets for r in pipeline.select_many(ep, [q.question for q in qs])]
+            whole, shown = whole_object(results, [q for _, qs in seam_sets for q in qs])
+            picked = pipeline.select_many(real, [q.question for q in labelled])
+            print(f"{label:<11} {name:<8} {whole:>6.2f} {shown:>6.2f} {evidence_recall(picked, labelled, 1):>5.2f} "
+                  f"{evidence_recall(picked, labelled, 5):>5.2f} {cost['long']:>10.4f} "
+                  f"{cost['long'] / base['long']:>7.2f} {cost['seam']:>9.4f} {cost['seam'] / base['seam']:>7.2f} "
+                  f"{cold:>7.3f}", flush=True)
+    print("whole: share of questions with a selected view holding the whole object; shown: mean largest share of "
+          "the object in one view;\nr@1/r@5: evidence recall on the labelled real panoramas; s/q: seconds per "
+          "question, warm memory, median (scoring + selection + refinement), on the 170-frame episode and on the "
+          "seam episode; cold: first pass on the seam episode")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
