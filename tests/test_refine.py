@@ -48,7 +48,7 @@ def test_search_finds_the_best_view(face, dyaw, dpitch, best_fov):
     target = _direction(start.spec.yaw_deg + dyaw, dpitch)
     score = _target_scorer(target, best_fov)
     rel, emb = score([start])
-    out = refine_views([start], rel, emb, score, RefineConfig(fov_range=(60.0, 120.0)), tau=0.97)
+    out = refine_views([start], rel, emb, score, RefineConfig(fov_range=(60.0, 120.0), frame_fov=None), tau=0.97)
     final = out.views[0].spec
     assert _angle(_direction(final.yaw_deg, final.pitch_deg), target) < 7.5  # within the finest step
     assert final.fov_deg == best_fov and out.views[0].frame == 3
@@ -60,22 +60,26 @@ def test_search_finds_the_best_view(face, dyaw, dpitch, best_fov):
                 min_size=2, max_size=5, unique=True), st.floats(-180, 180), st.floats(-60, 60),
        st.floats(0.8, 0.999))
 def test_refinement_keeps_diversity_and_never_loses(views, yaw, pitch, tau):
-    """Every view is pulled towards one target: each gains or stays, and none ends more similar to another than
-    tau allows (or than it started, for a pair that began above it)."""
+    """Every view is pulled towards one target: the search never loses relevance, framing widens every view it
+    can, and none ends more similar to another than tau allows (or than it started, for a pair that began above
+    it)."""
     start = [CandidateView(f, face) for f, face in views]
     score = _target_scorer(_direction(yaw, pitch))
     rel, emb = score(start)
-    out = refine_views(start, rel, emb, score, RefineConfig(), tau=tau)
-    assert np.all(out.relevance >= rel)
+    searched = refine_views(start, rel, emb, score, RefineConfig(frame_fov=None), tau=tau)
+    assert np.all(searched.relevance >= rel)
+    out = refine_views(start, rel, emb, score, RefineConfig(frame_fov=110.0), tau=tau)
+    assert [v.spec.yaw_deg for v in out.views] == [v.spec.yaw_deg for v in searched.views]
+    # the scorer's embedding ignores the fov, so framing never changes similarity: every view is widened
+    assert all(v.spec.fov_deg == max(110.0, s.spec.fov_deg) for v, s in zip(out.views, searched.views))
     sims = out.embeddings @ out.embeddings.T
     before = emb @ emb.T
     for i in range(len(start)):
         others = [j for j in range(len(start)) if j != i]
         assert max(sims[i, j] for j in others) < tau or max(sims[i, j] for j in others) <= \
             max(max(before[i, j] for j in others), max(sims[i, j] for j in others)) + 1e-9
-    # the pull is real: together the views end nearer the target than they began
-    assert out.relevance.sum() >= rel.sum()
     assert np.allclose(out.embeddings, score(list(out.views))[1])
+    assert np.allclose(out.relevance, score(list(out.views))[0])
 
 
 def test_moves():
@@ -100,8 +104,7 @@ def test_pipeline_refines_with_stored_views(lite_pipeline, sample_episode_dir, m
     chosen, refined = result.chosen, result.refined
     assert refined is not None and len(refined.views) == 5 and result.selected == list(refined.views)
     assert refined.moves >= 1 and all(v.frame == c.frame for v, c in zip(refined.views, chosen))
-    picked = list(result.selection.indices)
-    assert np.all(refined.probability >= result.probability[picked] - 1e-7)
+    assert all(v.spec.fov_deg == 120.0 for v in refined.views)  # framed
     # each refined view's stored probability is its pixels' probability, computed here from scratch
     model = pipeline.model
     memory = pipeline.memory(episode)

@@ -42,7 +42,7 @@ class RefineConfig(BaseModel):
     """Question-conditioned refinement of the selected views (`omnieqa.refine`): each view's direction and field
     of view are searched around where it looks, coarse to fine. At every step size s of `steps` the view is turned
     by -s, 0 or +s in yaw and pitch or its fov changed by +-s (kept in `fov_range`); the best move by match
-    probability is taken when it gains more than `min_gain`."""
+    probability is taken when it gains more than `min_gain`. Then each view is widened to `frame_fov`."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     steps: tuple[float, ...] = Field((30.0, 15.0, 7.5), min_length=1, description="step sizes in degrees, "
@@ -51,6 +51,8 @@ class RefineConfig(BaseModel):
                                            "default never narrower than a cube face, so a refined view keeps a "
                                            "face's context)")
     min_gain: float = Field(0.0, ge=0.0, description="a move must raise the match probability by more than this")
+    frame_fov: float | None = Field(120.0, description="after the search, widen each view to this fov, degrees "
+                                    "(None: keep the searched fov)")
 
     @field_validator("steps")
     @classmethod
@@ -58,6 +60,13 @@ class RefineConfig(BaseModel):
         if any(s <= 0 for s in steps):
             raise ValueError(f"refinement steps must be positive degrees, got {list(steps)}")
         return steps
+
+    @field_validator("frame_fov")
+    @classmethod
+    def _frame_fov(cls, fov):
+        if fov is not None and not 1.0 <= fov <= 179.0:
+            raise ValueError(f"frame_fov must be in [1, 179] degrees or null, got {fov}")
+        return fov
 
     @field_validator("fov_range")
     @classmethod

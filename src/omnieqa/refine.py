@@ -6,9 +6,13 @@ looks, coarse to fine: at every step size s (`RefineConfig.steps`, degrees) the 
 +s in yaw and in pitch (8 turns), then its fov narrowed or widened by s (within `fov_range`). Each round's moved
 views of all K are encoded in one batch (kept in the memory's view store, so a view is encoded once per memory)
 and scored against the question, and each view takes its best move when that raises its match probability by
-more than `min_gain`. A move is taken only if it keeps DAGS's diversity constraint among the refined views: the
-moved view's cosine similarity to every other chosen view stays below tau, or at least no higher than it was (a
-relaxed DAGS selection may start above tau). Whole perspective frames cannot turn, and are kept as they are.
+more than `min_gain`. Then each view is framed: widened to `frame_fov` (120 degrees by default) where it looks,
+whatever that does to its probability, because the probability of a tight view is no guide to whether the
+evidence is whole in it (on the seam rooms of `benchmarks/adaptive.py` with lite, framing took the share of
+questions with an object whole in a selected view from 0.42 to 0.79). A move, framing included, is taken only if
+it keeps DAGS's diversity constraint among the refined views: the moved view's cosine similarity to every other
+chosen view stays below tau, or at least no higher than it was (a relaxed DAGS selection may start above tau).
+Whole perspective frames cannot turn, and are kept as they are.
 """
 
 from __future__ import annotations
@@ -63,39 +67,48 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
     relevance = np.asarray(relevance, np.float64).copy()
     embeddings = np.asarray(embeddings, np.float64).copy()
     moves = probed = 0
+
+    def round_(moved, gain: float | None) -> int:
+        """Probe every view's `moved` views in one batch; each view takes its best admissible one. Returns the
+        number of views probed."""
+        nonlocal moves
+        probes = {i: [CandidateView.looking(v.frame, s) for s in moved(v.spec)]
+                  for i, v in enumerate(views) if v.face is not None}
+        flat = [p for i in probes for p in probes[i]]
+        if not flat:
+            return 0
+        probe_relevance, probe_embeddings = score(flat)
+        probe_embeddings = np.asarray(probe_embeddings, np.float64)
+        start = 0
+        for i, candidates in probes.items():
+            rows = range(start, start + len(candidates))
+            start += len(candidates)
+            best = _best_move(i, rows, relevance, embeddings, probe_relevance, probe_embeddings, gain, tau)
+            if best is not None:
+                views[i] = candidates[best - rows.start]
+                relevance[i] = probe_relevance[best]
+                embeddings[i] = probe_embeddings[best]
+                moves += 1
+        return len(flat)
+
     for step in config.steps:
-        for moved in (lambda v: turns(v, step), lambda v: zooms(v, step, config.fov_range)):
-            probes = {i: [CandidateView.looking(v.frame, s) for s in moved(v.spec)]
-                      for i, v in enumerate(views) if v.face is not None}
-            flat = [p for i in probes for p in probes[i]]
-            if not flat:
-                continue
-            probe_relevance, probe_embeddings = score(flat)
-            probe_embeddings = np.asarray(probe_embeddings, np.float64)
-            probed += len(flat)
-            start = 0
-            for i, candidates in probes.items():
-                rows = range(start, start + len(candidates))
-                start += len(candidates)
-                best = _best_move(i, rows, relevance, embeddings, probe_relevance, probe_embeddings,
-                                  config.min_gain, tau)
-                if best is not None:
-                    views[i] = candidates[best - rows.start]
-                    relevance[i] = probe_relevance[best]
-                    embeddings[i] = probe_embeddings[best]
-                    moves += 1
+        probed += round_(lambda v: turns(v, step), config.min_gain)
+        probed += round_(lambda v: zooms(v, step, config.fov_range), config.min_gain)
+    if config.frame_fov is not None:
+        probed += round_(lambda v: [ViewSpec(v.yaw_deg, v.pitch_deg, config.frame_fov)]
+                         if v.fov_deg < config.frame_fov else [], None)
     return Refinement(tuple(views), relevance, embeddings, moves, probed)
 
 
 def _best_move(i: int, rows: range, relevance: np.ndarray, embeddings: np.ndarray, probe_relevance: np.ndarray,
-               probe_embeddings: np.ndarray, min_gain: float, tau: float) -> int | None:
-    """The probe row that view i moves to: the most relevant that gains more than min_gain and keeps the
-    diversity constraint against the other views (as they stand now), or None."""
+               probe_embeddings: np.ndarray, min_gain: float | None, tau: float) -> int | None:
+    """The probe row that view i moves to: the most relevant that gains more than min_gain (any, for None) and
+    keeps the diversity constraint against the other views (as they stand now), or None."""
     others = np.delete(embeddings, i, axis=0)
     current_sim = float(np.max(others @ embeddings[i])) if len(others) else -np.inf
     best = None
     for row in rows:
-        if probe_relevance[row] <= relevance[i] + min_gain:
+        if min_gain is not None and probe_relevance[row] <= relevance[i] + min_gain:
             continue
         sim = float(np.max(others @ probe_embeddings[row])) if len(others) else -np.inf
         if (sim < tau or sim <= current_sim) and (best is None or probe_relevance[row] > probe_relevance[best]):
