@@ -125,7 +125,9 @@ def ingest(
     folders = list(episodes or []) + (find_episodes(episodes_root) if episodes_root else [])
     if not folders:
         raise typer.BadParameter("give at least one EPISODE folder or --episodes-root")
-    check_ingest([load_episode(f) for f in folders], out, face_size, interpolation, keep, device, model, cache)
+    # with Ray, --device is the actors' device: the cluster's, checked there
+    check_ingest([load_episode(f) for f in folders], out, face_size, interpolation, keep,
+                 None if engine == "ray" else device, model, cache)
     relevance = runner = None
     if model is not None:
         from .engines import default_batch_frames
@@ -135,8 +137,9 @@ def ingest(
             from .engines.ray_engine import RayEngine, connect
 
             connect(ray_address)  # an unreachable cluster fails here, before any model loads
-            runner = RayEngine(model, device, default_batch_frames(device), actors, ray_address)
-            relevance = load_model(model, device="cpu")  # the driver only plans: the memory keys
+            runner = RayEngine(model, device, actors=actors, address=ray_address)
+            runner.batch_frames = default_batch_frames(runner.resolve_device())
+            relevance = runner.describe_model()  # loaded on the cluster, on the actors' device: the memory keys
         else:
             from .engines.local import LocalEngine
 
@@ -402,14 +405,15 @@ def eval_run(
     _ray_options(engine, ray_address, actors)
     qs = load_questions(source, subset, questions)[:limit]
     k_values, share = _int_list(ks), _shard(shard)
-    check_run(qs, method, k_values, setting, frames_root, out, share, cache, device, keep,  # before any model loads
-              interpolation)
+    check_run(qs, method, k_values, setting, frames_root, out, share, cache,  # before any model loads
+              None if engine == "ray" else device, keep, interpolation)
     runner = None
     if engine == "ray":
         from .engines.ray_engine import RayEngine, connect
 
         connect(ray_address)  # an unreachable cluster fails here, before any model loads
         runner = RayEngine(device=device, actors=actors, address=ray_address)
+        runner.resolve_device()  # the actors' device, which the cluster must have
     vlm = load_answerer(answerer, base_url=base_url, device=device)
     summary = run_evaluation(qs, method, k_values, setting, frames_root, vlm, out, share, strict,
                              cache, device, show_progress=not quiet and sys.stderr.isatty(), keep=keep,

@@ -20,6 +20,9 @@ class FileError(OmniEQAError, ValueError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
 
+    def __reduce__(self):  # rebuilt from its fields where it is unpickled (a Ray task's error on the driver)
+        return type(self), (self.path, self.problem)
+
 
 class ImageError(FileError):
     """An image file that cannot be used; the message names the file and the problem."""
@@ -44,9 +47,12 @@ class MissingPackageError(OmniEQAError, ImportError):
     """A package that a requested feature needs is not installed; the message says how to install it."""
 
     def __init__(self, package: str, needed_for: str):
-        self.package = package
+        self.package, self.needed_for = package, needed_for
         super().__init__(f"{needed_for} needs the {package!r} package, which is not installed: "
                          f"pip install {package}")
+
+    def __reduce__(self):
+        return type(self), (self.package, self.needed_for)
 
     @classmethod
     def from_import_error(cls, exc: ImportError, needed_for: str) -> "MissingPackageError | None":

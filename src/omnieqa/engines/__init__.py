@@ -28,6 +28,8 @@ class EngineError(OmniEQAError):
 
 
 class Engine(Protocol):
+    local_device: bool  # whether a run's `device` is this machine's (else the engine checks it where it runs)
+
     def encode(self, plans: Sequence[FramePlan], show_progress: bool = False) -> EncodeReport:
         """Encode and store every frame the plans list as missing."""
 

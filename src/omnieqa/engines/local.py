@@ -36,6 +36,7 @@ class LocalEngine:
     workers: int = 0        # 0: default_workers()
     prefetch: int = 2       # chunks decoded ahead of the model
     projection: str = "auto"
+    local_device = True
 
     def encode(self, plans: Sequence[FramePlan], show_progress: bool = False) -> EncodeReport:
         """Encode and store every frame the plans list as missing; returns what was done."""

@@ -3,25 +3,35 @@
 Ingest is a Ray Data pipeline over the chunks of `work.plan_chunks`: read tasks decode (and on CPU actors project)
 each chunk, and an actor pool, each actor holding the model once (`num_gpus=1` per actor on GPU nodes, a fraction
 of a CPU otherwise), encodes it and writes its frames straight into the content-addressed memory; its atomic
-per-frame files make concurrent and repeated writers safe. Evaluation sends each episode group to one of a pool of
-actors holding the relevance models; the driver gets the selections (and the selected views' pixels) back in
-order, answers and appends. Actors that die are restarted and their work rerun (Ray Data's actor pools restart
+per-frame files make concurrent and repeated writers safe. A memory's key depends on the device that encodes
+(the model's description names it), so the driver plans with `RayEngine.describe_model()`, the model as one task
+on the cluster loads it on the actors' device; each actor checks that its own key is the plan's.
+
+Evaluation sends each episode group to one of a pool of actors holding the relevance models; the driver gets the
+selections (and the selected views' pixels) back in order, answers and appends. Actors that die are restarted and their work rerun (Ray Data's actor pools restart
 without bound, the evaluation actors `RESTARTS` times); since a rerun writes the same bytes to the same files and
-the driver alone writes predictions, nothing is lost or duplicated.
+the driver alone writes predictions, nothing is lost or duplicated. The project's own errors raised in a task or
+actor (a corrupt frame, a missing checkpoint) reach the caller as themselves, without Ray's wrapping.
 """
 
 from __future__ import annotations
 
+import copy
+import logging
 import os
 import socket
 import sys
 import time
 from collections import defaultdict, deque
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Iterable, Iterator, Sequence
 
+from ..errors import OmniEQAError, ParameterError
+from ..progress import progress_bar
 from . import EngineError
-from .work import Chunk, EncodeReport, FramePlan, device_projection, encode_chunk, plan_chunks, prepare
+from .work import (Chunk, EncodeReport, FramePlan, device_projection, encode_chunk, plan_chunks, prepare,
+                   write_chunk)
 
 RESTARTS = 3  # an actor that keeps dying (out of memory, a bad GPU) fails the run after this many restarts
 
@@ -75,6 +85,89 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> None:
         raise EngineError(f"--ray-address {address}: {str(exc).splitlines()[0]}") from None
 
 
+def quiet_ray_data() -> None:
+    """Keep Ray Data's INFO lines (execution plans, timings), its notices about its own progress bars and its
+    reports of our users' errors off the terminal: our bar (`omnieqa.progress`) shows the run, such an error
+    reaches the caller as itself (its map tasks raise the original exception: see `user_error`), and Ray Data's
+    other warnings and errors still print; its full logs stay in the session's log folder."""
+    import ray.data
+
+    context = ray.data.DataContext.get_current()
+    context.enable_progress_bars = False
+    context.raise_original_map_exception = True
+    for handler in logging.getLogger("ray.data").handlers:
+        if handler.name == "console" and not any(isinstance(f, _RayDataConsole) for f in handler.filters):
+            handler.setLevel(logging.WARNING)
+            handler.addFilter(_RayDataConsole())
+
+
+class _RayDataConsole(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.name.startswith("ray.data._internal.progress"):  # "progress bars disabled": ours show
+            return False
+        # Ray Data logs the exception it is about to raise (from inside its handler, so sys.exc_info has it)
+        error = record.exc_info[1] if record.exc_info else sys.exc_info()[1]
+        return error is None or user_error(error) is None
+
+
+def user_error(exc: BaseException) -> OmniEQAError | None:
+    """The project's own error (bad input: a corrupt frame, a missing checkpoint) that a Ray task or actor raised,
+    found through Ray's wrappers (RayTaskError's cause, Ray Data's UserCodeException, an actor's creation error);
+    None when the cause is anything else (a bug, a lost node), which then keeps Ray's traceback."""
+    seen: set[int] = set()
+    todo: list[BaseException | None] = [exc]
+    while todo:
+        error = todo.pop()
+        if error is None or id(error) in seen:
+            continue
+        seen.add(id(error))
+        wrapper = type(error).__module__.startswith("ray.")  # RayTaskError's dual class is also the cause's type
+        if isinstance(error, OmniEQAError) and not wrapper:
+            return error
+        todo += [error.__context__, error.__cause__, getattr(error, "cause", None),
+                 getattr(error, "creation_task_error", None)]
+    return None
+
+
+@contextmanager
+def _user_errors():
+    try:
+        yield
+    except Exception as exc:
+        cause = user_error(exc)
+        if cause is None:
+            raise
+        raise cause from None
+
+
+@dataclass(frozen=True)
+class ModelCard:
+    """A model loaded on the cluster, as the driver plans with it: its spec, description and feature names (what
+    `memory.build_memory(..., encode=False)` reads of a `RelevanceModel`), no weights. It cannot encode."""
+
+    spec: str
+    description: dict
+    feature_keys: tuple[str, ...]
+    state_keys: tuple[str, ...]
+    embedding_key: str
+    has_probability: bool
+
+    @classmethod
+    def of(cls, model) -> "ModelCard":
+        return cls(model.spec, model.describe(), tuple(model.feature_keys), tuple(model.state_keys),
+                   model.embedding_key, model.has_probability)
+
+    def describe(self) -> dict:
+        return copy.deepcopy(self.description)
+
+
+def _card(spec: str, device: str) -> ModelCard:
+    """A task: the model loaded as an encoder actor loads it, described."""
+    from ..models import load_model
+
+    return ModelCard.of(load_model(spec, device=device))
+
+
 @dataclass(frozen=True)
 class _ChunkJob:
     """What a read task and an encoder actor need of a chunk (plain data, sent to the cluster)."""
@@ -98,27 +191,49 @@ def _read_task(jobs: Sequence[_ChunkJob], on_device: bool):
     return read
 
 
+def check_plans(model, plans: Sequence[FramePlan]) -> None:
+    """Refuse to write features of `model` into memories planned for another (other weights, dtype or device:
+    their keys differ), rather than store them under a wrong key."""
+    from ..memory import settings_key
+
+    for plan in {p.key: p for p in plans}.values():
+        key = settings_key(model, plan.settings, plan.keep)
+        if key != plan.key:
+            described = model.describe()
+            raise EngineError(f"the actor's {model.spec} ({described.get('dtype')} on {described.get('device')}) "
+                              f"has memory key {key}, the plan's is {plan.key}: the plan was made for another "
+                              "checkpoint, dtype or device; every node must load the same checkpoint")
+
+
+def _starting(build, check=lambda _: None) -> tuple[object, OmniEQAError | None]:
+    """What an actor builds as it starts, or the project's error that stopped it, for its first call to raise:
+    Ray hands a task's exception to the caller, but keeps an actor's creation error only as text."""
+    try:
+        built = build()
+        check(built)
+        return built, None
+    except OmniEQAError as exc:
+        return None, exc
+
+
 class _Encode:
     """An actor of the pool: the model, loaded once; encodes chunks and writes their frame files."""
 
-    def __init__(self, spec: str, device: str | None, threads: int | None, jobs: Sequence[_ChunkJob],
-                 on_device: bool):
+    def __init__(self, spec: str, device: str | None, threads: int | None, jobs: list, on_device: bool):
+        import ray
         import torch
 
-        from ..memory import settings_key
         from ..models import load_model
 
         if threads:
             torch.set_num_threads(threads)  # a model's bits can depend on its thread count
-        self.model = load_model(spec, device=device)
-        self.jobs, self.on_device = jobs, on_device
-        for job in {j.plan.key: j for j in jobs}.values():
-            key = settings_key(self.model, job.plan.settings, job.plan.keep)
-            if key != job.plan.key:
-                raise EngineError(f"the actor's {spec} has memory key {key}, the driver's {job.plan.key}: load the "
-                                  "same checkpoint on every node")
+        self.jobs, self.on_device = ray.get(jobs[0]), on_device  # a reference the driver holds: see encode
+        self.model, self.error = _starting(lambda: load_model(spec, device=device),
+                                           lambda model: check_plans(model, [j.plan for j in self.jobs]))
 
     def __call__(self, batch: dict) -> dict:
+        if self.error is not None:
+            raise self.error
         stages: dict[str, float] = defaultdict(float)
         for i, pixels in zip(batch["chunk"], batch["pixels"]):
             job = self.jobs[int(i)]
@@ -126,10 +241,7 @@ class _Encode:
                 [list(frame) for frame in pixels]
             features = encode_chunk(self.model, prepared, job.plan.settings, self.on_device,
                                     job.plan.stored_keys, stages)
-            t0 = time.perf_counter()
-            for frame_hash, part in zip(job.chunk.hashes, features):
-                job.plan.write(frame_hash, part)
-            stages["write"] += time.perf_counter() - t0
+            write_chunk(job.plan, job.chunk, features, stages)
         return {"chunk": batch["chunk"], "decode": batch["decode"], "project": batch["project"],
                 "device_project": [stages["project"]], "encode": [stages["encode"]], "write": [stages["write"]]}
 
@@ -151,6 +263,8 @@ class RayEngine:
     num_cpus: int | None = None  # of a local Ray started here
     read_cpus: float = 0.25
 
+    local_device = False  # `device` names the actors' device, which the cluster has (see resolve_device)
+
     @property
     def gpus(self) -> float:
         return 1.0 if self.device is not None and str(self.device).startswith("cuda") else 0.0
@@ -166,8 +280,48 @@ class RayEngine:
 
         return torch.get_num_threads()
 
+    def resolve_device(self) -> str:
+        """The actors' device, checked against the cluster rather than this machine (a driver on a head node
+        needs no GPU): cuda asks one GPU per actor, so the cluster must have GPUs; None is cuda when it has
+        some, else cpu. Sets and returns `device`."""
+        import torch
+
+        try:
+            parsed = torch.device(self.device or "cpu")
+        except (RuntimeError, TypeError):
+            raise ParameterError(f"device {self.device!r}: not a device; use cpu or cuda") from None
+        if parsed.type not in ("cpu", "cuda") or parsed.index not in (None, 0):
+            raise ParameterError(f"device {self.device!r}: with --engine ray use cpu, or cuda (Ray gives each "
+                                 "actor one GPU of its node)")
+        connect(self.address, self.num_cpus)
+        import ray
+
+        has_gpus = ray.cluster_resources().get("GPU", 0) >= 1
+        if parsed.type == "cuda" and not has_gpus:
+            raise EngineError(f"device {self.device!r}: the Ray cluster has no GPU (its resources: "
+                              f"{_resources(ray.cluster_resources())}); use --device cpu or add GPU nodes")
+        self.device = parsed.type if self.device is not None else "cuda" if has_gpus else "cpu"
+        return self.device
+
+    def describe_model(self) -> ModelCard:
+        """The model as the actors load it (on their device, on the cluster), for the driver to plan memories
+        with: one task with an actor's resources loads it and describes it, so the memory keys are those of
+        the device that encodes, and the driver loads no model."""
+        if not self.model_spec:
+            raise EngineError("the Ray engine needs a model spec to encode")
+        device = self.resolve_device()
+        import ray
+
+        options = self._actor_options()
+        # a GPU task's worker exits after it (max_calls=1), so that its CUDA memory is free for the actors
+        task = ray.remote(num_cpus=options["num_cpus"], num_gpus=options["num_gpus"],
+                          max_calls=1 if self.gpus else 0)(_card)
+        with _user_errors():
+            return ray.get(task.remote(self.model_spec, device))
+
     def encode(self, plans: Sequence[FramePlan], show_progress: bool = False) -> EncodeReport:
-        """Encode and store every frame the plans list as missing, on the cluster."""
+        """Encode and store every frame the plans list as missing, on the cluster. An actor refuses plans made
+        for another device or checkpoint (`check_plans`): plan with `describe_model()`."""
         if not self.model_spec:
             raise EngineError("the Ray engine needs a model spec to encode")
         chunks = plan_chunks(plans, self.batch_frames)
@@ -175,25 +329,31 @@ class RayEngine:
         if not chunks:
             return report
         start = time.perf_counter()
-        connect(self.address, self.num_cpus)
+        device = self.resolve_device()
         import ray
         import ray.data
 
-        ray.data.DataContext.get_current().enable_progress_bars = show_progress
-        on_device = device_projection(self.projection, self.device or "cpu")
+        quiet_ray_data()
+        on_device = device_projection(self.projection, device)
         jobs = [_ChunkJob(c, plans[c.plan]) for c in chunks]
+        # The actors get the jobs through a reference this call holds until the run ends, so that an actor
+        # restarted late still finds them (Ray keeps by-value constructor arguments only while it needs them).
+        jobs_ref = ray.put(jobs)
         options = self._actor_options()
         ds = ray.data.from_items([{"chunk": i} for i in range(len(jobs))], override_num_blocks=len(jobs))
         ds = ds.map(_read_task(jobs, on_device), num_cpus=self.read_cpus)
         ds = ds.map_batches(_Encode, batch_size=1, compute=ray.data.ActorPoolStrategy(size=self.actors),
-                            fn_constructor_args=(self.model_spec, self.device, self._threads(), jobs, on_device),
+                            fn_constructor_args=(self.model_spec, device, self._threads(), [jobs_ref], on_device),
                             num_cpus=options["num_cpus"], num_gpus=options["num_gpus"])
         done = set()
-        for row in ds.iter_rows():
-            done.add(int(row["chunk"]))
-            for stage in ("decode", "project", "encode", "write"):
-                report.stages[stage] += float(row[stage])
-            report.stages["project"] += float(row["device_project"])
+        with _user_errors():
+            for row in progress_bar(ds.iter_rows(), len(jobs), f"encoding {report.frames} frames on Ray",
+                                    enabled=show_progress):
+                done.add(int(row["chunk"]))
+                for stage in ("decode", "project", "encode", "write"):
+                    report.stages[stage] += float(row[stage])
+                report.stages["project"] += float(row["device_project"])
+        del jobs_ref
         missing = set(range(len(jobs))) - done
         if missing:
             raise RuntimeError(f"Ray returned no result for chunks {sorted(missing)[:5]}")
@@ -206,7 +366,7 @@ class RayEngine:
         groups = list(groups)
         if not groups:  # a finished run starts no actors (they would load the models for nothing)
             return
-        connect(self.address, self.num_cpus)
+        self.resolve_device()
         import ray
 
         options = self._actor_options()
@@ -215,15 +375,20 @@ class RayEngine:
         actors = [worker.remote(threads, *worker_args) for _ in range(self.actors)]
         in_flight: deque = deque()
         try:
-            for i, group in enumerate(groups):
-                in_flight.append(actors[i % len(actors)].run.remote(group))
-                if len(in_flight) >= 2 * len(actors):
+            with _user_errors():
+                for i, group in enumerate(groups):
+                    in_flight.append(actors[i % len(actors)].run.remote(group))
+                    if len(in_flight) >= 2 * len(actors):
+                        yield ray.get(in_flight.popleft())
+                while in_flight:
                     yield ray.get(in_flight.popleft())
-            while in_flight:
-                yield ray.get(in_flight.popleft())
         finally:
             for actor in actors:
                 ray.kill(actor)
+
+
+def _resources(resources: dict) -> str:
+    return ", ".join(f"{k} {v:g}" for k, v in sorted(resources.items()) if k in ("CPU", "GPU")) or "none"
 
 
 class _ThreadedWorker:
@@ -236,7 +401,9 @@ class _ThreadedWorker:
 
         if threads:
             torch.set_num_threads(threads)
-        self.worker = EpisodeWorker(*worker_args)
+        self.worker, self.error = _starting(lambda: EpisodeWorker(*worker_args))
 
     def run(self, group):
+        if self.error is not None:
+            raise self.error
         return self.worker.run(group)

@@ -244,8 +244,9 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
     missing episode folder (once per episode, with the number of questions it affects). `keep` and
     `interpolation` (None: each method's own) are the memory settings of `omnieqa.memory.build_memory`. `engine`
     (an `omnieqa.engines` engine, default local) runs the selections; answers and the predictions file stay here."""
+    here = engine is None or engine.local_device  # a Ray engine checks its actors' device on the cluster
     configs = {c.name: c for c in check_run(questions, methods, ks, settings, frames_root, out, shard, cache_dir,
-                                            device, keep, interpolation)}
+                                            device if here else None, keep, interpolation)}
     if engine is None:
         from ..engines.local import LocalEngine
 
