@@ -11,6 +11,7 @@ import signal
 import socket
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +45,9 @@ def ray_cluster():
 
     from omnieqa.engines.ray_engine import connect
 
-    connect(num_cpus=2)  # 127.0.0.1 only: the test below checks every Ray server's address
+    # 127.0.0.1 only: the test below checks every Ray server's address. One GPU is declared (a logical resource,
+    # there is none): --device cuda then takes a GPU user's path up to the point where CUDA is needed.
+    connect(num_cpus=2, num_gpus=1)
     yield ray
     ray.shutdown()
 
@@ -165,12 +168,19 @@ def _ingest_args(folders, out, cache, spec, *extra):
             "--face-size", str(FACE), "--device", "cpu", "-q", *extra]
 
 
-def test_ray_ingest_of_many_episodes_equals_local(ray_cluster, episodes, tiny_blip2, tmp_path):
+def test_ray_ingest_of_many_episodes_equals_local(ray_cluster, episodes, tiny_blip2, tmp_path, monkeypatch):
+    import omnieqa.models
+
     spec = f"blip2:{tiny_blip2}"
     local = runner.invoke(app, _ingest_args([], tmp_path / "out_local", tmp_path / "local", spec,
                                             "--episodes-root", str(episodes)))
     assert local.exit_code == 0, local.output
     assert "encoded 9 frames" in local.output and "local engine" in local.output
+
+    def no_model_here(*args, **kwargs):
+        raise AssertionError("the Ray driver loads no model: the cluster describes it")
+
+    monkeypatch.setattr(omnieqa.models, "load_model", no_model_here)
     on_ray = runner.invoke(app, _ingest_args([episodes / "site" / "walk0", episodes / "site" / "walk1"],
                                              tmp_path / "out_ray", tmp_path / "ray", spec, "--engine", "ray",
                                              "--actors", "2"))
@@ -191,6 +201,84 @@ def test_ray_ingest_of_many_episodes_equals_local(ray_cluster, episodes, tiny_bl
                                             tmp_path / "ray", spec, "--engine", "ray"))
     assert again.exit_code == 0 and "encoded 0 frames" in again.output, again.output
     assert (tmp_path / "out_again" / "ingest.json").is_file()  # one episode: outputs in --out itself
+
+
+def test_ray_plans_memories_for_the_device_its_actors_encode_on(ray_cluster, episodes, tiny_blip2, tmp_path,
+                                                                  monkeypatch):
+    from omnieqa.engines import EngineError
+    from omnieqa.engines.ray_engine import RayEngine
+    from omnieqa.errors import ParameterError
+
+    spec = f"blip2:{tiny_blip2}"
+    eps = [load_episode(episodes / "site" / "walk0")]
+    settings = [ProjectionSettings("cube", FACE)]
+    card = RayEngine(spec, "cpu").describe_model()  # loaded in a task on the cluster, as the actors load it
+    here = load_model(spec, device="cpu")
+    assert card.describe() == here.describe() and card.feature_keys == here.feature_keys
+    cpu_key = plan_memories(eps, here, tmp_path / "here", settings)[0].key
+    assert plan_memories(eps, card, tmp_path / "card", settings)[0].key == cpu_key
+
+    # What the same checkpoint describes on a GPU (fp16 vision encoder, cuda): another memory, which actors
+    # encoding on the CPU refuse to fill instead of storing CPU features under its key.
+    on_gpu = replace(card, description={**card.description, "device": "cuda", "dtype": "float16"})
+    plans = plan_memories(eps, on_gpu, tmp_path / "gpu", settings)
+    assert plans[0].key != cpu_key
+    with pytest.raises(EngineError, match=rf"\(float32 on cpu\) has memory key {cpu_key}, the plan's is "
+                                          rf"{plans[0].key}"):
+        RayEngine(spec, "cpu").encode(plans)
+    assert not list((tmp_path / "gpu").glob("*/frames/*"))
+
+    # --device cuda: the cluster's GPU (here a declared one) is asked for; the task loading the model there
+    # finds no CUDA, and that error reaches the CLI as one line, before any frame is encoded.
+    result = runner.invoke(app, _ingest_args([episodes / "site" / "walk0"], tmp_path / "o", tmp_path / "cuda",
+                                             spec, "--engine", "ray") + ["--device", "cuda"])
+    assert result.exit_code == 2 and result.output.count("\n") == 1, result.output
+    assert "device 'cuda'" in result.output and not (tmp_path / "cuda").exists()
+    with pytest.raises(ParameterError, match="cuda:1.*one GPU"):
+        RayEngine(spec, "cuda:1").resolve_device()
+    assert RayEngine(spec).resolve_device() == "cuda"  # the default: cuda where the cluster has GPUs
+    monkeypatch.setattr(ray_cluster, "cluster_resources", lambda: {"CPU": 2.0, "memory": 1e9})
+    assert RayEngine(spec).resolve_device() == "cpu"
+    with pytest.raises(EngineError, match=r"'cuda': the Ray cluster has no GPU \(its resources: CPU 2\)"):
+        RayEngine(spec, "cuda").describe_model()
+
+
+def test_ray_ingest_reports_a_corrupt_frame_in_one_line_and_keeps_the_work_done(ray_cluster, episodes, tiny_blip2,
+                                                                                   tmp_path):
+    """Run as a user runs it (its own process, joining the tests' cluster), so that everything Ray prints to
+    the terminal is seen: the error alone, no Ray Data INFO lines or bars, no Ray traceback."""
+    import subprocess
+    import sys
+
+    spec = f"blip2:{tiny_blip2}"
+    site = tmp_path / "site"
+    shutil.copytree(episodes / "site", site)
+    bad = site / "walk1" / "004.png"
+    bad.write_bytes(bad.read_bytes()[:3000])
+    folders = [site / "walk0", site / "walk1"]
+    cache = tmp_path / "cache"
+    args = _ingest_args(folders, tmp_path / "out", cache, spec, "--engine", "ray", "--ray-address",
+                        ray_cluster.get_runtime_context().gcs_address)
+    failed = subprocess.run([sys.executable, "-m", "omnieqa.cli", *args], capture_output=True, text=True,
+                            timeout=300)
+    assert failed.returncode == 2, failed.stderr
+    # Ray core's own notice that Ray Data's actors take their arguments from the object store is its C++
+    # logger's, on every run; any other line is ours: the one-line error.
+    ours = [line for line in failed.stderr.splitlines() if not ("core_worker.cc" in line and "max_restarts" in line)]
+    assert ours == [f"error: {bad}: truncated PNG (3000 bytes, no IEND chunk at the end)"], failed.stderr
+    assert " INFO " not in failed.stderr and "Traceback" not in failed.stderr and failed.stdout == ""
+
+    reference = tmp_path / "reference"
+    model = load_model(spec, device="cpu")
+    eps = [load_episode(f) for f in folders]
+    shutil.copy(episodes / "site" / "walk1" / "004.png", bad)
+    LocalEngine(model).encode(plan_memories(eps, model, reference, [ProjectionSettings("cube", FACE)] * 2))
+    kept = _frames(cache)  # whatever the failed run finished is complete and stays
+    assert not list(cache.glob("*/frames/.*.tmp"))
+    assert _same_frames(kept, {name: frame for name, frame in _frames(reference).items() if name in kept})
+    again = runner.invoke(app, args)
+    assert again.exit_code == 0 and f"encoded {9 - len(kept)} frames" in again.output, again.output
+    assert _same_frames(_frames(cache), _frames(reference))
 
 
 def _worker_pids(name: str) -> set[int]:

@@ -61,9 +61,10 @@ def loopback_only() -> None:
         constants.ENABLE_RAY_CLUSTER = False
 
 
-def connect(address: str | None = None, num_cpus: int | None = None) -> None:
-    """Join the Ray cluster at `address`, or start a local one bound to 127.0.0.1 (no dashboard, no usage stats).
-    Nothing happens when this process is connected already."""
+def connect(address: str | None = None, num_cpus: int | None = None, num_gpus: int | None = None) -> None:
+    """Join the Ray cluster at `address`, or start a local one bound to 127.0.0.1 (no dashboard, no usage stats;
+    `num_cpus`, `num_gpus`: its resources, default what the machine has). Nothing happens when this process is
+    connected already."""
     if address not in (None, "auto"):
         _check_reachable(address)
     if address is None:
@@ -76,7 +77,7 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> None:
         return
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if address is None:
-        ray.init(num_cpus=num_cpus, _node_ip_address="127.0.0.1", include_dashboard=False, log_to_driver=False,
+        ray.init(num_cpus=num_cpus, num_gpus=num_gpus, _node_ip_address="127.0.0.1", include_dashboard=False, log_to_driver=False,
                  configure_logging=False)
         return
     try:
