@@ -389,6 +389,46 @@ def test_eval_on_ray_equals_local_and_survives_a_killed_actor(ray_cluster, opene
                                                 "--shard", "0/1"))
         assert resumed.exit_code == 0 and f"0 predictions written, {len(reference)} already done" in resumed.output
 
+        # --device cuda: the actors ask the cluster's (declared) GPU and find no CUDA as they load the models;
+        # that is the one-line error, raised by the actor's first call
+        on_gpu = runner.invoke(app, _eval_args(openeqa, tiny_blip2, server.url, tmp_path / "gpu.jsonl", "--engine",
+                                               "ray") + ["--device", "cuda"])
+        assert on_gpu.exit_code == 2 and on_gpu.output.count("\n") == 1, on_gpu.output
+        gpu = tmp_path / "gpu.jsonl"
+        assert "device 'cuda'" in on_gpu.output and not (gpu.exists() and gpu.read_text().strip())
+
+
+def test_project_errors_come_out_of_ray_as_themselves_and_ray_data_keeps_its_warnings(ray_cluster):
+    import logging
+
+    from omnieqa.engines.ray_engine import quiet_ray_data, user_error
+    from omnieqa.errors import ImageError
+    from ray.exceptions import RayTaskError
+
+    @ray_cluster.remote(num_cpus=0.25)
+    def fails(error):
+        raise error
+
+    with pytest.raises(RayTaskError) as bug:
+        ray_cluster.get(fails.remote(KeyError("a bug")))
+    assert user_error(bug.value) is None and "in fails" in str(bug.value)  # a bug keeps the remote traceback
+    with pytest.raises(RayTaskError) as bad:
+        ray_cluster.get(fails.remote(ImageError("/x/0001.png", "corrupt JPEG data")))
+    found = user_error(bad.value)
+    assert type(found) is ImageError and str(found) == "/x/0001.png: corrupt JPEG data" and found.problem
+
+    quiet_ray_data()
+    console = next(h for h in logging.getLogger("ray.data").handlers if h.name == "console")
+
+    def shown(name, level, message):
+        record = logging.LogRecord(name, level, __file__, 1, message, None, None)
+        return record.levelno >= console.level and console.filter(record)
+
+    assert not shown("ray.data._internal.execution.streaming_executor", logging.INFO, "Starting execution")
+    assert not shown("ray.data._internal.progress", logging.WARNING, "Progress bars disabled")
+    assert shown("ray.data._internal.execution.streaming_executor", logging.WARNING, "cluster too small")
+    assert shown("ray.data.exceptions", logging.ERROR, "internal error")
+
 
 def _free_port() -> int:
     with socket.socket() as s:

@@ -383,7 +383,9 @@ class RayEngine:
                         yield ray.get(in_flight.popleft())
                 while in_flight:
                     yield ray.get(in_flight.popleft())
-        finally:
+        finally:  # work still queued (after an error) is cancelled first: a killed actor's tasks would be retried
+            for ref in in_flight:
+                ray.cancel(ref)
             for actor in actors:
                 ray.kill(actor)
 
