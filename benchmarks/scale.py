@@ -4,10 +4,11 @@
     python benchmarks/scale.py --model blip2:<folder> --frames 64
 
 All in one process on the same synthetic episode, each run into a fresh cache: the local engine (model loaded
-once beforehand, as `omnieqa ingest` does), then Ray with 1 and 2 actors (each run starts its actor pool, which
-loads the model, then decodes in tasks and encodes in the actors). Ray's fixed overhead is the time of
-`ray.init` plus a Ray run of a single frame less the local engine's time for that frame: what Ray costs before
-its first frame, to be won back by parallelism.
+once beforehand, as `omnieqa ingest` does), then Ray with 1 and 2 actors (each run describes the model in a task,
+as `omnieqa ingest --engine ray` plans with it, starts its actor pool, which loads the model, then decodes in
+tasks and encodes in the actors). Each time includes planning the memory (hashing the frames). Ray's fixed
+overhead is the time of `ray.init` plus a Ray run of a single frame less the local engine's time for that frame:
+what Ray costs before its first frame, to be won back by parallelism.
 """
 
 from __future__ import annotations
@@ -31,14 +32,11 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=1024)
     parser.add_argument("--cpus", type=int, default=os.cpu_count() or 2, help="CPUs of the local Ray")
     args = parser.parse_args()
-    from omnieqa.engines.ray_engine import loopback_only
-
-    loopback_only()
     import ray
 
     from omnieqa.engines import plan_memories
     from omnieqa.engines.local import LocalEngine
-    from omnieqa.engines.ray_engine import RayEngine
+    from omnieqa.engines.ray_engine import RayEngine, connect
     from omnieqa.episode import load_episode
     from omnieqa.memory import ProjectionSettings
     from omnieqa.models import load_model
@@ -52,17 +50,17 @@ def main() -> None:
         runs = iter(range(100))
 
         def timed(engine, ep) -> tuple[float, int]:
-            plans = plan_memories([ep], model, tmp / f"cache{next(runs)}", settings)
+            """Planning (Ray's: its model described by a task on the cluster, as the CLI does) and encoding."""
             t0 = time.perf_counter()
-            report = engine.encode(plans)
+            planner = engine.describe_model() if isinstance(engine, RayEngine) else model
+            report = engine.encode(plan_memories([ep], planner, tmp / f"cache{next(runs)}", settings))
             return time.perf_counter() - t0, report.frames
 
         local = LocalEngine(model)
         local_one, _ = timed(local, one)
         local_all, n = timed(local, episode)
         t0 = time.perf_counter()
-        ray.init(num_cpus=args.cpus, _node_ip_address="127.0.0.1", include_dashboard=False, log_to_driver=False,
-                 configure_logging=False)
+        connect(num_cpus=args.cpus)  # a local Ray on 127.0.0.1, as `omnieqa ingest --engine ray` starts it
         init = time.perf_counter() - t0
         ray_one, _ = timed(RayEngine(args.model, "cpu", actors=1), one)
         print(f"{args.model}, {n} frames of {args.width}x{args.width // 2}, {args.cpus} CPUs")

@@ -8,9 +8,10 @@ per-frame files make concurrent and repeated writers safe. A memory's key depend
 on the cluster loads it on the actors' device; each actor checks that its own key is the plan's.
 
 Evaluation sends each episode group to one of a pool of actors holding the relevance models; the driver gets the
-selections (and the selected views' pixels) back in order, answers and appends. Actors that die are restarted and their work rerun (Ray Data's actor pools restart
-without bound, the evaluation actors `RESTARTS` times); since a rerun writes the same bytes to the same files and
-the driver alone writes predictions, nothing is lost or duplicated. The project's own errors raised in a task or
+selections (and the selected views' pixels) back in order, answers and appends. Actors that die are restarted
+and their work rerun (Ray Data's actor pools restart without bound, the evaluation actors `RESTARTS` times);
+since a rerun writes the same bytes to the same files and the driver alone writes predictions, nothing is lost
+or duplicated. The project's own errors raised in a task or
 actor (a corrupt frame, a missing checkpoint) reach the caller as themselves, without Ray's wrapping.
 """
 
@@ -77,8 +78,8 @@ def connect(address: str | None = None, num_cpus: int | None = None, num_gpus: i
         return
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if address is None:
-        ray.init(num_cpus=num_cpus, num_gpus=num_gpus, _node_ip_address="127.0.0.1", include_dashboard=False, log_to_driver=False,
-                 configure_logging=False)
+        ray.init(num_cpus=num_cpus, num_gpus=num_gpus, _node_ip_address="127.0.0.1", include_dashboard=False,
+                 log_to_driver=False, configure_logging=False)
         return
     try:
         ray.init(address=address, log_to_driver=False, configure_logging=False)
@@ -113,8 +114,9 @@ class _RayDataConsole(logging.Filter):
 
 def user_error(exc: BaseException) -> OmniEQAError | None:
     """The project's own error (bad input: a corrupt frame, a missing checkpoint) that a Ray task or actor raised,
-    found through Ray's wrappers (RayTaskError's cause, Ray Data's UserCodeException, an actor's creation error);
-    None when the cause is anything else (a bug, a lost node), which then keeps Ray's traceback."""
+    found through Ray's wrappers (a RayTaskError's cause, chained exceptions); None when the cause is anything
+    else (a bug, a lost node), which then keeps Ray's traceback. Actors raise their start-up errors from their
+    first call (`_starting`), since Ray keeps an actor's creation error only as text."""
     seen: set[int] = set()
     todo: list[BaseException | None] = [exc]
     while todo:
@@ -125,8 +127,7 @@ def user_error(exc: BaseException) -> OmniEQAError | None:
         wrapper = type(error).__module__.startswith("ray.")  # RayTaskError's dual class is also the cause's type
         if isinstance(error, OmniEQAError) and not wrapper:
             return error
-        todo += [error.__context__, error.__cause__, getattr(error, "cause", None),
-                 getattr(error, "creation_task_error", None)]
+        todo += [error.__context__, error.__cause__, getattr(error, "cause", None)]
     return None
 
 
