@@ -119,8 +119,7 @@ def print_rates(name: str, n: int, rates: dict) -> float:
 def main() -> None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 2
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=48,
-                        help="six chunks: filling and draining the pipeline weigh about as in a long episode")
+    parser.add_argument("--frames", type=int, default=16)
     parser.add_argument("--repeat", type=int, default=3, help="runs of each measurement; the best is kept")
     parser.add_argument("--width", type=int, default=1024, help="equirectangular frame width in px")
     parser.add_argument("--model-threads", type=int, default=max(1, cores // 2),

@@ -466,14 +466,13 @@ def test_local_engine_decodes_a_bounded_number_of_chunks_ahead(episodes, tiny_bl
 
     model = load_model(f"blip2:{tiny_blip2}", device="cpu")
     eps = [load_episode(episodes / "site" / w) for w in ("walk0", "walk1")]
-    events, lock, nice = [], threading.Lock(), set()
+    events, lock = [], threading.Lock()
     real_prepare, real_encode = local.prepare, local.encode_chunk
 
     def prepare(*args):
         out = real_prepare(*args)
         with lock:
             events.append(+1)
-            nice.add(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
         return out
 
     def encode_chunk(model_, prepared, *args):
@@ -488,5 +487,3 @@ def test_local_engine_decodes_a_bounded_number_of_chunks_ahead(episodes, tiny_bl
     ahead = np.cumsum(events)
     assert events.count(-1) == 9 and ahead[-1] == 0
     assert ahead.max() <= 3 and ahead.max() >= 2  # the chunk being encoded and two decoded ahead, never more
-    here = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
-    assert nice == {min(19, here + local.BACKGROUND_NICE)}  # decoding yields the cores to the model on the CPU

@@ -3,16 +3,12 @@
 OpenCV's decoders and `cv2.remap` release the GIL, so `workers` threads decode and project the next `prefetch`
 chunks while the model encodes the current one, and a writer thread stores the previous one; queues are bounded
 (at most `prefetch` chunks decoded ahead, two waiting to be written), so memory stays flat however many frames
-there are. On a GPU the projection runs there (torch `grid_sample`), leaving the CPU threads to decoding. With the
-model on the CPU the decode threads run at a lower priority (`BACKGROUND_NICE`): they need only stay ahead of
-the model, whose intra-op thread pool (torch, ONNX Runtime) waits for its slowest thread at every operator, so
-a core lent to decoding in the middle of one stalls the whole model.
+there are. On a GPU the projection runs there (torch `grid_sample`), leaving the CPU threads to decoding.
 """
 
 from __future__ import annotations
 
 import os
-import threading
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -24,18 +20,6 @@ import cv2
 from ..models.base import RelevanceModel
 from ..progress import progress_bar
 from .work import Chunk, EncodeReport, FramePlan, device_projection, encode_chunk, plan_chunks, prepare, write_chunk
-
-
-BACKGROUND_NICE = 10  # added to the decode threads' nice value while the model shares their cores
-
-
-def _background() -> None:
-    """Lower this thread's CPU priority (Linux sets it per thread; elsewhere, or where refused, nothing changes)."""
-    try:
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + BACKGROUND_NICE))
-    except (AttributeError, OSError):
-        pass
 
 
 def default_workers() -> int:
@@ -71,9 +55,7 @@ class LocalEngine:
 
     def _run(self, plans: Sequence[FramePlan], chunks: list[Chunk], on_device: bool, report: EncodeReport,
              show_progress: bool) -> None:
-        shared_cores = str(getattr(self.model, "device", "cpu")).startswith("cpu")
-        with ThreadPoolExecutor(self.workers or default_workers(), thread_name_prefix="decode",
-                                initializer=_background if shared_cores else None) as pool, \
+        with ThreadPoolExecutor(self.workers or default_workers(), thread_name_prefix="decode") as pool, \
                 ThreadPoolExecutor(1, thread_name_prefix="write") as writer:
             ahead: deque[tuple[Chunk, list[Future]]] = deque()
             writes: deque[Future] = deque()
