@@ -17,9 +17,10 @@ Two thread budgets, because on a CPU the stages share the cores:
   that decoding and projection take: near 1 when the model dominates (lite, a real BLIP-2), far below it for a
   model as cheap as its decoding (the tiny BLIP-2).
 - "partitioned": the cores are split, `--model-threads` for the model and the rest for decoding and projection,
-  and each stage alone is measured with the threads it has in the pipeline. This ratio says how well the
-  pipeline overlaps its stages (what it loses to queues, hand-offs and contention), not that it matches a model
-  that has the whole machine.
+  and each stage alone is measured with the threads it has in the pipeline; decoding and projection, done by
+  the same threads, count as one stage (their rates combined: 1 / (1/decode + 1/project)). This ratio says how
+  well the pipeline overlaps its stages (what it loses to queues, hand-offs and contention), not that it
+  matches a model that has the whole machine.
 With `--gpu` the model has its own device, the case the pipeline is for: decoding runs on the CPU threads,
 projection and the model on the GPU.
 """
@@ -106,8 +107,12 @@ def measure_with(threads: int, *args) -> dict:
         torch.set_num_threads(before)
 
 
-def print_rates(name: str, n: int, rates: dict) -> float:
+def print_rates(name: str, n: int, rates: dict, shared_threads: bool = False) -> float:
+    """Print the rates and the pipeline's ratio to its slowest stage; with `shared_threads` decoding and
+    projection count as one stage, since the same threads do both (the partitioned budget)."""
     stages = {k: rates[k] for k in ("decode", "project", "encode")}
+    if shared_threads:
+        stages = {"decode+project": 1 / (1 / stages.pop("decode") + 1 / stages.pop("project")), **stages}
     slowest = min(stages, key=stages.get)
     ratio = rates["pipeline"] / stages[slowest]
     print(f"{name}: {n} frames, frames/s  " + "  ".join(f"{k} {v:.2f}" for k, v in rates.items()))
@@ -119,7 +124,8 @@ def print_rates(name: str, n: int, rates: dict) -> float:
 def main() -> None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 2
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=16)
+    parser.add_argument("--frames", type=int, default=48,
+                        help="six chunks: filling and draining the pipeline weigh about as in a long episode")
     parser.add_argument("--repeat", type=int, default=3, help="runs of each measurement; the best is kept")
     parser.add_argument("--width", type=int, default=1024, help="equirectangular frame width in px")
     parser.add_argument("--model-threads", type=int, default=max(1, cores // 2),
@@ -129,9 +135,9 @@ def main() -> None:
     from omnieqa.testing import make_real_size_blip2, make_tiny_blip2
 
     decoders = max(1, cores - args.model_threads)
-    budgets = [("whole machine", f"model {cores} threads, {cores} decode threads", cores, cores),
+    budgets = [("whole machine", f"model {cores} threads, {cores} decode threads", cores, cores, False),
                ("partitioned", f"model {args.model_threads} threads, {decoders} decode threads; each stage alone "
-                               "with the same", args.model_threads, decoders)]
+                               "with the same", args.model_threads, decoders, True)]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         episode = synthetic_episode(tmp / "episode", args.frames, args.width)
@@ -139,9 +145,9 @@ def main() -> None:
         print(f"{cores} cores, {face} px faces, best of {args.repeat}")
         tiny = make_tiny_blip2(tmp / "tiny")
         for name, spec in (("lite (cpu)", "lite"), ("tiny BLIP-2 (cpu)", f"blip2:{tiny}")):
-            for budget, detail, threads, workers in budgets:
+            for budget, detail, threads, workers, shared in budgets:
                 print_rates(f"{name}, {budget} ({detail})", args.frames,
-                            measure_with(threads, spec, episode, face, "cpu", workers, 8, args.repeat))
+                            measure_with(threads, spec, episode, face, "cpu", workers, 8, args.repeat), shared)
         if args.gpu:
             import torch
 
