@@ -259,8 +259,9 @@ def test_ray_ingest_reports_a_corrupt_frame_in_one_line_and_keeps_the_work_done(
     cache = tmp_path / "cache"
     args = _ingest_args(folders, tmp_path / "out", cache, spec, "--engine", "ray", "--ray-address",
                         ray_cluster.get_runtime_context().gcs_address)
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"}  # set by connect
     failed = subprocess.run([sys.executable, "-m", "omnieqa.cli", *args], capture_output=True, text=True,
-                            timeout=300)
+                            timeout=180, env=env)
     assert failed.returncode == 2, failed.stderr
     # Ray core's own notice that Ray Data's actors take their arguments from the object store is its C++
     # logger's, on every run; any other line is ours: the one-line error.

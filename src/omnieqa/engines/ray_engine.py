@@ -18,6 +18,7 @@ actor (a corrupt frame, a missing checkpoint) reach the caller as themselves, wi
 from __future__ import annotations
 
 import copy
+import ipaddress
 import logging
 import os
 import socket
@@ -50,6 +51,14 @@ def _check_reachable(address: str, timeout: float = 3.0) -> None:
                           "start one with `ray start --head` or leave the option out for a local Ray") from None
 
 
+def _on_loopback(address: str) -> bool:
+    host = address.removeprefix("ray://").rpartition(":")[0].strip("[]")
+    try:
+        return host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def loopback_only() -> None:
     """Make a local Ray advertise and bind 127.0.0.1 only. Ray resolves `_node_ip_address="127.0.0.1"` to the
     machine's outward address unless it believes clusters are off (its switch for laptops), so that switch is set:
@@ -68,7 +77,7 @@ def connect(address: str | None = None, num_cpus: int | None = None, num_gpus: i
     connected already."""
     if address not in (None, "auto"):
         _check_reachable(address)
-    if address is None:
+    if address is None or _on_loopback(address):  # a cluster on 127.0.0.1: this driver must join it there too
         loopback_only()
     try:
         import ray
