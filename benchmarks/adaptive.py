@@ -32,6 +32,7 @@ import argparse
 import statistics
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -93,12 +94,14 @@ def per_question_seconds(pipeline, episode, questions) -> float:
     return statistics.median(times)
 
 
-def warm_seconds(spec: str, device: str, cache: Path, name: str, episode, questions) -> float:
-    """`per_question_seconds` with a freshly loaded model over a warm memory: the memory and the views earlier
-    passes probed are on disk, but no question has been seen by this model (lite keeps a question's labels)."""
+def warm_seconds(spec: str, device: str, cache: Path, name: str, episode, questions, passes: int = 3) -> float:
+    """`per_question_seconds` with a freshly loaded model over a warm memory (the memory and the views earlier
+    passes probed are on disk, but no question has been seen by this model: lite keeps a question's labels);
+    the best of `passes`, each with its own model, since the machine is shared."""
     from omnieqa.models import load_model
 
-    return per_question_seconds(pipelines(spec, load_model(spec, device=device), cache)[name], episode, questions)
+    return min(per_question_seconds(pipelines(spec, load_model(spec, device=device), cache)[name], episode,
+                                    questions) for _ in range(passes))
 
 
 def long_episode(episodes, folder: Path, n: int = 170):
@@ -125,10 +128,15 @@ def main(argv=None) -> int:
     parser.add_argument("--keep", type=Path, default=None, help="render the seam episodes here and keep them")
     args = parser.parse_args(argv)
 
+    from transformers.utils import logging as hf_logging
+
     from omnieqa.episode import load_episode
     from omnieqa.models import load_model
     from omnieqa.render.seams import seam_episode
     from omnieqa.testing import make_tiny_blip2
+
+    hf_logging.disable_progress_bar()  # one bar per model load, and the warm passes load many
+    warnings.filterwarnings("ignore", message="method .* fine-tuned BLIP-2")  # the tiny BLIP-2 has no adapter
 
     tmp = tempfile.TemporaryDirectory()
     root = Path(tmp.name)
