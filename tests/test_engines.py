@@ -148,11 +148,13 @@ def test_chunks_cover_every_missing_frame_once_in_order(todo_hashes, batch, keys
         assert [todo[h] for h in c.hashes] == list(c.frames)
 
 
-def test_local_engine_memory_equals_serial_build(episodes, tiny_blip2, tmp_path):
+@pytest.mark.parametrize("candidates", ["cube", "views:y30p10f60,front,y-120p-20f110"])
+def test_local_engine_memory_equals_serial_build(episodes, tiny_blip2, tmp_path, candidates):
+    """Any layout: a narrower view makes both decode the frames at a larger size, the same for every view."""
     model = load_model(f"blip2:{tiny_blip2}", device="cpu")
     folders = [episodes / "site" / "walk0", episodes / "site" / "walk1"]
     eps = [load_episode(f) for f in folders]
-    settings = ProjectionSettings("cube", FACE)
+    settings = ProjectionSettings(candidates, FACE)
     for e in eps:
         build_memory(e, model, tmp_path / "serial", settings, show_progress=False)
     plans = plan_memories(eps, model, tmp_path / "piped", [settings] * 2)
