@@ -24,6 +24,20 @@ class FileError(OmniEQAError, ValueError):
         return type(self), (self.path, self.problem)
 
 
+def read_json_file(path: str | Path, what: str):
+    """The parsed content of a JSON file; FileError naming the file when it cannot be read or is not JSON.
+    what: the file's role in the message ("the layout file")."""
+    import json
+
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except OSError as exc:
+        raise FileError(path, f"cannot read {what} ({exc.strerror or exc})") from None
+    except ValueError as exc:
+        raise FileError(path, f"is not JSON ({exc})") from None
+
+
 class ImageError(FileError):
     """An image file that cannot be used; the message names the file and the problem."""
 

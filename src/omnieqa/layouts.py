@@ -17,7 +17,6 @@ in every layout and can be parsed back into angles without the layout, which is 
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass
 from functools import lru_cache
@@ -25,7 +24,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .errors import FileError, ParameterError
+from .errors import FileError, ParameterError, read_json_file
 from .projection import FACE_ANGLES, FACES
 
 FOV_RANGE = (1.0, 179.0)  # a pinhole view's horizontal field of view must stay inside (0, 180)
@@ -154,12 +153,7 @@ def _from_names(names: list[str]) -> Layout:
 
 
 def _from_file(path: Path) -> Layout:
-    try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise FileError(path, f"cannot read the layout file ({exc.strerror or exc})") from None
-    except ValueError as exc:
-        raise FileError(path, f"is not JSON ({exc})") from None
+    data = read_json_file(path, "the layout file")
     try:
         parsed = _LayoutFile.model_validate({"views": data} if isinstance(data, list) else data)
         views = [ViewSpec(v.yaw_deg, v.pitch_deg, v.fov_deg) for v in parsed.views]

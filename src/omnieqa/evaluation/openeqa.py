@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, PrivateAttr, ValidationError, field_
 from ..episode import Episode, drop_rotation_frames, load_episode
 from ..checks import check_choice
 from ..config import _first_error
-from ..errors import EpisodeError, FileError, ParameterError
+from ..errors import EpisodeError, FileError, ParameterError, read_json_file
 
 Setting = Literal["original", "no-rotation"]
 SETTINGS: tuple[str, ...] = ("original", "no-rotation")
@@ -106,12 +106,7 @@ def load_questions(source: str = "hm3d", subset: str | None = None, path: str | 
 
 
 def _read_question_file(path: Path) -> list:
-    try:
-        raw = json.loads(path.read_text())
-    except OSError as exc:
-        raise FileError(path, f"cannot read the question file ({exc.strerror})") from None
-    except ValueError as exc:
-        raise FileError(path, f"not JSON ({exc})") from None
+    raw = read_json_file(path, "the question file")
     if not isinstance(raw, list):
         raise FileError(path, "not a question file: expected a JSON list of OpenEQA records")
     return raw
