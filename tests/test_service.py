@@ -283,3 +283,22 @@ def test_episodes_take_turns_at_the_encoder(tiny_blip2, model, tmp_path):
     while service.encode_step():
         counts.append((service.stores["busy"].encoded, service.stores["quiet"].encoded))
     assert counts == [(2, 0), (2, 2), (4, 2), (5, 2)]
+
+
+def test_refined_views_are_selected_and_served(serve):
+    """A refining method through the service: the reply names each refined view and where it came from, and its
+    URL serves the refined view's pixels, not a cube face's."""
+    with serve() as client:
+        for data in frame_bytes(3):
+            assert upload(client, "walk", data).status_code == 201
+        wait_encoded(client, "walk", 3)
+        served = client.post("/episodes/walk/select", json={"question": QUESTION, "k": 2,
+                                                            "method": "ours-refine"}).json()
+        rows = served["selected"]
+        assert len(rows) == 2 and all(r["refined_from"] and r["fov_deg"] == 120.0 for r in rows)
+        pixels = [cv2.imdecode(np.frombuffer(client.get(r["image"]).content, np.uint8), cv2.IMREAD_COLOR)
+                  for r in rows]
+        episode = load_episode(client.service.stores["walk"].root)
+    for row, image in zip(rows, pixels):
+        reference = materialize(episode, [CandidateView.parse(row["view"])], 64)[0]
+        np.testing.assert_array_equal(image[..., ::-1], reference)

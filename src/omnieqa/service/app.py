@@ -24,7 +24,7 @@ from ..answer import AnswerError
 from ..config import preset_names
 from ..errors import OmniEQAError
 from ..report import THUMB_W, footprint_thumbnail
-from ..views import CandidateView, materialize, read_frame
+from ..views import CandidateView, read_frame
 from .core import Service, selection_json
 from .store import NotFound, ServiceError, parse_pose
 
@@ -215,9 +215,9 @@ def create_app(service: Service, token: str | None = None, max_upload_bytes: int
     @app.get("/episodes/{episode_id}/views/{frame}/{face}.png")
     @app.get("/episodes/{episode_id}/views/{frame}.png")
     def view_image(episode_id: str, frame: str, face: Optional[str] = None):
-        """A candidate view (a cube face, or a whole frame) at answer resolution."""
+        """A view (a cube face, any named view such as a refined one, or a whole frame) at answer resolution."""
         store, view, _ = _view(episode_id, frame, face)
-        return _image(materialize(store.episode(), [view], service.view_face_size(store))[0])
+        return _image(service.view_pixels(store, view))
 
     @app.get("/episodes/{episode_id}/where/{frame}/{face}.png")
     @app.get("/episodes/{episode_id}/where/{frame}.png")

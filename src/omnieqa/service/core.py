@@ -19,10 +19,13 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from ..config import MethodConfig, load_preset
 from ..errors import OmniEQAError
 from ..memory import EpisodeMemory, default_cache_dir
 from ..pipeline import MemoryPool, Pipeline, SelectionResult
+from ..views import CandidateView, materialize
 from .store import Conflict, EpisodeStore, NotFound, Snapshot, Upload, check_id, inside, remove_stale_uploads
 
 log = logging.getLogger("omnieqa.service")
@@ -227,8 +230,13 @@ class Service:
         result.seconds["answer"] = reply.seconds
         return episode, result, reply
 
-    def view_face_size(self, store: EpisodeStore) -> int:
-        return self.pipeline(self.default).face_size(store.episode())
+    def view_pixels(self, store: EpisodeStore, view: CandidateView) -> np.ndarray:
+        """A view of the episode (a candidate or a refined one) as the answerer gets it: the default method's
+        size, interpolation and decoding."""
+        pipeline = self.pipeline(self.default)
+        episode = store.episode()
+        return materialize(episode, [view], pipeline.face_size(episode), pipeline.config.interpolation,
+                           pipeline.settings(episode).decode_fov)[0]
 
 
 def selection_json(result: SelectionResult, episode_id: str, frames: int, scores: bool = False) -> dict:
