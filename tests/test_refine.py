@@ -120,8 +120,14 @@ def test_pipeline_refines_with_stored_views(lite_pipeline, sample_episode_dir, m
     calls = []
     encode = type(model).encode
     monkeypatch.setattr(type(model), "encode", lambda self, views: calls.append(len(views)) or encode(self, views))
+    from omnieqa.memory import FrameStore
+
+    reads = []
+    read = FrameStore.read
+    monkeypatch.setattr(FrameStore, "read", lambda self, *a: reads.append(self.folder) or read(self, *a))
     again = pipeline.select(episode, "Where is the bathtub?")
     assert calls == [] and again.selected == result.selected
+    assert "views" not in reads  # and, in this process, no probed view's file is read again
 
 
 def test_select_json_carries_angles_and_origins(sample_episode_dir, tmp_path):

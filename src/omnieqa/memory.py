@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, Sequence
@@ -168,6 +169,8 @@ class EpisodeMemory:
     def __post_init__(self):
         self._features: Features | None = None
         self._prepared: Features | None = None
+        self._views: OrderedDict[CandidateView, Features] = OrderedDict()  # view store reads, latest last
+        self._views_bytes = 0
 
     @property
     def view_ids(self) -> list[str]:
@@ -237,7 +240,7 @@ class EpisodeMemory:
         wanted = tuple(self.model.feature_keys)
         found: dict[CandidateView, Features] = {}
         for view in dict.fromkeys(views):
-            part = store.read(name[view], self.key, self.stored_keys)
+            part = self._views.get(view) or store.read(name[view], self.key, self.stored_keys)
             if part is not None and set(part) == set(wanted):
                 found[view] = part
         todo = [v for v in dict.fromkeys(views) if v not in found]
@@ -248,7 +251,21 @@ class EpisodeMemory:
             for i, view in enumerate(todo):
                 found[view] = {k: encoded[k][i:i + 1].clone() for k in wanted}
                 store.write(name[view], {k: found[view][k] for k in self.stored_keys}, self.key)
+        for view, part in found.items():
+            self._keep_view(view, part)
         return concat_features([found[v] for v in views])
+
+    def _keep_view(self, view: CandidateView, part: Features, budget: int = 256 << 20) -> None:
+        """Keep a view's features in RAM (the latest used, up to `budget` bytes: BLIP-2's vision states are
+        1.9 MB a view), so questions that probe the same views read no file."""
+        if view in self._views:
+            self._views.move_to_end(view)
+            return
+        self._views[view] = part
+        self._views_bytes += sum(t.nbytes for t in part.values())
+        while self._views_bytes > budget and len(self._views) > 1:
+            _, dropped = self._views.popitem(last=False)
+            self._views_bytes -= sum(t.nbytes for t in dropped.values())
 
     def missing(self) -> list[tuple[Frame, str]]:
         """(frame, hash) of the frames whose file is missing or incomplete (what an engine has to encode)."""
