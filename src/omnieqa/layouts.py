@@ -170,15 +170,8 @@ def _from_file(path: Path) -> Layout:
 def parse_layout(spec: str) -> Layout:
     """The layout `spec` names (see the module docstring); `frames` has none and is refused here."""
     spec = str(spec).strip()
-    if spec == "cube":
-        return CUBE
-    if spec.startswith("ring:"):
-        count = spec[5:]
-        if not count.isdigit():
-            raise ParameterError(f"layout {spec!r}: ring:N needs a whole number N of horizontal views")
-        return ring(int(count))
-    if spec.startswith("views:"):
-        return _from_names([n.strip() for n in spec[6:].split(",") if n.strip()] or [""])
+    if spec == "cube" or spec.startswith(("ring:", "views:")):
+        return _spelled(spec)
     if spec.endswith(".json") or Path(spec).is_file():
         path = Path(spec)
         if not path.is_file():
@@ -186,6 +179,19 @@ def parse_layout(spec: str) -> Layout:
         return _from_file(path)
     raise ParameterError(f"candidates {spec!r}: expected cube, frames, ring:N, views:NAME,... or a layout .json "
                          "file")
+
+
+@lru_cache(maxsize=64)
+def _spelled(spec: str) -> Layout:
+    """A layout spelled out (cube, ring:N, views:...), built once: memories and engines ask for it per frame."""
+    if spec == "cube":
+        return CUBE
+    if spec.startswith("ring:"):
+        count = spec[5:]
+        if not count.isdigit():
+            raise ParameterError(f"layout {spec!r}: ring:N needs a whole number N of horizontal views")
+        return ring(int(count))
+    return _from_names([n.strip() for n in spec[6:].split(",") if n.strip()] or [""])
 
 
 def check_candidates(spec: str) -> str:
