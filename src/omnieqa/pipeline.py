@@ -216,6 +216,7 @@ class Pipeline:
         threshold_on = self.config.selector.threshold_on
         relevance_on = None if scores is None else \
             ("probability" if threshold_on == "probability" and scores.probability is not None else "score")
+        index = {v: i for i, v in enumerate(views)} if self.config.refine is not None and memory else None
         results = []
         for q, question in enumerate(cleaned):
             relevance = scores[q].relevance(threshold_on)[0] if scores else None
@@ -232,33 +233,40 @@ class Pipeline:
                     relevance=relevance, relevance_on=relevance_on, seconds=seconds)
                 if self.config.refine is not None and memory is not None:
                     t1 = time.perf_counter()
-                    result.refined = self._refine(memory, result, embeddings)
+                    result.refined = self._refine(memory, result, embeddings, index)
                     seconds["refinement"] = time.perf_counter() - t1
                 results.append(result)
         return results
 
-    def _refine(self, memory: EpisodeMemory, result: SelectionResult, embeddings: np.ndarray) -> RefinedViews:
-        """`omnieqa.refine` of the result's chosen views; probes that are candidates reuse their scores."""
-        index = {v: i for i, v in enumerate(result.views)}
+    def _refine(self, memory: EpisodeMemory, result: SelectionResult, embeddings: np.ndarray,
+                index: dict[CandidateView, int]) -> RefinedViews:
+        """`omnieqa.refine` of the result's chosen views; probes that are candidates (`index`: candidate -> its
+        position) reuse their scores."""
         on = self.config.selector.threshold_on
-        # view -> (raw score, probability or None, relevance, embedding)
-        known = {v: (result.score[i], None if result.probability is None else result.probability[i],
-                     result.relevance[i], embeddings[i]) for v, i in index.items()}
+        probed: dict[CandidateView, tuple] = {}  # view -> (raw score, probability or None, relevance, embedding)
+
+        def known(view: CandidateView) -> tuple:
+            if view in probed:
+                return probed[view]
+            i = index[view]
+            return (result.score[i], None if result.probability is None else result.probability[i],
+                    result.relevance[i], embeddings[i])
 
         def score(probes: Sequence[CandidateView]) -> tuple[np.ndarray, np.ndarray]:
-            new = [v for v in dict.fromkeys(probes) if v not in known]
+            new = [v for v in dict.fromkeys(probes) if v not in probed and v not in index]
             if new:
                 features = memory.view_features(new)
                 fresh = memory.model.score(memory.model.prepare(features), [result.question])
                 for j, (view, emb) in enumerate(zip(new, memory.model.embed(features))):
-                    known[view] = (fresh.score[0, j], None if fresh.probability is None else fresh.probability[0, j],
-                                   fresh.relevance(on)[0, j], emb)
-            return np.array([known[v][2] for v in probes]), np.stack([known[v][3] for v in probes])
+                    probed[view] = (fresh.score[0, j], None if fresh.probability is None else fresh.probability[0, j],
+                                    fresh.relevance(on)[0, j], emb)
+            rows = [known(v) for v in probes]
+            return np.array([r[2] for r in rows]), np.stack([r[3] for r in rows])
 
         chosen = list(result.selection.indices)
         refined = refine_views(result.chosen, result.relevance[chosen], embeddings[chosen], score,
                                self.config.refine, self.config.selector.tau)
-        final = [known[v] for v in refined.views]
+        final = [known(v) for v in refined.views]
         return RefinedViews(refined.views, np.array([f[0] for f in final]),
                             None if result.probability is None else np.array([f[1] for f in final]),
                             refined.moves, refined.probed)
