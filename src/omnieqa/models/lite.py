@@ -208,18 +208,19 @@ class LiteRelevance:
 
     def question_labels(self, questions: Sequence[str]) -> torch.Tensor:
         """(Q, 1000) MiniLM's zero-shot label distribution of each question's content words, each class matched
-        by its best name. Kept per question text (the latest 256), since one question is scored many times
-        (refinement scores it once per round)."""
-        todo = [x for x in dict.fromkeys(questions) if x not in self._question_labels]
+        by its best name. Kept by content words (the 256 last computed), since one question is scored many times
+        (refinement scores it once per round) and rewordings share their words."""
+        words = [content_words(x) for x in questions]
+        todo = [w for w in dict.fromkeys(words) if w not in self._question_labels]
         if todo:
-            sim = self.embed_text([content_words(x) for x in todo]) @ self.name_embeddings.T  # (Q, names)
+            sim = self.embed_text(todo) @ self.name_embeddings.T  # (Q, names)
             best = torch.full((sim.shape[0], int(self.owner.max()) + 1), -1.0)
             best.scatter_reduce_(1, torch.from_numpy(self.owner).expand(sim.shape[0], -1), sim, "amax")
-            for x, labels in zip(todo, torch.softmax(best / self.tau, dim=-1)):
-                self._question_labels[x] = labels
+            for w, labels in zip(todo, torch.softmax(best / self.tau, dim=-1)):
+                self._question_labels[w] = labels
             while len(self._question_labels) > 256:
                 self._question_labels.pop(next(iter(self._question_labels)))
-        return torch.stack([self._question_labels[x] for x in questions])
+        return torch.stack([self._question_labels[w] for w in words])
 
     def score(self, features: Features, questions: Sequence[str]) -> Scores:
         """`RelevanceModel.score`: the lift of the module docstring, (Q, N), and its calibrated probability."""
