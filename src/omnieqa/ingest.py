@@ -172,5 +172,6 @@ def ingest_many(folders: Sequence[str | Path], out: str | Path, model=None, engi
     extra = {"engine": {"name": type(engine).__name__, "episodes": len(episodes), "frames_encoded": report.frames,
                         "seconds": round(report.seconds, 3)}} if report is not None else None
     results = [ingest(e, target, face_size, False, interpolation, model=model, cache_dir=cache_dir, keep=keep,
-                      show_progress=show_progress, extra=extra, candidates=candidates, **options) for e, target in zip(episodes, targets)]
+                      show_progress=show_progress, extra=extra, candidates=candidates, **options)
+               for e, target in zip(episodes, targets)]
     return results, report
