@@ -76,9 +76,6 @@ class RefineConfig(BaseModel):
         return fov
 
 
-_NO_REFINE = object()
-
-
 class MethodConfig(BaseModel):
     """One method: how candidates are made, which relevance model scores them, which selector picks K, and
     whether the chosen views are then refined."""
@@ -105,8 +102,7 @@ class MethodConfig(BaseModel):
     def override(self, **changes) -> "MethodConfig":
         """A copy with top-level fields (name, model, k, ...) or selector fields (gamma, tau, lam, threshold_on)
         replaced; None values are ignored; refine=True/False turns the default refinement on or off."""
-        if isinstance(changes.get("refine"), bool):  # --refine / --no-refine: the default search, or none
-            changes["refine"] = RefineConfig().model_dump() if changes["refine"] else _NO_REFINE
+        refine = changes.pop("refine", None)
         changes = {key: value for key, value in changes.items() if value is not None}
         selector_fields = set(SelectorConfig.model_fields) - {"name"}
         selector = {key: changes.pop(key) for key in list(changes) if key in selector_fields}
@@ -115,8 +111,10 @@ class MethodConfig(BaseModel):
         data = self.model_dump()
         data["selector"].update(selector)
         data.update(changes)
-        if data.get("refine") is _NO_REFINE:
-            data["refine"] = None
+        if isinstance(refine, bool):  # --refine / --no-refine: the default search, or none
+            data["refine"] = RefineConfig().model_dump() if refine else None
+        elif refine is not None:
+            data["refine"] = refine
         try:
             return MethodConfig.model_validate(data)
         except ValidationError as exc:
