@@ -289,7 +289,12 @@ class Pipeline:
         """The selected (refined, when the method refines) views' pixels, in selection order, at answer resolution
         (views of the configured size and interpolation, decoded as the memory decodes them, or whole frames)."""
         start = time.perf_counter()
-        pixels = materialize(episode, result.selected, self.face_size(episode), self.config.interpolation,
-                             self.settings(episode).decode_fov)
+        pixels = self.view_pixels(episode, result.selected)
         result.seconds["materialization"] = time.perf_counter() - start
         return pixels
+
+    def view_pixels(self, episode: Episode, views: Sequence[CandidateView]) -> list[np.ndarray]:
+        """Any views of the episode (candidates or refined ones) as the answerer gets them: the method's view
+        size and interpolation, decoded as the memory decodes them."""
+        return materialize(episode, views, self.face_size(episode), self.config.interpolation,
+                           self.settings(episode).decode_fov)

@@ -25,7 +25,7 @@ from ..config import MethodConfig, load_preset
 from ..errors import OmniEQAError
 from ..memory import EpisodeMemory, default_cache_dir
 from ..pipeline import MemoryPool, Pipeline, SelectionResult
-from ..views import CandidateView, materialize
+from ..views import CandidateView
 from .store import Conflict, EpisodeStore, NotFound, Snapshot, Upload, check_id, inside, remove_stale_uploads
 
 log = logging.getLogger("omnieqa.service")
@@ -231,12 +231,8 @@ class Service:
         return episode, result, reply
 
     def view_pixels(self, store: EpisodeStore, view: CandidateView) -> np.ndarray:
-        """A view of the episode (a candidate or a refined one) as the answerer gets it: the default method's
-        size, interpolation and decoding."""
-        pipeline = self.pipeline(self.default)
-        episode = store.episode()
-        return materialize(episode, [view], pipeline.face_size(episode), pipeline.config.interpolation,
-                           pipeline.settings(episode).decode_fov)[0]
+        """A view of the episode (a candidate or a refined one) as the default method's answerer gets it."""
+        return self.pipeline(self.default).view_pixels(store.episode(), [view])[0]
 
 
 def selection_json(result: SelectionResult, episode_id: str, frames: int, scores: bool = False) -> dict:
