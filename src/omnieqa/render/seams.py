@@ -67,6 +67,10 @@ class Crop:
         size = (max(1, round(width * self.aspect)), width)
         return equirect_to_perspective(read_image(path), self.yaw_deg, self.pitch_deg, self.fov_deg, size)
 
+    def height_deg(self, width_deg: float) -> float:
+        """The angular height of this crop shown width_deg wide on a quad facing the camera."""
+        return 2 * math.degrees(math.atan(self.aspect * math.tan(math.radians(width_deg) / 2)))
+
 
 #: object kind -> crops of it, chosen by looking and kept where the offline `lite` model scores a view centred on
 #: the rendered object above the straddling faces (`benchmarks/seam_lite.py`; its beds are the weakest)
@@ -171,7 +175,7 @@ def place(name: str, crop: Crop, frame: int, yaw_deg: float, pitch_deg: float, w
     if not 0.0 < width_deg <= MAX_WIDTH_DEG:
         raise ParameterError(f"width_deg {width_deg}: an object is a flat quad facing the camera, between 0 and "
                              f"{MAX_WIDTH_DEG:g} degrees wide")
-    height_deg = 2 * math.degrees(math.atan(crop.aspect * math.tan(math.radians(width_deg) / 2)))
+    height_deg = crop.height_deg(width_deg)
     if height_deg > MAX_WIDTH_DEG:
         raise ParameterError(f"width_deg {width_deg}: the {name} crop (height / width {crop.aspect}) would be "
                              f"{height_deg:.0f} degrees high, more than {MAX_WIDTH_DEG:g}")
@@ -193,7 +197,7 @@ def overlaps(a: SeamQuestion, b: SeamQuestion, margin_deg: float = MARGIN_DEG) -
 def _candidate(rng: np.random.Generator, seam: tuple[str, float], name: str, crop: Crop, frame: int,
                room: str) -> SeamQuestion:
     width = float(rng.uniform(*WIDTH_RANGE))
-    height = 2 * math.degrees(math.atan(crop.aspect * math.tan(math.radians(width) / 2)))
+    height = crop.height_deg(width)
     kind, yaw = seam
     if kind == "vertical":  # centre within (half width - 10 degrees) of the seam: across it, often off ring:8's yaws
         return place(name, crop, frame, yaw + rng.uniform(-1, 1) * (width / 2 - 10), rng.uniform(-20, 20), width,
