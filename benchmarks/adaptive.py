@@ -10,7 +10,7 @@
    mostly about one object; with repeated kinds the question would hinge on the room's colour, which no
    offline model reads). Metric: the share of questions for
    which some selected view of the object's frame contains the whole object (its four corners, so the whole
-   quad: `SeamQuestion.contained_by`); and how much of it the best selected view shows (mean visible share).
+   quad: `SeamQuestion.seen_whole_by`); and how much of it the best selected view shows (mean visible share).
 2. Evidence recall on the labelled real panoramas of `benchmarks/evidence.py` (56 questions, six panoramas):
    a view hits when it shows at least half of an evidence face (the labels are per face; a face is all of
    itself), recall@1 and @5.
@@ -67,9 +67,9 @@ def whole_object(results, questions) -> tuple[float, float]:
     of the largest visible share of the object in one selected view)."""
     whole, shown = [], []
     for result, q in zip(results, questions):
-        views = [v for v in result.selected if v.frame == q.frame and v.face is not None]
-        whole.append(any(q.contained_by(*v.spec.angles) for v in views))
-        shown.append(max([q.seen_fraction(*v.spec.angles) for v in views], default=0.0))
+        views = [(v.frame, *v.spec.angles) for v in result.selected if v.face is not None]
+        whole.append(q.seen_whole_by(views))
+        shown.append(max([q.seen_fraction(*v[1:]) for v in views if v[0] == q.frame], default=0.0))
     return float(np.mean(whole)), float(np.mean(shown))
 
 
