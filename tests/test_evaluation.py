@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -118,6 +119,16 @@ def test_run_writes_every_prediction_once_and_reports_the_missing_episode(full_r
     assert len(r["selection"]["views"]) == r["k"]
     again = runner.invoke(app, _run_args(openeqa, tiny_blip2, qwen_path, out))
     assert again.exit_code == 0 and "0 predictions written, 32 already done" in again.output
+    manifest = json.loads(Path(f"{out}.run.json").read_text())
+    assert (manifest["answerer"], manifest["interpolation"]) == (f"hf:{qwen_path}", None)
+    # resuming with other settings would mix them into one file: refused before anything runs
+    for extra, fragments in [(["--interpolation", "nearest"], ["--interpolation each method's own", "nearest"]),
+                             (["--answerer", "openai:other"], [f"hf:{qwen_path}", "openai:other"])]:
+        refused = runner.invoke(app, [*_run_args(openeqa, tiny_blip2, qwen_path, out), *extra])
+        assert refused.exit_code == 2, refused.output
+        assert str(out) in refused.output.splitlines()[-1]
+        assert all(f in refused.output for f in fragments), refused.output
+    assert len(read_predictions([out])) == 32
 
 
 def test_sigkill_then_resume_equals_uninterrupted(full_run, openeqa, tiny_blip2, qwen_path):

@@ -419,7 +419,7 @@ def eval_run(
     qs = load_questions(source, subset, questions)[:limit]
     k_values, share = _int_list(ks), _shard(shard)
     check_run(qs, method, k_values, setting, frames_root, out, share, cache,  # before any model loads
-              None if engine == "ray" else device, keep, interpolation)
+              None if engine == "ray" else device, keep, interpolation, answerer)
     runner = None
     if engine == "ray":
         from .engines.ray_engine import RayEngine, connect

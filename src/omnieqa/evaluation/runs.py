@@ -137,10 +137,11 @@ class RunSummary:
 def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequence[int], settings: Sequence[str],
               frames_root: str | Path, out: str | Path, shard: tuple[int, int] = (0, 1),
               cache_dir: str | Path | None = None, device: str | None = None, keep: str = "all",
-              interpolation: str | None = None) -> list[MethodConfig]:
+              interpolation: str | None = None, answerer: str | None = None) -> list[MethodConfig]:
     """Check a run's settings and that it has something to do, before any model loads (the method configs are
     returned, with `interpolation` applied): an error when no episode of this shard is under `frames_root` and no
-    prediction is done yet."""
+    prediction is done yet, and when `out` holds predictions of another answerer or interpolation (resuming would
+    mix them into one file)."""
     for setting in settings:
         check_choice(setting, SETTINGS, "setting")
     for k in ks:
@@ -156,12 +157,33 @@ def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequenc
         raise ParameterError("no questions selected (check --source, --subset, --questions and --limit)")
     episodes = shard_episodes(list(by_episode(questions)), shard)
     root = Path(frames_root)
-    if not any((root / e).is_dir() for e in episodes) and not PredictionLog(out).keys:
+    done = PredictionLog(out).keys
+    if done:
+        check_resumable(out, answerer, interpolation)
+    if not any((root / e).is_dir() for e in episodes) and not done:
         problem = ("folder not found" if not root.is_dir() else
                    f"none of the {len(episodes)} episodes of this run is in it (expected folders such as "
                    f"{root / episodes[0]})" if episodes else "this shard has no episodes")
         raise EpisodeError(root, f"frames root: {problem}; nothing to predict")
     return configs
+
+
+def check_resumable(out: str | Path, answerer: str | None, interpolation: str | None) -> None:
+    """Refuse to append to `out` what would not be comparable with the predictions already there: answers of
+    another answerer (every record names its own) or views cut with another `--interpolation` (recorded in the
+    run's manifest `<out>.run.json`; runs that predate the field are not checked for it)."""
+    made_by = {r.get("answerer") for r in read_jsonl(out)} - {None}
+    if answerer is not None and made_by and made_by != {answerer}:
+        raise ParameterError(f"{out}: its predictions were made with --answerer {', '.join(sorted(made_by))}; this "
+                             f"run asks for {answerer}. Resume with the same answerer or write to another --out")
+    try:
+        manifest = json.loads(Path(f"{out}.run.json").read_text())
+    except (OSError, ValueError):
+        return
+    if isinstance(manifest, dict) and "interpolation" in manifest and manifest["interpolation"] != interpolation:
+        was, now = (v or "each method's own" for v in (manifest["interpolation"], interpolation))
+        raise ParameterError(f"{out}: its predictions were made with --interpolation {was}; this run asks for "
+                             f"{now}. Resume with the same interpolation or write to another --out")
 
 
 @dataclass
@@ -246,13 +268,14 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
     (an `omnieqa.engines` engine, default local) runs the selections; answers and the predictions file stay here."""
     here = engine is None or engine.local_device  # a Ray engine checks its actors' device on the cluster
     configs = {c.name: c for c in check_run(questions, methods, ks, settings, frames_root, out, shard, cache_dir,
-                                            device if here else None, keep, interpolation)}
+                                            device if here else None, keep, interpolation, answerer.spec)}
     if engine is None:
         from ..engines.local import LocalEngine
 
         engine = LocalEngine()
     log = PredictionLog(out)
-    _write_manifest(Path(str(out) + ".run.json"), questions, methods, ks, settings, shard)
+    _write_manifest(Path(str(out) + ".run.json"), questions, methods, ks, settings, shard, answerer.spec,
+                    interpolation)
     groups = by_episode(questions)
     summary = RunSummary()
     episodes = shard_episodes(list(groups), shard)
@@ -306,8 +329,10 @@ def _record(q: Question, config: MethodConfig, setting: str, frames: int, result
     }
 
 
-def _write_manifest(path: Path, questions, methods, ks, settings, shard) -> None:
+def _write_manifest(path: Path, questions, methods, ks, settings, shard, answerer: str,
+                    interpolation: str | None) -> None:
     manifest = {"questions": [q.question_id for q in questions], "methods": list(methods), "ks": list(ks),
-                "settings": list(settings), "shard": list(shard),
+                "settings": list(settings), "shard": list(shard), "answerer": answerer,
+                "interpolation": interpolation,
                 "categories": {q.question_id: q.category for q in questions}}
     path.write_text(json.dumps(manifest))
