@@ -11,6 +11,7 @@ from omnieqa.cli import app
 from omnieqa.episode import load_episode
 from omnieqa.images import jpeg_reduction, read_image, write_image
 from omnieqa.ingest import sheet_frames
+from omnieqa.memory import ProjectionSettings
 from omnieqa.projection import FACES, equirect_to_cubemap
 from omnieqa.views import CandidateView, candidate_views, materialize
 
@@ -31,6 +32,25 @@ def test_ingest_writes_sheet_faces_and_summary(sample_episode_dir, tmp_path):
     expected = equirect_to_cubemap(frame, 256)
     for face in FACES:
         assert np.array_equal(read_image(out / "faces" / f"000003_{face}.png"), expected[face])
+
+
+def test_ingest_sheet_and_faces_follow_the_layout(sample_episode_dir, tmp_path):
+    out = tmp_path / "out"
+    layout = "views:y45p0f90,y0p-30f60"
+    result = runner.invoke(app, ["ingest", str(sample_episode_dir), "--out", str(out), "--save-faces", "-q",
+                                 "--face-size", "64", "--candidates", layout])
+    assert result.exit_code == 0, result.output
+    episode = load_episode(sample_episode_dir)
+    views = candidate_views(episode, layout)
+    assert json.loads((out / "ingest.json").read_text())["view_ids"] == [v.id for v in views]
+    settings = ProjectionSettings(layout, 64)
+    for view, expected in zip(views, materialize(episode, views, 64, decode_fov=settings.decode_fov)):
+        saved = read_image(out / "faces" / f"{view.frame:06d}_{view.face}.png")
+        assert np.array_equal(saved, expected), view.id  # the memory's pixels, decoded as it decodes them
+    assert sorted(p.name for p in (out / "faces").iterdir())[:2] == ["000000_y0p-30f60.png", "000000_y45p0f90.png"]
+    sheet = read_image(out / "contact_sheet.png")
+    # a 256 px thumbnail and two 128 px view tiles (4 px gaps, 4 px margins), not six faces
+    assert sheet.shape[1] == 256 + 2 * (4 + 128) + 2 * 4
 
 
 def test_ingest_errors_exit_2_with_one_line(tmp_path):

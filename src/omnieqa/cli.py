@@ -103,11 +103,12 @@ def ingest(
     out: Path = typer.Option(Path("runs/ingest"), "--out", "-o", help="Output folder (with several episodes: one "
                                                                       "subfolder each)."),
     face_size: Optional[int] = typer.Option(None, help="Cube face size in px [default: frame width / 4]."),
-    candidates: str = typer.Option("cube", help="The memory's candidate layout: cube, ring:N, views:..., or a "
-                                                "layout .json file (as `select --candidates`)."),
+    candidates: str = typer.Option("cube", help="The candidate layout of the memory, the contact sheet and the "
+                                                "saved faces: cube, ring:N, views:..., or a layout .json file (as "
+                                                "`select --candidates`)."),
     no_rotation: bool = typer.Option(False, "--no-rotation", help="Drop frames turned in place (needs poses)."),
     interpolation: str = typer.Option("bilinear", help="nearest, bilinear or bicubic."),
-    save_faces: bool = typer.Option(False, "--save-faces", help="Also write every face as a PNG."),
+    save_faces: bool = typer.Option(False, "--save-faces", help="Also write every candidate view as a PNG."),
     model: Optional[str] = typer.Option(None, "--model", "-m", help="Relevance model spec (blip2:<id or folder>"
                                         "[+<adapter>], clip:..., siglip:..., lite): build the episode's memory."),
     cache: Optional[Path] = typer.Option(None, "--cache", help="Memory cache folder [default: $OMNIEQA_CACHE or "
@@ -118,8 +119,8 @@ def ingest(
     engine: str = _ENGINE, ray_address: Optional[str] = _RAY_ADDRESS, actors: int = _ACTORS,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ):
-    """Project every frame of the episodes to cube faces, build their memories with --model, write contact
-    sheets."""
+    """Project every frame of the episodes to their candidate views (cube faces by default), build their memories
+    with --model, write contact sheets."""
     from .episode import load_episode
     from .ingest import check_ingest, find_episodes, ingest_many
 

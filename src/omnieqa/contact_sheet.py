@@ -1,11 +1,10 @@
-"""A contact sheet: one row per frame, its equirectangular thumbnail then its six cube faces, labelled."""
+"""A contact sheet: one row per frame, its equirectangular thumbnail then its views (six cube faces or any
+layout's), labelled."""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
-
-from .projection import FACES
 
 _GAP = 4
 _LABEL_H = 18
@@ -27,12 +26,13 @@ def _hstack(tiles: list[np.ndarray]) -> np.ndarray:
     return np.concatenate(parts[:-1], axis=1)
 
 
-def contact_sheet_row(frame_label: str, frame: np.ndarray, faces: dict[str, np.ndarray], tile: int = 128) -> np.ndarray:
-    """One uint8 RGB row: the frame (2 tile x tile) and its faces (tile x tile each), each under its label."""
+def contact_sheet_row(frame_label: str, frame: np.ndarray, views: dict[str, np.ndarray], tile: int = 128) -> np.ndarray:
+    """One uint8 RGB row: the frame (2 tile x tile) and its views (tile x tile each, in the dict's order), each
+    under its label (the view's name)."""
     thumb = cv2.resize(frame, (2 * tile, tile), interpolation=cv2.INTER_AREA)
     tiles = [_label(thumb, frame_label)]
-    for face in FACES:
-        tiles.append(_label(cv2.resize(faces[face], (tile, tile), interpolation=cv2.INTER_AREA), face))
+    for name, pixels in views.items():
+        tiles.append(_label(cv2.resize(pixels, (tile, tile), interpolation=cv2.INTER_AREA), name))
     return _hstack(tiles)
 
 

@@ -2,8 +2,9 @@
 
 With a model, every frame is projected and encoded once into the episodic memory (`omnieqa.memory`). Writes into
 the output folder:
-- `contact_sheet.png`: frames with their six faces (at most `sheet_rows` frames, evenly spaced in time);
-- `faces/NNNNNN_<face>.png` when `save_faces` is set;
+- `contact_sheet.png`: frames with their candidate views, the layout's (the six cube faces by default; at most
+  `sheet_rows` frames, evenly spaced in time);
+- `faces/NNNNNN_<view name>.png` when `save_faces` is set;
 - `ingest.json`: the episode, settings, counts, the view ids, the memory's key and size, and the seconds spent.
 
 `ingest_many` does this for many episodes in one go: the frames of all of them are encoded by one engine
@@ -31,7 +32,7 @@ from .memory import KEEPS, ProjectionSettings, build_memory, default_cache_dir
 from .models.spec import parse_spec
 from .progress import progress_bar
 from .projection.maps import check_interpolation
-from .views import auto_face_size, candidate_views, iter_episode_faces
+from .views import auto_face_size, candidate_views, iter_episode_views
 
 
 @dataclass(frozen=True)
@@ -79,8 +80,8 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
            show_progress: bool = True, model=None, cache_dir: str | Path | None = None, keep: str = "all",
            device: str | None = None, extra: dict | None = None, candidates: str = "cube") -> IngestResult:
     """Ingest an equirectangular episode; see the module docstring. `model`: a spec string or a RelevanceModel
-    (None: project only); `candidates`: the memory's layout (`omnieqa.layouts`; the contact sheet shows cube
-    faces whatever it is); `extra`: more entries for ingest.json."""
+    (None: project only); `candidates`: the layout (`omnieqa.layouts`) of the memory, the contact sheet and the
+    saved faces; `extra`: more entries for ingest.json."""
     episode = load_episode(episode) if not isinstance(episode, Episode) else episode
     check_ingest([episode], out, face_size, interpolation, keep, device, model, cache_dir, candidates)
     if no_rotation:
@@ -90,16 +91,17 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     memory = None
+    settings = ProjectionSettings(candidates, face_size, interpolation)
     if model is not None:
         from .models import load_model
 
         relevance = load_model(model, device=device) if isinstance(model, str) else model
-        memory = build_memory(episode, relevance, cache_dir, ProjectionSettings(candidates, face_size, interpolation),
-                              keep=keep, show_progress=show_progress)
+        memory = build_memory(episode, relevance, cache_dir, settings, keep=keep, show_progress=show_progress)
     shown = sheet_frames(len(episode), sheet_rows)
     wanted = episode.frames if save_faces else [f for i, f in enumerate(episode.frames) if i in shown]
     rows = []
-    faces_iter = iter_episode_faces(replace(episode, frames=tuple(wanted)), face_size, interpolation)
+    faces_iter = iter_episode_views(replace(episode, frames=tuple(wanted)), settings.layout.names, face_size,
+                                    interpolation, settings.decode_fov)
     positions = {f.index: i for i, f in enumerate(episode.frames)}
     for frame, image, faces in progress_bar(faces_iter, total=len(wanted), description="projecting frames",
                                             enabled=show_progress):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Iterable, Iterator
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -108,12 +108,14 @@ def frame_faces(frame: Frame, face_size: int, interpolation: str = "bilinear") -
     return equirect_to_cubemap(read_equirect_frame(frame, face_size), face_size, interpolation)
 
 
-def iter_episode_faces(episode: Episode, face_size: int, interpolation: str = "bilinear"
-                       ) -> Iterator[tuple[Frame, np.ndarray, dict[str, np.ndarray]]]:
-    """(frame, decoded frame, faces) for every frame in time order, one frame decoded at a time."""
+def iter_episode_views(episode: Episode, names: Sequence[str], face_size: int, interpolation: str = "bilinear",
+                       decode_fov: float = 90.0) -> Iterator[tuple[Frame, np.ndarray, dict[str, np.ndarray]]]:
+    """(frame, decoded frame, {view name: (face_size, face_size, 3) view}) for every frame in time order, one
+    frame decoded at a time (at the resolution of `decode_fov`, as `materialize` decodes it), the views (layout
+    names: cube faces or "y45p-10f75") in the given order."""
     for frame in episode.frames:
-        image = read_equirect_frame(frame, face_size)
-        yield frame, image, equirect_to_cubemap(image, face_size, interpolation)
+        image = read_equirect_frame(frame, decode_size(face_size, decode_fov))
+        yield frame, image, dict(zip(names, project_views(image, names, face_size, interpolation)))
 
 
 def project_views(image: np.ndarray, names: Iterable[str], face_size: int,
