@@ -55,6 +55,10 @@ def test_help_shows_every_default_of_every_option():
     assert "How many views [default: the preset's, 5]." in select
     assert "Cube face size in px [default: frame width / 4]." in select
     assert "[default: cuda when available]" in select and "[default: off]" in select
+    from omnieqa.presets import preset_names
+
+    assert f"Preset: {', '.join(preset_names())}. [default: ours]" in select  # a new preset is listed by itself
+    assert "ours-refine" in preset_names()
 
 
 @pytest.fixture(scope="module")

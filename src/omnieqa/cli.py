@@ -14,6 +14,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from .errors import OmniEQAError, ParameterError
+from .presets import preset_names
 
 _STATED_DEFAULT = re.compile(r"\[default: [^\]]+\]")
 
@@ -189,8 +190,7 @@ def project(
 
 _EPISODE = typer.Argument(..., help="Episode folder: frames in time order, or an OpenEQA episode.")
 _QUESTION = typer.Argument(..., help="The question about the episode.")
-_METHOD = typer.Option("ours", "--method", help="Preset: multi-frame, rag-blip, rag-blip-cube, mmr, ours, "
-                                                 "reqa-style.")
+_METHOD = typer.Option("ours", "--method", help=f"Preset: {', '.join(preset_names())}.")
 _MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's. lite (offline, "
                                                   "CPU) finds large furniture and fixtures, misses small objects, "
                                                   "colours and text: evidence recall@5 0.77, top-1 0.45 with ours "

@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from .errors import OmniEQAError
 from .layouts import check_candidates
+from .presets import preset_names
 
 
 class PresetError(OmniEQAError, ValueError):
@@ -124,10 +125,6 @@ class MethodConfig(BaseModel):
 def _first_error(exc: ValidationError) -> str:
     err = exc.errors()[0]
     return f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}"
-
-
-def preset_names() -> list[str]:
-    return sorted(p.name[:-5] for p in resources.files("omnieqa.presets").iterdir() if p.name.endswith(".json"))
 
 
 def load_preset(name: str) -> MethodConfig:
