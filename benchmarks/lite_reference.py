@@ -3,11 +3,11 @@
     python benchmarks/lite_reference.py
 
 Averages lite's ImageNet class distribution p(c | view) over every cube face (a quarter of the frame width, as
-ingest makes them) of the real indoor panoramas in `benchmarks/data/lite_reference/` (provenance in SOURCES.md
-there; none is in the evidence set or the sample episode) and writes it to
+ingest makes them) of the real indoor panoramas in `src/omnieqa/models/data/lite_reference/` (provenance in
+SOURCES.md there; none is in the evidence set or the sample episode) and writes it to
 `src/omnieqa/models/data/lite_reference.json`. lite's score is the lift of a view's label match over this
 typical indoor view's. Run it again after changing anything lite's image side computes (weights, input size,
-preprocessing), then refit the calibration (benchmarks/calibrate.py).
+preprocessing, precision), then refit the calibration (benchmarks/calibrate.py).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-IMAGES = REPO / "benchmarks" / "data" / "lite_reference"
+IMAGES = REPO / "src" / "omnieqa" / "models" / "data" / "lite_reference"
 OUT = REPO / "src" / "omnieqa" / "models" / "data" / "lite_reference.json"
 
 
@@ -46,7 +46,8 @@ def main(argv=None) -> int:
     model = LiteRelevance(device="cpu", calibration=None)
     prior, faces = reference_distribution(model, IMAGES)
     data = {"input_size": model.input_size, "faces": faces,
-            "source": "benchmarks/data/lite_reference: " + ", ".join(p.name for p in sorted(IMAGES.glob("*.jpg"))),
+            "precision": model.precision,
+            "source": "models/data/lite_reference: " + ", ".join(p.name for p in sorted(IMAGES.glob("*.jpg"))),
             "prior": [float(f"{x:.6e}") for x in np.maximum(prior, 1e-12)]}
     args.out.write_text(json.dumps(data, indent=1) + "\n")
     top = np.argsort(-prior)[:5]

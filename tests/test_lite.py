@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -15,7 +16,8 @@ from omnieqa.models import load_model
 from omnieqa.models import lite as lite_module
 from omnieqa.models.lite import (cached_text_embeddings, content_words, files_digest, imagenet_classes,
                                  reference_prior, vocabulary)
-from omnieqa.models.lite_vision import INPUT_SIZE, OnnxModel, torch_model
+from omnieqa.models import lite_vision
+from omnieqa.models.lite_vision import INPUT_SIZE, ExportError, OnnxModel, load_vision, torch_model
 from omnieqa.views import candidate_views, materialize
 
 # Objects plainly visible in the sample episode, found by looking at every face (the sofa with red cushions, the
@@ -66,19 +68,68 @@ def test_visible_objects_rank_first(lite, sample_faces):
         assert p[best] >= 0.1, "calibrated to BLIP-2's odds, the evidence clears the paper's gamma"
 
 
-def test_onnx_features_equal_eager_torch_on_real_views(lite, sample_faces):
+def test_onnx_features_equal_eager_torch_on_real_views(lite_cache, sample_faces):
     _, pixels = sample_faces
-    assert isinstance(lite.vision, OnnxModel), "the CPU path runs ONNX Runtime"
-    assert lite.input_size == INPUT_SIZE == 320
-    assert lite.vision.session.get_inputs()[0].shape[2:] == [320, 320], "exported for lite's input size"
-    got = lite.encode(pixels[:12])
-    x = lite.pixels(pixels[:12])
-    assert tuple(x.shape) == (12, 3, 320, 320)  # 256 px faces, enlarged
+    fp32 = load_model("lite", device="cpu", backend="onnx")
+    assert isinstance(fp32.vision, OnnxModel) and fp32.precision == "float32"
+    assert fp32.input_size == INPUT_SIZE == 448
+    assert fp32.vision.session.get_inputs()[0].shape[2:] == [448, 448], "exported for lite's input size"
+    got = fp32.encode(pixels[:12])
+    x = fp32.pixels(pixels[:12])
+    assert tuple(x.shape) == (12, 3, 448, 448)  # 256 px faces, enlarged
     with torch.inference_mode():
         probs, pooled = torch_model("cpu")(x)
     torch.testing.assert_close(got["probs"], probs, atol=2e-5, rtol=1e-4)
     torch.testing.assert_close(got["embedding"], pooled, atol=1e-4, rtol=1e-4)
     assert got["probs"].argmax(-1).tolist() == probs.argmax(-1).tolist()
+
+
+def test_int8_features_stay_close_to_fp32_torch_on_real_views(lite, sample_faces):
+    """The default CPU model is the int8 one; on the sample episode's 30 faces (none of them calibration views)
+    its features stay within the measured error of eager fp32 torch: pooled-feature cosine >= 0.93 for every face
+    and 0.97 on average, the same top-1 class for at least 3 faces in 4, and each face's class distribution
+    within total variation 0.25 on average (per-tensor weights, or a quantised classifier, break these)."""
+    views, pixels = sample_faces
+    assert lite.precision == "int8" and lite.describe()["dtype"] == "int8"
+    assert "-int8-" in lite.vision.path.name
+    got = lite.encode(pixels)
+    with torch.inference_mode():
+        probs, pooled = torch_model("cpu")(lite.pixels(pixels))
+    cosine = torch.nn.functional.cosine_similarity(got["embedding"], pooled, dim=-1)
+    assert float(cosine.min()) >= 0.93 and float(cosine.mean()) >= 0.97, cosine
+    assert float((got["probs"].argmax(-1) == probs.argmax(-1)).float().mean()) >= 0.75
+    assert float(0.5 * (got["probs"] - probs).abs().sum(-1).mean()) <= 0.25
+    # and the scores keep the evidence first, as the fp32 scores do
+    scores = lite.score(got, list(VISIBLE)).score
+    for row, faces in zip(scores, VISIBLE.values()):
+        assert views[int(np.argmax(row))].id in faces
+
+
+def test_int8_model_is_rebuilt_when_missing_and_refused_when_wrong(tmp_path, monkeypatch):
+    """The int8 file is made offline from the fp32 export (96 px here, to be quick) and named by what it depends
+    on; a missing one is made again, the same; one that fails the check against fp32 raises and is not kept."""
+    size = 96
+
+    def preprocess(views):
+        return torch.from_numpy(np.stack([cv2.resize(v, (size, size), interpolation=cv2.INTER_AREA)
+                                          for v in views])).permute(0, 3, 1, 2).float().sub(127).div(128)
+
+    digest = files_digest([lite_vision.weights_path()])
+    first = load_vision(torch.device("cpu"), digest, tmp_path, "int8", size, preprocess)
+    [path] = (tmp_path / "lite").glob("*-96px-int8-*.onnx")
+    x = lite_vision.calibration_pixels(size, preprocess)
+    assert x.shape == (20, 3, 96, 96)
+    before = first.run(x)
+    path.unlink()
+    again = load_vision(torch.device("cpu"), digest, tmp_path, "int8", size, preprocess)
+    assert path.is_file()
+    for a, b in zip(before, again.run(x)):
+        np.testing.assert_array_equal(a, b)
+    monkeypatch.setattr(lite_vision, "QUANT_RECIPE", lite_vision.QUANT_RECIPE + "-other")
+    monkeypatch.setattr(lite_vision, "INT8_MIN_COSINE", 1.001)  # no real quantisation reaches it
+    with pytest.raises(ExportError, match="int8 EfficientNet-Lite0 differs from the fp32 export"):
+        load_vision(torch.device("cpu"), digest, tmp_path, "int8", size, preprocess)
+    assert list((tmp_path / "lite").glob("*-96px-int8-*.onnx")) == [path], "a refused file is not kept"
 
 
 def test_lite_features_and_embeddings(lite):
@@ -89,10 +140,12 @@ def test_lite_features_and_embeddings(lite):
     np.testing.assert_allclose(f["probs"].sum(-1).numpy(), 1.0, atol=1e-5)
     emb = lite.embed(f)
     np.testing.assert_allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-6)
-    # the head equals the package's own forward (extract_features, pooling, dropout-free classifier)
+    # the head (what every backend exports) equals the package's own forward (extract_features, pooling,
+    # dropout-free classifier)
     with torch.no_grad():
-        ref = torch_model("cpu").net(lite.pixels(views)).softmax(-1)
-    torch.testing.assert_close(f["probs"], ref, atol=1e-5, rtol=1e-4)
+        head = torch_model("cpu")
+        ref = head.net(lite.pixels(views)).softmax(-1)
+        torch.testing.assert_close(head(lite.pixels(views))[0], ref, atol=1e-5, rtol=1e-4)
 
 
 def test_question_labels_take_each_class_by_its_best_name(lite):
@@ -144,6 +197,12 @@ def test_fingerprint_follows_weight_bytes_vocabulary_and_calibration(lite, tmp_p
 
     assert load_model("lite", device="cpu", calibration=Calibration(1.0, 0.0, "log")).describe() != lite.describe()
     assert load_model("lite", device="cpu", input_size=224).describe() != lite.describe()
+    # int8 and fp32 features differ: their memories too; the fp32 ONNX and eager torch agree to 1e-5: one key
+    fp32 = load_model("lite", device="cpu", backend="onnx").describe()
+    assert fp32 != lite.describe() and fp32 == load_model("lite", device="cpu", backend="torch").describe()
+    with monkeypatch.context() as mp:  # how the int8 model is made (recipe, calibration images, ONNX Runtime)
+        mp.setattr(lite_module, "quantisation_key", lambda: "another")
+        assert load_model("lite", device="cpu").describe() != lite.describe()
     prior, digest = reference_prior()
     with monkeypatch.context() as mp:
         mp.setattr(lite_module, "reference_prior", lambda: (prior, digest[::-1]))
@@ -153,11 +212,12 @@ def test_fingerprint_follows_weight_bytes_vocabulary_and_calibration(lite, tmp_p
 
 def test_pixels_shrink_by_area_and_enlarge_bilinearly(lite):
     rng = np.random.default_rng(1)
-    small, large = rng.integers(0, 256, (100, 100, 3), dtype=np.uint8), rng.integers(0, 256, (640, 640, 3), dtype=np.uint8)
+    n = lite.input_size
+    small, large = rng.integers(0, 256, (100, 100, 3), dtype=np.uint8), rng.integers(0, 256, (2 * n, 2 * n, 3), dtype=np.uint8)
     x = lite.pixels([small, large]).numpy()
-    assert x.shape == (2, 3, 320, 320) and x.min() >= -127 / 128 and x.max() <= 1.0
+    assert x.shape == (2, 3, n, n) and x.min() >= -127 / 128 and x.max() <= 1.0
     # a 2x shrink by area is the mean of each 2x2 block; an enlargement keeps a flat image flat
-    blocks = large.reshape(320, 2, 320, 2, 3).astype(np.float64).mean(axis=(1, 3))
+    blocks = large.reshape(n, 2, n, 2, 3).astype(np.float64).mean(axis=(1, 3))
     np.testing.assert_allclose(x[1].transpose(1, 2, 0), (blocks - 127) / 128, atol=0.5 / 128 + 1e-6)
     flat = lite.pixels([np.full((64, 64, 3), 200, np.uint8)]).numpy()
     np.testing.assert_allclose(flat, (200 - 127) / 128, atol=1e-6)
