@@ -8,9 +8,10 @@
    most 0.5.
 2. Start-up: `omnieqa select EPISODE Q --model lite --no-ingest` on an existing memory (a fresh process each
    time) against `python -c "import torch, transformers"`. Goal: at most 1.5.
-3. The forward alone on one thread, eager torch at 224 px against ONNX Runtime at lite's input size (batches of
-   8, per view): on a loaded machine two-thread torch loses time to its threads waiting for each other, which
-   flatters section 1's ratio; one thread shows the kernels' own difference.
+3. One thread, per view: eager torch at 224 px against lite's image model (int8 ONNX Runtime at lite's input
+   size), the fp32 export it was quantised from, and lite's whole ingest (section 1's build, one thread): on a
+   loaded machine two-thread torch loses time to its threads waiting for each other, which flatters section 1's
+   ratio; one thread shows the kernels' own difference. Forwards in batches of 8.
 Medians of --repeats runs, wall clock and CPU time (user + sys) both: on a shared machine the CPU-time ratio is
 the steadier one.
 """
@@ -121,17 +122,25 @@ def main(argv=None) -> int:
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    onnx = OnnxModel(next((cache / "lite").glob("*.onnx")), threads=1)
+    int8 = OnnxModel(model.vision.path, threads=1)
+    fp32 = OnnxModel(next(p for p in (cache / "lite").glob(f"*-{model.input_size}px.onnx")), threads=1)
     lite_x8 = torch.randn(8, 3, model.input_size, model.input_size)
+    single = LiteRelevance(device="cpu", cache_dir=cache)  # its ONNX Runtime session takes torch's one thread
+    single.vision
     with torch.inference_mode():
-        eager(x8), onnx(lite_x8)
+        eager(x8), int8(lite_x8), fp32(lite_x8)
         one = [median_pair([timed(lambda: fn(x)) for _ in range(args.repeats * 2)])
-               for fn, x in ((eager, x8), (onnx, lite_x8))]
+               for fn, x in ((eager, x8), (int8, lite_x8), (fp32, lite_x8))]
+        whole = median_pair([timed(lambda: build_memory(episode, single, cache / f"one{r}", ProjectionSettings(),
+                                                        show_progress=False)) for r in range(args.repeats)])
     torch.set_num_threads(threads)
-    print("\n3. forward alone, one thread, per view    wall ms    CPU ms")
-    for name, (wall, cpu) in zip(("eager torch at 224 px", f"ONNX Runtime at {model.input_size} px"), one):
-        print(f"   {name:<36} {wall / 8 * 1e3:8.1f}  {cpu / 8 * 1e3:8.1f}")
-    print(f"   ratio                                  {one[1][0] / one[0][0]:8.2f}  {one[1][1] / one[0][1]:8.2f}")
+    one = [(wall / 8, cpu / 8) for wall, cpu in one] + [(whole[0] / views, whole[1] / views)]
+    print("\n3. one thread, per view                 wall ms    CPU ms   ratio to eager (wall, CPU)")
+    names = ("eager torch forward at 224 px", f"lite's int8 forward at {model.input_size} px",
+             f"fp32 ONNX forward at {model.input_size} px", "lite's whole ingest")
+    for name, (wall, cpu) in zip(names, one):
+        print(f"   {name:<36} {wall * 1e3:8.1f}  {cpu * 1e3:8.1f}   {wall / one[0][0]:5.2f} {cpu / one[0][1]:5.2f}"
+              + ("   (goal <= 0.5)" if name == names[-1] else ""))
     return 0
 
 
