@@ -187,7 +187,7 @@ def quantise_onnx(fp32: Path, path: Path, pixels: np.ndarray) -> Path:
         if not (cosine.min() >= INT8_MIN_COSINE and top1 >= INT8_MIN_TOP1):
             raise ExportError(f"int8 EfficientNet-Lite0 differs from the fp32 export on the reference views: pooled "
                               f"cosine down to {cosine.min():.3f} (need {INT8_MIN_COSINE}), top-1 class agrees for "
-                              f"{top1:.2f} (need {INT8_MIN_TOP1}); use lite's backend 'onnx' (fp32)")
+                              f"{top1:.2f} (need {INT8_MIN_TOP1}); load lite with backend='onnx' (fp32) instead")
         os.replace(out, path)
     return path
 
