@@ -210,7 +210,8 @@ def test_fingerprint_follows_weight_bytes_vocabulary_and_calibration(lite, tmp_p
 def test_pixels_shrink_by_area_and_enlarge_bilinearly(lite):
     rng = np.random.default_rng(1)
     n = lite.input_size
-    small, large = rng.integers(0, 256, (100, 100, 3), dtype=np.uint8), rng.integers(0, 256, (2 * n, 2 * n, 3), dtype=np.uint8)
+    small = rng.integers(0, 256, (100, 100, 3), dtype=np.uint8)
+    large = rng.integers(0, 256, (2 * n, 2 * n, 3), dtype=np.uint8)
     x = lite.pixels([small, large]).numpy()
     assert x.shape == (2, 3, n, n) and x.min() >= -127 / 128 and x.max() <= 1.0
     # a 2x shrink by area is the mean of each 2x2 block; an enlargement keeps a flat image flat
