@@ -232,7 +232,9 @@ def test_packaged_reference_is_what_the_reference_panoramas_give(lite):
     computed, faces = module.reference_distribution(lite, module.IMAGES)
     prior, _ = reference_prior()
     assert faces == 12 and prior.sum() == pytest.approx(1.0, abs=1e-4)
-    np.testing.assert_allclose(prior, computed, rtol=1e-3, atol=1e-7)
+    # Here the int8 model reproduces it to 3e-9; total variation 0.01 leaves room for another CPU's int8 kernels
+    # and still refuses a reference made with the fp32 model (0.07 away).
+    assert 0.5 * np.abs(prior - computed).sum() <= 0.01
 
 
 def test_lite_text_embedding_equals_sentence_transformers(lite):
