@@ -6,7 +6,6 @@ import json
 import os
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -106,26 +105,21 @@ def test_int8_model_is_rebuilt_when_missing_and_refused_when_wrong(tmp_path, mon
     """The int8 file is made offline from the fp32 export (96 px here, to be quick) and named by what it depends
     on; a missing one is made again, the same; one that fails the check against fp32 raises and is not kept."""
     size = 96
-
-    def preprocess(views):
-        return torch.from_numpy(np.stack([cv2.resize(v, (size, size), interpolation=cv2.INTER_AREA)
-                                          for v in views])).permute(0, 3, 1, 2).float().sub(127).div(128)
-
     digest = files_digest([lite_vision.weights_path()])
-    first = load_vision(torch.device("cpu"), digest, tmp_path, "int8", size, preprocess)
+    first = load_vision(torch.device("cpu"), digest, tmp_path, "int8", size)
     [path] = (tmp_path / "lite").glob("*-96px-int8-*.onnx")
-    x = lite_vision.calibration_pixels(size, preprocess)
+    x = lite_vision.calibration_pixels(size)
     assert x.shape == (20, 3, 96, 96)
     before = first.run(x)
     path.unlink()
-    again = load_vision(torch.device("cpu"), digest, tmp_path, "int8", size, preprocess)
+    again = load_vision(torch.device("cpu"), digest, tmp_path, "int8", size)
     assert path.is_file()
     for a, b in zip(before, again.run(x)):
         np.testing.assert_array_equal(a, b)
     monkeypatch.setattr(lite_vision, "QUANT_RECIPE", lite_vision.QUANT_RECIPE + "-other")
     monkeypatch.setattr(lite_vision, "INT8_MIN_COSINE", 1.001)  # no real quantisation reaches it
     with pytest.raises(ExportError, match="int8 EfficientNet-Lite0 differs from the fp32 export"):
-        load_vision(torch.device("cpu"), digest, tmp_path, "int8", size, preprocess)
+        load_vision(torch.device("cpu"), digest, tmp_path, "int8", size)
     assert list((tmp_path / "lite").glob("*-96px-int8-*.onnx")) == [path], "a refused file is not kept"
 
 

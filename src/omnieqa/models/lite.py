@@ -41,13 +41,13 @@ from importlib import resources
 from pathlib import Path
 from typing import Sequence
 
-import cv2
 import numpy as np
 import torch
 
 from .base import Features, Scores, batches, l2_normalise, pick_device
 from .calibration import Calibration, calibration_for
-from .lite_vision import INPUT_SIZE, files_digest, load_vision, quantisation_key, resolve_backend, weights_path
+from .lite_vision import (INPUT_SIZE, files_digest, load_vision, preprocess, quantisation_key, resolve_backend,
+                          weights_path)
 from .minilm import MiniLM
 
 TAU = 0.05
@@ -170,7 +170,7 @@ class LiteRelevance:
         """The image model, loaded on first use: scoring stored features never needs it."""
         if self._vision is None:
             self._vision = load_vision(self.device, self.weights_digest, self.cache_dir, self.backend,
-                                       self.input_size, self.pixels)
+                                       self.input_size)
         return self._vision
 
     def embed_text(self, texts: Sequence[str]) -> torch.Tensor:
@@ -178,15 +178,8 @@ class LiteRelevance:
         return self.minilm.embed(texts)
 
     def pixels(self, views: Sequence[np.ndarray]) -> torch.Tensor:
-        """(N, 3, S, S) inputs, S = input_size, scaled as the TF-Lite weights expect: (x - 127) / 128, RGB. Larger
-        views are area-averaged down, smaller ones bilinearly enlarged."""
-        size = self.input_size
-        resized = [cv2.resize(v, (size, size), interpolation=cv2.INTER_AREA if min(v.shape[:2]) >= size
-                              else cv2.INTER_LINEAR) for v in views]
-        # OpenCV's one pass to scaled NCHW float32: at 448 px a third of what torch's permute, cast and two
-        # arithmetic passes cost (0.7 against 1.9 ms per view on one core), the same values.
-        x = cv2.dnn.blobFromImages(resized, 1.0 / 128.0, (size, size), (127.0, 127.0, 127.0), swapRB=False)
-        return torch.from_numpy(x).to(self.device)
+        """(N, 3, S, S) inputs on the model's device, S = input_size (`lite_vision.preprocess`)."""
+        return torch.from_numpy(preprocess(views, self.input_size)).to(self.device)
 
     @torch.inference_mode()
     def encode(self, views: Sequence[np.ndarray]) -> Features:

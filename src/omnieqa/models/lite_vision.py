@@ -38,8 +38,9 @@ from ..errors import OmniEQAError
 INPUT_SIZE = 448
 BACKENDS = ("auto", "torch", "onnx", "int8")
 _EXPORT_ATOL = 1e-4  # fp32 kernels differ in summation order only: probabilities agree to ~1e-6
-# The int8 model on the reference views against the fp32 export (measured: pooled-feature cosine 0.95-0.99, top-1
-# class the same for about 85% of views); a broken quantisation (per-tensor weights: cosine ~0.6) fails both.
+# The int8 model on the reference views against the fp32 export (measured at 448 px: pooled-feature cosine 0.94 at
+# least and 0.98 on average, the same top-1 class for 85% of views); a broken quantisation (per-tensor weights:
+# cosine 0.6-0.75, the same top-1 class for 17%) fails both.
 INT8_MIN_COSINE = 0.9
 INT8_MIN_TOP1 = 0.7
 QUANT_RECIPE = "qdq:u8-activations:s8-per-channel-weights:minmax:fp32-classifier:v1"
@@ -175,7 +176,7 @@ def quantise_onnx(fp32: Path, path: Path, pixels: np.ndarray) -> Path:
     with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
         prepared, out = Path(tmp) / "prepared.onnx", Path(tmp) / "int8.onnx"
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the quantiser's advice to pre-process: done just above
+            warnings.simplefilter("ignore")  # the quantiser's notes; quant_pre_process is the step it advises
             q.quant_pre_process(str(fp32), str(prepared))
             q.quantize_static(str(prepared), str(out), Reader(), quant_format=q.QuantFormat.QDQ, per_channel=True,
                               activation_type=q.QuantType.QUInt8, weight_type=q.QuantType.QInt8,
@@ -207,21 +208,32 @@ def resolve_backend(device: torch.device, backend: str = "auto") -> str:
     return "int8" if device.type == "cpu" and onnx_available() else "torch"
 
 
-def calibration_pixels(size: int, preprocess) -> np.ndarray:
-    """(20, 3, size, size) inputs of the reference panoramas' CALIBRATION_LAYOUT views, as ingest cuts them
-    (a quarter of the frame width) and `preprocess` (lite's `pixels`) scales them."""
+def preprocess(views: Sequence[np.ndarray], size: int = INPUT_SIZE) -> np.ndarray:
+    """(N, 3, size, size) float32 inputs of uint8 (H, W, 3) RGB views, scaled as the TF-Lite weights expect:
+    (x - 127) / 128. Larger views are area-averaged down, smaller ones bilinearly enlarged."""
+    import cv2
+
+    resized = [cv2.resize(v, (size, size), interpolation=cv2.INTER_AREA if min(v.shape[:2]) >= size
+                          else cv2.INTER_LINEAR) for v in views]
+    # OpenCV's one pass to scaled NCHW float32: at 448 px a third of what torch's permute, cast and two
+    # arithmetic passes cost (0.7 against 1.9 ms per view on one core), the same values.
+    return cv2.dnn.blobFromImages(resized, 1.0 / 128.0, (size, size), (127.0, 127.0, 127.0), swapRB=False)
+
+
+def calibration_pixels(size: int) -> np.ndarray:
+    """(20, 3, size, size) inputs of the reference panoramas' CALIBRATION_LAYOUT views, cut as ingest cuts them
+    (a quarter of the frame width) and preprocessed as lite preprocesses every view."""
     from ..episode import load_episode
     from ..views import auto_face_size, candidate_views, materialize
 
     episode = load_episode(reference_folder())
-    views = materialize(episode, candidate_views(episode, CALIBRATION_LAYOUT), auto_face_size(episode))
-    return preprocess(views).cpu().numpy()
+    return preprocess(materialize(episode, candidate_views(episode, CALIBRATION_LAYOUT), auto_face_size(episode)),
+                      size)
 
 
 def load_vision(device: torch.device, weights_digest: str, cache_dir: Path, backend: str = "auto",
-                size: int = INPUT_SIZE, preprocess=None):
-    """The image model for `backend` (see `resolve_backend`), for (N, 3, size, size) inputs; `preprocess` (views
-    -> pixels) makes the int8 model's calibration inputs."""
+                size: int = INPUT_SIZE):
+    """The image model for `backend` (see `resolve_backend`), for (N, 3, size, size) inputs."""
     kind = resolve_backend(device, backend)
     if kind == "torch":
         return torch_model(device)
@@ -233,5 +245,5 @@ def load_vision(device: torch.device, weights_digest: str, cache_dir: Path, back
     key = hashlib.blake2b(quantisation_key().encode(), digest_size=8).hexdigest()
     path = cache_dir / "lite" / f"efficientnet-lite0-{weights_digest}-{size}px-int8-{key}.onnx"
     if not path.is_file():
-        quantise_onnx(fp32, path, calibration_pixels(size, preprocess))
+        quantise_onnx(fp32, path, calibration_pixels(size))
     return OnnxModel(path)
