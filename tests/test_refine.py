@@ -120,14 +120,14 @@ def test_pipeline_refines_with_stored_views(lite_pipeline, sample_episode_dir, m
     calls = []
     encode = type(model).encode
     monkeypatch.setattr(type(model), "encode", lambda self, views: calls.append(len(views)) or encode(self, views))
-    from omnieqa.memory import FrameStore
+    from omnieqa.view_store import ViewStore
 
     reads = []
-    read = FrameStore.read
-    monkeypatch.setattr(FrameStore, "read", lambda self, *a: reads.append(self.folder) or read(self, *a))
+    read = ViewStore._pread
+    monkeypatch.setattr(ViewStore, "_pread", lambda self, *a: reads.append(a) or read(self, *a))
     again = pipeline.select(episode, "Where is the bathtub?")
     assert calls == [] and again.selected == result.selected
-    assert "views" not in reads  # and, in this process, no probed view's file is read again
+    assert reads == []  # and, in this process, no probed view is read from disk again
 
 
 def test_select_json_carries_angles_and_origins(sample_episode_dir, tmp_path):

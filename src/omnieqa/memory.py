@@ -6,15 +6,17 @@ encoded once):
     <cache>/<settings key>/settings.json                 model spec and description, projection settings, keep
     <cache>/<settings key>/frames/<frame hash>.safetensors one file per frame: its views' features
     <cache>/<settings key>/episodes/<episode id>.json      the manifest: frames in order with their hash records
+    <cache>/<settings key>/views/store.data, store.index   views outside the layout (refined ones), appended as
+                                                          probed (`omnieqa.view_store`)
 
 The settings key hashes the model's description (`RelevanceModel.describe`: weights and adapter by content or hub
 commit, the dtype and device type it encodes with, its feature-format version), the projection settings and what
 is kept; a frame's hash is its file content's, re-read unless `omnieqa.hashing`'s rule shows the file cannot have
 changed since the manifest recorded it (a rewrite that restores size and mtime, as `cp -p` does, is re-read). So a
 changed frame re-encodes that frame only, added frames encode only the new ones, and a changed model, adapter,
-dtype, device type or face size uses another key, i.e. rebuilds. Every file is written to a
+dtype, device type or face size uses another key, i.e. rebuilds. Every other file is written to a
 temporary name and renamed into place, so a killed build leaves no corrupt file and the next build resumes from
-the frames already written. Each frame file carries a checksum of its tensors: a corrupt file is detected when
+the frames already written (the view store is appended under a lock, and what a killed writer left is dropped). Each frame file carries a checksum of its tensors: a corrupt file is detected when
 read and re-encoded. With keep="embeddings" (a disk budget) the heavy `state_keys` of the model (BLIP-2's vision
 states, about 1.9 MB per view in fp16) are not stored and are recomputed from the frames when a question needs
 them.
@@ -43,6 +45,7 @@ from .models.base import Features, RelevanceModel, Scores, concat_features, desc
 from .progress import progress_bar
 from .layouts import Layout, check_candidates, parse_layout
 from .projection.maps import check_interpolation
+from .view_store import ViewStore
 from .views import CandidateView, auto_face_size, candidate_views, materialize
 
 FORMAT = "omnieqa-memory-2"
@@ -102,15 +105,13 @@ def _frame_views(frame: Frame, settings: ProjectionSettings) -> list[CandidateVi
 
 
 class FrameStore:
-    """The frame files of one settings key: write, check and read per-frame features. With folder="views" it
-    holds single views outside the layout (refined views), named "<frame hash>-<view name>"."""
+    """The frame files of one settings key: write, check and read per-frame features."""
 
-    def __init__(self, root: Path, folder: str = "frames"):
+    def __init__(self, root: Path):
         self.root = root
-        self.folder = folder
 
     def path(self, frame_hash: str) -> Path:
-        return self.root / self.folder / f"{frame_hash}.safetensors"
+        return self.root / "frames" / f"{frame_hash}.safetensors"
 
     def write(self, frame_hash: str, features: Features, settings_key: str) -> None:
         tensors = {k: v.contiguous() for k, v in features.items()}
@@ -169,8 +170,10 @@ class EpisodeMemory:
     def __post_init__(self):
         self._features: Features | None = None
         self._prepared: Features | None = None
-        self._views: OrderedDict[CandidateView, Features] = OrderedDict()  # view store reads, latest last
+        self._views: OrderedDict[str, Features] = OrderedDict()  # view store reads by name, latest last
         self._views_bytes = 0
+        self._view_store: ViewStore | None = None
+        self._hash_of: dict[int, str] | None = None
 
     @property
     def view_ids(self) -> list[str]:
@@ -231,37 +234,46 @@ class EpisodeMemory:
 
     def view_features(self, views: Sequence[CandidateView]) -> Features:
         """All features (`model.feature_keys`) of views of this episode's frames that need not be in the layout
-        (refined views), in the given order. Each is read from the memory's view store, or encoded and stored
-        there when missing (what the disk budget keeps, as for layout views), at the memory's face size,
-        interpolation and decoding resolution."""
-        store = FrameStore(self.root, "views")
-        hash_of = dict(zip((f.index for f in self.episode.frames), self.frame_hashes))
-        name = {v: f"{hash_of[v.frame]}-{v.face}" for v in views}
-        wanted = tuple(self.model.feature_keys)
-        found: dict[CandidateView, Features] = {}
-        for view in dict.fromkeys(views):
-            part = self._views.get(view) or store.read(name[view], self.key, self.stored_keys)
-            if part is not None and set(part) == set(wanted):
-                found[view] = part
-        todo = [v for v in dict.fromkeys(views) if v not in found]
+        (refined views), in the given order. Each is taken from RAM (`_keep_view`), read from the memory's view
+        store (`omnieqa.view_store`), or encoded and stored there when missing (what the disk budget keeps, as
+        for layout views), at the memory's face size, interpolation and decoding resolution. Views are known by
+        content (frame hash and view name), so identical frames share their views."""
+        if self._hash_of is None:
+            self._hash_of = dict(zip((f.index for f in self.episode.frames), self.frame_hashes))
+        name = {v: f"{self._hash_of[v.frame]}-{v.face}" for v in views}
+        wanted = set(self.model.feature_keys)
+        found: dict[str, Features] = {n: self._views[n] for n in name.values() if n in self._views}
+        stored = self.view_store.read([n for n in dict.fromkeys(name.values()) if n not in found])
+        found.update((n, part) for n, part in stored.items() if set(part) == wanted)
+        todo: dict[str, CandidateView] = {}
+        for view in views:
+            if name[view] not in found:
+                todo.setdefault(name[view], view)
         if todo:
-            pixels = materialize(self.episode, todo, self.settings.face_size, self.settings.interpolation,
+            pixels = materialize(self.episode, todo.values(), self.settings.face_size, self.settings.interpolation,
                                  self.settings.decode_fov)
             encoded = self.model.encode(pixels)
-            for i, view in enumerate(todo):
-                found[view] = {k: encoded[k][i:i + 1].clone() for k in wanted}
-                store.write(name[view], {k: found[view][k] for k in self.stored_keys}, self.key)
-        for view, part in found.items():
-            self._keep_view(view, part)
-        return concat_features([found[v] for v in views])
+            for i, n in enumerate(todo):
+                found[n] = {k: encoded[k][i:i + 1].clone() for k in self.model.feature_keys}
+            # a view stored without the state keys the disk budget drops is encoded again, but not stored again
+            self.view_store.write([(n, {k: found[n][k] for k in self.stored_keys}) for n in todo if n not in stored])
+        for n, part in found.items():
+            self._keep_view(n, part)
+        return concat_features([found[name[v]] for v in views])
 
-    def _keep_view(self, view: CandidateView, part: Features, budget: int = 256 << 20) -> None:
+    @property
+    def view_store(self) -> ViewStore:
+        if self._view_store is None:
+            self._view_store = ViewStore(self.root / "views", self.key)
+        return self._view_store
+
+    def _keep_view(self, name: str, part: Features, budget: int = 256 << 20) -> None:
         """Keep a view's features in RAM (the latest used, up to `budget` bytes: BLIP-2's vision states are
-        1.9 MB a view), so questions that probe the same views read no file."""
-        if view in self._views:
-            self._views.move_to_end(view)
+        1.9 MB a view), so questions that probe the same views read nothing."""
+        if name in self._views:
+            self._views.move_to_end(name)
             return
-        self._views[view] = part
+        self._views[name] = part
         self._views_bytes += sum(t.nbytes for t in part.values())
         while self._views_bytes > budget and len(self._views) > 1:
             _, dropped = self._views.popitem(last=False)

@@ -1,0 +1,224 @@
+"""The store of one memory's views outside its layout (refined views): one append-only data file and its index.
+
+Refinement probes ~140 views a question; one file per view made reading them cost more than scoring them. Here a
+memory's views live in two files under `<memory>/views/`:
+
+    store.data    records, back to back: u32 layout length, the layout (JSON: [[key, dtype, shape], ...]), then
+                  each tensor's bytes in that order, padded to 8 bytes
+    store.index   a header naming the format and the memory's settings key, then one fixed 40-byte entry per
+                  record: blake2b-128 of the view's name, offset and length of its record, the CRC-32 of the name
+                  digest and the record (seeded by the header), and the entry's own CRC-32
+
+A reader takes the index entries it finds complete and valid, and reads a record with one `pread`; a record is
+returned only if its length and CRC-32 match its entry, so a record of another key, cut short or overwritten is
+never read as features (the caller re-encodes the view). Writers append under an exclusive `fcntl.flock` on the
+index, so processes sharing a memory (a service and an evaluation run) never interleave: under the lock a writer
+first drops what a killed writer left (a partial entry, records with no entry, entries past the data's end) by
+truncating both files, then appends its records, syncs them, and only then appends and syncs their entries. The
+latest entry of a name wins.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import struct
+import zlib
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator, Mapping, Sequence
+
+import torch
+
+Features = dict[str, torch.Tensor]
+
+VIEW_FORMAT = "omnieqa-views-1"
+_HEADER_SIZE = 64
+_ENTRY = struct.Struct("<16sQQI")  # name digest, record offset, record length, record CRC-32
+_ENTRY_SIZE = _ENTRY.size + 4      # + the entry's own CRC-32
+_ALIGN = 8
+
+
+def name_digest(name: str) -> bytes:
+    return hashlib.blake2b(name.encode(), digest_size=16).digest()
+
+
+def _pad(n: int) -> int:
+    return -n % _ALIGN
+
+
+def encode_record(features: Mapping[str, torch.Tensor]) -> bytes:
+    """A record of one view's features (each (1, ...) CPU tensor), bit for bit."""
+    tensors = {k: v.detach().cpu().contiguous() for k, v in features.items()}
+    layout = json.dumps([[k, str(t.dtype).removeprefix("torch."), list(t.shape)] for k, t in tensors.items()],
+                        separators=(",", ":")).encode()
+    parts = [struct.pack("<I", len(layout)), layout, b"\0" * _pad(4 + len(layout))]
+    for t in tensors.values():
+        raw = t.reshape(-1).view(torch.uint8).numpy().tobytes()
+        parts += [raw, b"\0" * _pad(len(raw))]
+    return b"".join(parts)
+
+
+class _Layouts:
+    """Parsed record layouts by their JSON bytes (the views of one memory share one)."""
+
+    def __init__(self):
+        self._parsed: dict[bytes, list[tuple[str, torch.dtype, tuple[int, ...], int, int]]] = {}
+
+    def decode(self, record: bytearray) -> Features:
+        """The features of a record whose CRC matched (so its layout is one that `encode_record` wrote)."""
+        (n,) = struct.unpack_from("<I", record)
+        layout = bytes(record[4:4 + n])
+        fields = self._parsed.get(layout)
+        if fields is None:
+            fields, offset = [], 4 + n + _pad(4 + n)
+            for key, dtype, shape in json.loads(layout):
+                dtype = getattr(torch, dtype)
+                count = 1
+                for s in shape:
+                    count *= s
+                fields.append((key, dtype, tuple(shape), offset, count))
+                offset += count * dtype.itemsize + _pad(count * dtype.itemsize)
+            self._parsed[layout] = fields
+        return {key: torch.frombuffer(record, dtype=dtype, count=count, offset=offset).reshape(shape)
+                for key, dtype, shape, offset, count in fields}
+
+
+class ViewStore:
+    """The views of one memory (settings key) under `folder`; see the module docstring. Views are named by the
+    caller ("<frame hash>-<view name>")."""
+
+    def __init__(self, folder: Path, settings_key: str):
+        self.folder = Path(folder)
+        self.data_path = self.folder / "store.data"
+        self.index_path = self.folder / "store.index"
+        self.header = f"{VIEW_FORMAT} {settings_key}".encode().ljust(_HEADER_SIZE)
+        self._seed = zlib.crc32(self.header)
+        self._layouts = _Layouts()
+        self._data_fd: int | None = None
+        self._restart(0)
+
+    def __del__(self):
+        if self._data_fd is not None:
+            os.close(self._data_fd)
+
+    def read(self, names: Sequence[str]) -> dict[str, Features]:
+        """The stored features of those of `names` that are stored intact (the others are left out)."""
+        digests = {name: name_digest(name) for name in names}
+        if any(d not in self._index for d in digests.values()):
+            self._refresh()
+        out = {}
+        for name, digest in digests.items():
+            entry = self._index.get(digest)
+            record = None if entry is None else self._pread(entry[0], entry[1])
+            if record is not None and self._crc(digest, record) == entry[2]:
+                out[name] = self._layouts.decode(record)
+        return out
+
+    def write(self, items: Sequence[tuple[str, Mapping[str, torch.Tensor]]]) -> None:
+        """Append the views' features (name, {key: (1, ...) tensor}) in one locked append."""
+        if not items:
+            return
+        records = [(name_digest(name), encode_record(features)) for name, features in items]
+        with self._locked() as index_fd:
+            offset = self._repair(index_fd)
+            entries = []
+            for digest, record in records:
+                entry = _ENTRY.pack(digest, offset, len(record), self._crc(digest, record))
+                entries.append(entry + struct.pack("<I", zlib.crc32(entry)))
+                offset += len(record)
+            data_fd = os.open(self.data_path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                os.pwrite(data_fd, b"".join(r for _, r in records), self._end)
+                os.fsync(data_fd)  # the records are on disk before any entry points at them
+            finally:
+                os.close(data_fd)
+            os.pwrite(index_fd, b"".join(entries), self._read_to)
+            os.fsync(index_fd)
+            self._take(b"".join(entries))
+
+    def size(self) -> int:
+        """Bytes on disk (data and index)."""
+        return sum(p.stat().st_size for p in (self.data_path, self.index_path) if p.exists())
+
+    def _crc(self, digest: bytes, record: bytes | bytearray) -> int:
+        return zlib.crc32(record, zlib.crc32(digest, self._seed))
+
+    def _restart(self, read_to: int) -> None:
+        """Forget every entry taken; the next ones are read from `read_to` (0: the header is not read yet)."""
+        self._index: dict[bytes, tuple[int, int, int]] = {}  # name digest -> (offset, length, record crc)
+        self._read_to = read_to  # index bytes taken so far
+        self._end = 0  # where the last entry's record ends: records are appended in entry order
+
+    @contextmanager
+    def _locked(self) -> Iterator[int]:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.index_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield fd
+        finally:
+            os.close(fd)  # releases the lock
+
+    def _repair(self, index_fd: int) -> int:
+        """Under the lock: take every valid entry, cut off what a killed writer left (a partial entry, records
+        no entry points at) and return where the next record goes. A store of another format or key, or one
+        whose entries point past its data (records lost with the machine), is emptied."""
+        size = os.fstat(index_fd).st_size
+        if size < self._read_to or self._read_to == 0:
+            self._restart(_HEADER_SIZE)
+        if size < _HEADER_SIZE or os.pread(index_fd, _HEADER_SIZE, 0) != self.header:
+            size = self._empty(index_fd)
+        self._take(os.pread(index_fd, size - self._read_to, self._read_to))
+        data_size = self.data_path.stat().st_size if self.data_path.exists() else 0
+        if data_size < self._end:
+            size = self._empty(index_fd)
+        if size > self._read_to:
+            os.ftruncate(index_fd, self._read_to)
+        if data_size > self._end:
+            os.truncate(self.data_path, self._end)
+        return self._end
+
+    def _empty(self, index_fd: int) -> int:
+        os.ftruncate(index_fd, 0)
+        os.pwrite(index_fd, self.header, 0)
+        if self.data_path.exists():
+            os.truncate(self.data_path, 0)
+        self._restart(_HEADER_SIZE)
+        return _HEADER_SIZE
+
+    def _refresh(self) -> None:
+        """Take the entries other processes appended since the last look (no lock: a partial entry is left for
+        later)."""
+        try:
+            with open(self.index_path, "rb") as f:
+                if self._read_to == 0 or os.fstat(f.fileno()).st_size < self._read_to:
+                    if f.read(_HEADER_SIZE) != self.header:
+                        return
+                    self._restart(_HEADER_SIZE)
+                f.seek(self._read_to)
+                self._take(f.read())
+        except FileNotFoundError:
+            return
+
+    def _take(self, raw: bytes) -> None:
+        """Take the complete, valid entries at the start of `raw` (the index's bytes from `_read_to` on)."""
+        for start in range(0, len(raw) - _ENTRY_SIZE + 1, _ENTRY_SIZE):
+            entry = raw[start:start + _ENTRY.size]
+            if struct.unpack_from("<I", raw, start + _ENTRY.size)[0] != zlib.crc32(entry):
+                return
+            digest, offset, length, crc = _ENTRY.unpack(entry)
+            self._index[digest] = (offset, length, crc)
+            self._end = offset + length
+            self._read_to += _ENTRY_SIZE
+
+    def _pread(self, offset: int, length: int) -> bytearray | None:
+        if self._data_fd is None:
+            try:
+                self._data_fd = os.open(self.data_path, os.O_RDONLY)
+            except FileNotFoundError:
+                return None
+        record = bytearray(length)
+        return record if os.preadv(self._data_fd, [record], offset) == length else None
