@@ -10,6 +10,7 @@ import time
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from itertools import repeat
 from pathlib import Path
 from typing import Sequence
 
@@ -257,9 +258,9 @@ class Pipeline:
             if new:
                 features = memory.view_features(new)
                 fresh = memory.model.score(memory.model.prepare(features), [result.question])
-                for j, (view, emb) in enumerate(zip(new, memory.model.embed(features))):
-                    probed[view] = (fresh.score[0, j], None if fresh.probability is None else fresh.probability[0, j],
-                                    fresh.relevance(on)[0, j], emb)
+                probability = repeat(None) if fresh.probability is None else fresh.probability[0]
+                probed.update(zip(new, zip(fresh.score[0], probability, fresh.relevance(on)[0],
+                                           memory.model.embed(features))))
             rows = [known(v) for v in probes]
             return np.array([r[2] for r in rows]), np.stack([r[3] for r in rows])
 

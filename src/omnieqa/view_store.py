@@ -23,6 +23,7 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import json
+import math
 import os
 import struct
 import zlib
@@ -67,22 +68,21 @@ class _Layouts:
     def __init__(self):
         self._parsed: dict[bytes, list[tuple[str, torch.dtype, tuple[int, ...], int, int]]] = {}
 
-    def decode(self, record: bytearray) -> Features:
-        """The features of a record whose CRC matched (so its layout is one that `encode_record` wrote)."""
-        (n,) = struct.unpack_from("<I", record)
-        layout = bytes(record[4:4 + n])
+    def decode(self, buffer: bytearray, start: int) -> Features:
+        """The features of the record at `start` in `buffer`, which passed its CRC (so `encode_record` wrote it);
+        the tensors share the buffer's memory."""
+        (n,) = struct.unpack_from("<I", buffer, start)
+        layout = bytes(buffer[start + 4:start + 4 + n])
         fields = self._parsed.get(layout)
         if fields is None:
             fields, offset = [], 4 + n + _pad(4 + n)
             for key, dtype, shape in json.loads(layout):
                 dtype = getattr(torch, dtype)
-                count = 1
-                for s in shape:
-                    count *= s
+                count = math.prod(shape)
                 fields.append((key, dtype, tuple(shape), offset, count))
                 offset += count * dtype.itemsize + _pad(count * dtype.itemsize)
             self._parsed[layout] = fields
-        return {key: torch.frombuffer(record, dtype=dtype, count=count, offset=offset).reshape(shape)
+        return {key: torch.frombuffer(buffer, dtype=dtype, count=count, offset=start + offset).reshape(shape)
                 for key, dtype, shape, offset, count in fields}
 
 
@@ -105,16 +105,24 @@ class ViewStore:
             os.close(self._data_fd)
 
     def read(self, names: Sequence[str]) -> dict[str, Features]:
-        """The stored features of those of `names` that are stored intact (the others are left out)."""
+        """The stored features of those of `names` that are stored intact (the others are left out). Records that
+        lie back to back (views probed together were appended together) are read with one `pread`."""
         digests = {name: name_digest(name) for name in names}
         if any(d not in self._index for d in digests.values()):
             self._refresh()
+        wanted = sorted((self._index[d], name, d) for name, d in digests.items() if d in self._index)
         out = {}
-        for name, digest in digests.items():
-            entry = self._index.get(digest)
-            record = None if entry is None else self._pread(entry[0], entry[1])
-            if record is not None and self._crc(digest, record) == entry[2]:
-                out[name] = self._layouts.decode(record)
+        while wanted:
+            run = 1
+            while run < len(wanted) and wanted[run][0][0] == wanted[run - 1][0][0] + wanted[run - 1][0][1]:
+                run += 1
+            start = wanted[0][0][0]
+            buffer = self._pread(start, wanted[run - 1][0][0] + wanted[run - 1][0][1] - start)
+            for (offset, length, crc), name, digest in wanted[:run]:
+                at = offset - start
+                if at + length <= len(buffer) and self._crc(digest, memoryview(buffer)[at:at + length]) == crc:
+                    out[name] = self._layouts.decode(buffer, at)
+            wanted = wanted[run:]
         return out
 
     def write(self, items: Sequence[tuple[str, Mapping[str, torch.Tensor]]]) -> None:
@@ -214,11 +222,13 @@ class ViewStore:
             self._end = offset + length
             self._read_to += _ENTRY_SIZE
 
-    def _pread(self, offset: int, length: int) -> bytearray | None:
+    def _pread(self, offset: int, length: int) -> bytearray:
+        """Up to `length` bytes of the data file from `offset` (fewer where it ends)."""
         if self._data_fd is None:
             try:
                 self._data_fd = os.open(self.data_path, os.O_RDONLY)
             except FileNotFoundError:
-                return None
-        record = bytearray(length)
-        return record if os.preadv(self._data_fd, [record], offset) == length else None
+                return bytearray()
+        buffer = bytearray(length)
+        del buffer[os.preadv(self._data_fd, [buffer], offset):]
+        return buffer
