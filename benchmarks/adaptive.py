@@ -16,9 +16,10 @@
    itself), recall@1 and @5.
 3. Cost per question, same model, same episode, warm memory (built, and for refinement its probed views already
    encoded by an earlier pass over the same questions): scoring + selection + refinement, median over the seam
-   questions, `ours-refine` (and ring:8) against `ours`, on an episode of OpenEQA's size (170 frames: the seam
-   rooms over and over, so the content-addressed memory encodes only the distinct ones; 1020 cube faces to score)
-   and on a seam episode itself (two frames, where the ~150 views refinement probes outnumber the 12 candidates).
+   questions (the best of three passes, each measuring every method in turn), `ours-refine` (and ring:8) against
+   `ours`, on an episode of OpenEQA's size (170 frames: the seam rooms over and over, so the content-addressed
+   memory encodes only the distinct ones; 1020 cube faces to score) and on a seam episode itself (two frames,
+   where the ~150 views refinement probes outnumber the 12 candidates).
    The cold refinement (first pass on that episode, probes encoded) is printed beside it.
 
 Methods: `ours` (cube, the paper's), `ours:candidates=ring:8`, `ours-refine` (cube then refined), each with the
@@ -94,14 +95,21 @@ def per_question_seconds(pipeline, episode, questions) -> float:
     return statistics.median(times)
 
 
-def warm_seconds(spec: str, device: str, cache: Path, name: str, episode, questions, passes: int = 3) -> float:
-    """`per_question_seconds` with a freshly loaded model over a warm memory (the memory and the views earlier
-    passes probed are on disk, but no question has been seen by this model: lite keeps a question's labels);
-    the best of `passes`, each with its own model, since the machine is shared."""
+def warm_seconds(spec: str, device: str, cache: Path, episodes: dict, questions, passes: int = 3) -> dict:
+    """{(method, episode name): `per_question_seconds`} with a freshly loaded model each time over a warm memory
+    (the memory and the views earlier passes probed are on disk, but no question has been seen by this model:
+    lite keeps a question's labels); the best of `passes`. Each pass measures every method in turn, so that the
+    load of the shared machine weighs on all of them alike."""
     from omnieqa.models import load_model
 
-    return min(per_question_seconds(pipelines(spec, load_model(spec, device=device), cache)[name], episode,
-                                    questions) for _ in range(passes))
+    best: dict = {}
+    for _ in range(passes):
+        for where, episode in episodes.items():
+            for name in METHODS:
+                pipeline = pipelines(spec, load_model(spec, device=device), cache)[name]
+                seconds = per_question_seconds(pipeline, episode, questions)
+                best[name, where] = min(seconds, best.get((name, where), float("inf")))
+    return best
 
 
 def long_episode(episodes, folder: Path, n: int = 170):
@@ -165,21 +173,20 @@ def main(argv=None) -> int:
         cache = root / f"cache-{label.replace(' ', '_')}"
         runs = pipelines(spec, model, cache)
         texts = [q.question for q in seam_questions]
-        base = {}
+        episodes, cold = {"long": long, "seam": seams}, {}
         for name, pipeline in runs.items():
-            cold = per_question_seconds(pipeline, seams, texts)  # builds the memory and encodes the probes
-            cost = {}
-            for where, episode in (("long", long), ("seam", seams)):
+            cold[name] = per_question_seconds(pipeline, seams, texts)  # builds the memory and encodes the probes
+            for episode in episodes.values():
                 per_question_seconds(pipeline, episode, texts)  # this episode's memory and probes, on disk
-                cost[where] = warm_seconds(spec, args.device, cache, name, episode, texts)
-            base = cost if name == "cube" else base
+        cost = warm_seconds(spec, args.device, cache, episodes, texts)
+        for name, pipeline in runs.items():
             results = [r for ep, qs in seam_sets for r in pipeline.select_many(ep, [q.question for q in qs])]
             whole, shown = whole_object(results, [q for _, qs in seam_sets for q in qs])
             picked = pipeline.select_many(real, [q.question for q in labelled])
             print(f"{label:<11} {name:<8} {whole:>6.2f} {shown:>6.2f} {evidence_recall(picked, labelled, 1):>5.2f} "
-                  f"{evidence_recall(picked, labelled, 5):>5.2f} {cost['long']:>10.4f} "
-                  f"{cost['long'] / base['long']:>7.2f} {cost['seam']:>9.4f} {cost['seam'] / base['seam']:>7.2f} "
-                  f"{cold:>7.3f}", flush=True)
+                  f"{evidence_recall(picked, labelled, 5):>5.2f} {cost[name, 'long']:>10.4f} "
+                  f"{cost[name, 'long'] / cost['cube', 'long']:>7.2f} {cost[name, 'seam']:>9.4f} "
+                  f"{cost[name, 'seam'] / cost['cube', 'seam']:>7.2f} {cold[name]:>7.3f}", flush=True)
     print("whole: share of questions with a selected view holding the whole object; shown: mean largest share of "
           "the object in one view;\nr@1/r@5: evidence recall on the labelled real panoramas; s/q: seconds per "
           "question, warm memory, median (scoring + selection + refinement), on the 170-frame episode and on the "

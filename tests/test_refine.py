@@ -129,7 +129,8 @@ def test_pipeline_refines_with_stored_views(lite_pipeline, sample_episode_dir, m
     assert calls == [] and again.selected == result.selected
     assert reads == []  # and, in this process, no probed view is read from disk again
     # a new memory over the same cache (as another process would open) reads the probed views: the same result
-    fresh = Pipeline(pipeline.config, model=model, cache_dir=cache, show_progress=False).select(episode, result.question)
+    fresh = Pipeline(pipeline.config, model=model, cache_dir=cache, show_progress=False).select(episode,
+                                                                                                 result.question)
     assert calls == [] and reads and fresh.selected == result.selected
     assert fresh.refined.probability.tolist() == refined.probability.tolist()
 
