@@ -89,11 +89,15 @@ def test_cut_or_damaged_records_are_not_read(tmp_path):
     data = bytearray(store.data_path.read_bytes())
     data[record + 100] ^= 0x01  # one bit of v1's tensors
     store.data_path.write_bytes(bytes(data[:size - record // 2]))  # and v4 cut in half
-    got = ViewStore(tmp_path, "key").read([n for n, _ in items])
+    reader = ViewStore(tmp_path, "key")
+    got = reader.read([n for n, _ in items])
     assert set(got) == {"v0", "v2", "v3"} and all(_same(got[n], f) for n, f in items if n in got)
-    # a writer finds entries pointing past the data (records lost with the machine): the store starts again
+    # a writer finds entries pointing past the data (records lost with the machine): the store starts again,
+    # and a reader that knew the old entries reads the new ones
     ViewStore(tmp_path, "key").write(items[1:2])
-    assert set(ViewStore(tmp_path, "key").read([n for n, _ in items])) == {"v1"}
+    for store in (ViewStore(tmp_path, "key"), reader):
+        got = store.read([n for n, _ in items])
+        assert set(got) == {"v1"} and _same(got["v1"], items[1][1])
 
 
 _WRITER = textwrap.dedent("""

@@ -5,7 +5,8 @@ memory's views live in two files under `<memory>/views/`:
 
     store.data    records, back to back: u32 layout length, the layout (JSON: [[key, dtype, shape], ...]), then
                   each tensor's bytes in that order, padded to 8 bytes
-    store.index   a header naming the format and the memory's settings key, then one fixed 40-byte entry per
+    store.index   a header naming the format and the memory's settings key (and a nonce, new whenever the
+                  store is emptied, so readers know to start again), then one fixed 40-byte entry per
                   record: blake2b-128 of the view's name, offset and length of its record, the CRC-32 of the name
                   digest and the record (seeded by the header), and the entry's own CRC-32
 
@@ -29,11 +30,11 @@ import struct
 import zlib
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Mapping, Sequence
+from typing import Iterator, Mapping, NamedTuple, Sequence
 
 import torch
 
-Features = dict[str, torch.Tensor]
+from .models.base import Features
 
 VIEW_FORMAT = "omnieqa-views-1"
 _HEADER_SIZE = 64
@@ -62,6 +63,28 @@ def encode_record(features: Mapping[str, torch.Tensor]) -> bytes:
     return b"".join(parts)
 
 
+class _Entry(NamedTuple):
+    offset: int
+    length: int
+    crc: int
+
+    @property
+    def end(self) -> int:
+        return self.offset + self.length
+
+
+def _back_to_back(rows: list[tuple]) -> Iterator[list[tuple]]:
+    """(entry, ...) rows sorted by offset, in runs whose records follow one another in the data file."""
+    run: list[tuple] = []
+    for row in rows:
+        if run and row[0].offset != run[-1][0].end:
+            yield run
+            run = []
+        run.append(row)
+    if run:
+        yield run
+
+
 class _Layouts:
     """Parsed record layouts by their JSON bytes (the views of one memory share one)."""
 
@@ -88,17 +111,20 @@ class _Layouts:
 
 class ViewStore:
     """The views of one memory (settings key) under `folder`; see the module docstring. Views are named by the
-    caller ("<frame hash>-<view name>")."""
+    caller ("<frame hash>-<view name>"). One thread at a time per object (processes and objects may share the
+    files freely)."""
 
     def __init__(self, folder: Path, settings_key: str):
         self.folder = Path(folder)
         self.data_path = self.folder / "store.data"
         self.index_path = self.folder / "store.index"
-        self.header = f"{VIEW_FORMAT} {settings_key}".encode().ljust(_HEADER_SIZE)
-        self._seed = zlib.crc32(self.header)
+        self._prefix = f"{VIEW_FORMAT} {settings_key} ".encode()  # the header: then a nonce, new when emptied
+        if len(self._prefix) + 16 > _HEADER_SIZE:
+            raise ValueError(f"settings key {settings_key!r} is too long for the view store's header")
+        self._seed = zlib.crc32(self._prefix)
         self._layouts = _Layouts()
         self._data_fd: int | None = None
-        self._restart(0)
+        self._start(None)
 
     def __del__(self):
         if self._data_fd is not None:
@@ -108,21 +134,23 @@ class ViewStore:
         """The stored features of those of `names` that are stored intact (the others are left out). Records that
         lie back to back (views probed together were appended together) are read with one `pread`."""
         digests = {name: name_digest(name) for name in names}
-        if any(d not in self._index for d in digests.values()):
+        out = self._read(digests)
+        if len(out) < len(digests):  # appended by another process since, or the store was emptied and refilled
             self._refresh()
+            out.update(self._read({n: d for n, d in digests.items() if n not in out}))
+        return out
+
+    def _read(self, digests: dict[str, bytes]) -> dict[str, Features]:
         wanted = sorted((self._index[d], name, d) for name, d in digests.items() if d in self._index)
         out = {}
-        while wanted:
-            run = 1
-            while run < len(wanted) and wanted[run][0][0] == wanted[run - 1][0][0] + wanted[run - 1][0][1]:
-                run += 1
-            start = wanted[0][0][0]
-            buffer = self._pread(start, wanted[run - 1][0][0] + wanted[run - 1][0][1] - start)
-            for (offset, length, crc), name, digest in wanted[:run]:
-                at = offset - start
-                if at + length <= len(buffer) and self._crc(digest, memoryview(buffer)[at:at + length]) == crc:
+        for run in _back_to_back(wanted):
+            start = run[0][0].offset
+            buffer = self._pread(start, run[-1][0].end - start)
+            for entry, name, digest in run:
+                at = entry.offset - start
+                if at + entry.length <= len(buffer) and \
+                        self._crc(digest, memoryview(buffer)[at:at + entry.length]) == entry.crc:
                     out[name] = self._layouts.decode(buffer, at)
-            wanted = wanted[run:]
         return out
 
     def write(self, items: Sequence[tuple[str, Mapping[str, torch.Tensor]]]) -> None:
@@ -131,7 +159,7 @@ class ViewStore:
             return
         records = [(name_digest(name), encode_record(features)) for name, features in items]
         with self._locked() as index_fd:
-            offset = self._repair(index_fd)
+            start = offset = self._repair(index_fd)
             entries = []
             for digest, record in records:
                 entry = _ENTRY.pack(digest, offset, len(record), self._crc(digest, record))
@@ -139,7 +167,7 @@ class ViewStore:
                 offset += len(record)
             data_fd = os.open(self.data_path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
-                os.pwrite(data_fd, b"".join(r for _, r in records), self._end)
+                os.pwrite(data_fd, b"".join(r for _, r in records), start)
                 os.fsync(data_fd)  # the records are on disk before any entry points at them
             finally:
                 os.close(data_fd)
@@ -154,10 +182,11 @@ class ViewStore:
     def _crc(self, digest: bytes, record: bytes | bytearray) -> int:
         return zlib.crc32(record, zlib.crc32(digest, self._seed))
 
-    def _restart(self, read_to: int) -> None:
-        """Forget every entry taken; the next ones are read from `read_to` (0: the header is not read yet)."""
-        self._index: dict[bytes, tuple[int, int, int]] = {}  # name digest -> (offset, length, record crc)
-        self._read_to = read_to  # index bytes taken so far
+    def _start(self, header: bytes | None) -> None:
+        """Forget every entry taken: the index to read is the one that starts with `header`."""
+        self._header = header
+        self._index: dict[bytes, _Entry] = {}  # by name digest
+        self._read_to = _HEADER_SIZE  # index bytes taken so far
         self._end = 0  # where the last entry's record ends: records are appended in entry order
 
     @contextmanager
@@ -175,14 +204,15 @@ class ViewStore:
         no entry points at) and return where the next record goes. A store of another format or key, or one
         whose entries point past its data (records lost with the machine), is emptied."""
         size = os.fstat(index_fd).st_size
-        if size < self._read_to or self._read_to == 0:
-            self._restart(_HEADER_SIZE)
-        if size < _HEADER_SIZE or os.pread(index_fd, _HEADER_SIZE, 0) != self.header:
+        header = os.pread(index_fd, _HEADER_SIZE, 0)
+        if len(header) < _HEADER_SIZE or not header.startswith(self._prefix):
             size = self._empty(index_fd)
+        elif header != self._header or size < self._read_to:
+            self._start(header)
         self._take(os.pread(index_fd, size - self._read_to, self._read_to))
         data_size = self.data_path.stat().st_size if self.data_path.exists() else 0
         if data_size < self._end:
-            size = self._empty(index_fd)
+            size, data_size = self._empty(index_fd), 0
         if size > self._read_to:
             os.ftruncate(index_fd, self._read_to)
         if data_size > self._end:
@@ -190,26 +220,30 @@ class ViewStore:
         return self._end
 
     def _empty(self, index_fd: int) -> int:
-        os.ftruncate(index_fd, 0)
-        os.pwrite(index_fd, self.header, 0)
+        """Under the lock: an empty store with a new header. Returns the index's size."""
         if self.data_path.exists():
             os.truncate(self.data_path, 0)
-        self._restart(_HEADER_SIZE)
+        header = (self._prefix + os.urandom(8).hex().encode()).ljust(_HEADER_SIZE)
+        os.ftruncate(index_fd, 0)
+        os.pwrite(index_fd, header, 0)
+        self._start(header)
         return _HEADER_SIZE
 
     def _refresh(self) -> None:
         """Take the entries other processes appended since the last look (no lock: a partial entry is left for
-        later)."""
+        later). A new header (the store was emptied) restarts the index."""
         try:
-            with open(self.index_path, "rb") as f:
-                if self._read_to == 0 or os.fstat(f.fileno()).st_size < self._read_to:
-                    if f.read(_HEADER_SIZE) != self.header:
-                        return
-                    self._restart(_HEADER_SIZE)
-                f.seek(self._read_to)
-                self._take(f.read())
+            f = open(self.index_path, "rb")
         except FileNotFoundError:
             return
+        with f:
+            header = f.read(_HEADER_SIZE)
+            if len(header) < _HEADER_SIZE or not header.startswith(self._prefix):
+                return
+            if header != self._header or os.fstat(f.fileno()).st_size < self._read_to:
+                self._start(header)
+            f.seek(self._read_to)
+            self._take(f.read())
 
     def _take(self, raw: bytes) -> None:
         """Take the complete, valid entries at the start of `raw` (the index's bytes from `_read_to` on)."""
@@ -217,9 +251,9 @@ class ViewStore:
             entry = raw[start:start + _ENTRY.size]
             if struct.unpack_from("<I", raw, start + _ENTRY.size)[0] != zlib.crc32(entry):
                 return
-            digest, offset, length, crc = _ENTRY.unpack(entry)
-            self._index[digest] = (offset, length, crc)
-            self._end = offset + length
+            digest, *fields = _ENTRY.unpack(entry)
+            self._index[digest] = _Entry(*fields)
+            self._end = self._index[digest].end
             self._read_to += _ENTRY_SIZE
 
     def _pread(self, offset: int, length: int) -> bytearray:
