@@ -17,9 +17,9 @@ changed frame re-encodes that frame only, added frames encode only the new ones,
 dtype, device type or face size uses another key, i.e. rebuilds. Every other file is written to a
 temporary name and renamed into place, so a killed build leaves no corrupt file and the next build resumes from
 the frames already written (the view store is appended under a lock, and what a killed writer left is dropped).
-Each frame file carries a checksum of its tensors: a corrupt file is detected when read and re-encoded. With keep="embeddings" (a disk budget) the heavy `state_keys` of the model (BLIP-2's vision
-states, about 1.9 MB per view in fp16) are not stored and are recomputed from the frames when a question needs
-them.
+Each frame file carries a checksum of its tensors: a corrupt file is detected when read and re-encoded. With
+keep="embeddings" (a disk budget) the heavy `state_keys` of the model (BLIP-2's vision states, about 1.9 MB per
+view in fp16) are not stored and are recomputed from the frames when a question needs them.
 """
 
 from __future__ import annotations
