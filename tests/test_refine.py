@@ -17,7 +17,7 @@ from omnieqa.episode import load_episode
 from omnieqa.layouts import ViewSpec
 from omnieqa.pipeline import Pipeline
 from omnieqa.projection import equirect_to_perspective
-from omnieqa.refine import refine_views, turns, zooms
+from omnieqa.refine import into_range, refine_views, turns, zooms
 from omnieqa.views import CandidateView, decode_size, read_equirect_frame
 
 
@@ -48,7 +48,8 @@ def test_search_finds_the_best_view(face, dyaw, dpitch, best_fov):
     target = _direction(start.spec.yaw_deg + dyaw, dpitch)
     score = _target_scorer(target, best_fov)
     rel, emb = score([start])
-    out = refine_views([start], rel, emb, score, RefineConfig(fov_range=(60.0, 120.0), frame_fov=None), tau=0.97)
+    config = RefineConfig(steps=(30.0, 15.0, 7.5), fov_range=(60.0, 120.0), frame_fov=None)
+    out = refine_views([start], rel, emb, score, config, tau=0.97)
     final = out.views[0].spec
     assert _angle(_direction(final.yaw_deg, final.pitch_deg), target) < 7.5  # within the finest step
     assert final.fov_deg == best_fov and out.views[0].frame == 3
@@ -67,7 +68,9 @@ def test_refinement_keeps_diversity_and_never_loses(views, yaw, pitch, tau):
     score = _target_scorer(_direction(yaw, pitch))
     rel, emb = score(start)
     searched = refine_views(start, rel, emb, score, RefineConfig(frame_fov=None), tau=tau)
-    assert np.all(searched.relevance >= rel)
+    # never loses against where the search starts: each view set into the search's fov range
+    entered = [CandidateView.looking(v.frame, into_range(v.spec, RefineConfig().fov_range)[0]) for v in start]
+    assert np.all(searched.relevance >= score(entered)[0])
     out = refine_views(start, rel, emb, score, RefineConfig(frame_fov=110.0), tau=tau)
     assert [v.spec.yaw_deg for v in out.views] == [v.spec.yaw_deg for v in searched.views]
     # the scorer's embedding ignores the fov, so framing never changes similarity: every view is widened
@@ -82,12 +85,60 @@ def test_refinement_keeps_diversity_and_never_loses(views, yaw, pitch, tau):
     assert np.allclose(out.relevance, score(list(out.views))[0])
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from(["front", "right", "back", "left", "top", "bottom"]), st.integers(30, 150).map(float),
+       st.tuples(st.integers(40, 300), st.integers(0, 80)).map(lambda t: (t[0] / 2, t[1] / 2)),
+       st.sampled_from([None, 100.0, 130.0]),
+       st.floats(-180, 180), st.floats(-80, 80))
+def test_search_looks_through_fov_range_only(face, start_fov, low_width, frame_fov, yaw, pitch):
+    """A view outside fov_range is set into it whatever its probability (the scorer prefers 90 degrees, outside
+    most ranges drawn here), every view the search ends on is in the range, it is no less relevant than its start
+    set into the range, and framing then widens it to frame_fov."""
+    low, high = low_width[0], min(low_width[0] + low_width[1], 179.0)
+    config = RefineConfig(fov_range=(low, high), frame_fov=frame_fov)
+    face_spec = CandidateView(0, face).spec
+    start = [CandidateView.looking(0, ViewSpec(face_spec.yaw_deg, face_spec.pitch_deg, start_fov))]
+    score = _target_scorer(_direction(yaw, pitch), best_fov=90.0)
+    rel, emb = score(start)
+    searched = refine_views(start, rel, emb, score, config.model_copy(update={"frame_fov": None}), tau=0.97)
+    assert low <= searched.views[0].spec.fov_deg <= high
+    entered = into_range(start[0].spec, (low, high)) or [start[0].spec]
+    assert entered[0].fov_deg == min(high, max(low, start_fov))
+    assert searched.relevance[0] >= score([CandidateView.looking(0, entered[0])])[0][0]
+    framed = refine_views(start, rel, emb, score, config, tau=0.97).views[0].spec
+    assert framed.angles[:2] == searched.views[0].spec.angles[:2]
+    assert framed.fov_deg == (searched.views[0].spec.fov_deg if frame_fov is None
+                              else max(frame_fov, searched.views[0].spec.fov_deg))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.sampled_from(["front", "right", "back", "left"]), st.integers(-4, 4), st.integers(-3, 3),
+       st.floats(-7.5, 7.5), st.floats(-7.5, 7.5))
+def test_default_steps_reach_every_direction_within_60_degrees(face, i, j, off_yaw, off_pitch):
+    """The default steps (45, then 15 degrees) reach the neighbouring faces' seams and every point of a 15-degree
+    lattice within 60 degrees of the start: a target on the lattice is found exactly, one off it to within half a
+    lattice cell (diagonal)."""
+    start = CandidateView(2, face)
+    for dyaw, dpitch, within in ((15.0 * i, 15.0 * j, 1e-3), (15.0 * i + off_yaw, 15.0 * j + off_pitch, 10.61)):
+        target = _direction(start.spec.yaw_deg + dyaw, dpitch)
+        score = _target_scorer(target, best_fov=60.0)
+        rel, emb = score([start])
+        out = refine_views([start], rel, emb, score, RefineConfig(frame_fov=None), tau=0.97)
+        final = out.views[0].spec
+        assert _angle(_direction(final.yaw_deg, final.pitch_deg), target) < within
+        assert final.fov_deg == 60.0 and out.probed <= 1 + 2 * 8
+
+
 def test_moves():
     got = turns(ViewSpec(170, 80, 110), 15)
     assert len(got) == 8 and ViewSpec(170, 80, 110) not in got
     assert ViewSpec(-175, 90, 110) in got and ViewSpec(155, 65, 110) in got  # yaw wraps, pitch clamps
     assert zooms(ViewSpec(0, 0, 110), 15, (60, 120)) == [ViewSpec(0, 0, 95), ViewSpec(0, 0, 120)]
     assert zooms(ViewSpec(0, 0, 120), 15, (60, 120)) == [ViewSpec(0, 0, 105)]  # clamped: the view itself
+    assert zooms(ViewSpec(0, 0, 60), 15, (60, 60)) == []  # a one-fov range: no zooms to probe
+    assert into_range(ViewSpec(10, -5, 90), (60, 60)) == [ViewSpec(10, -5, 60)]
+    assert into_range(ViewSpec(10, -5, 30), (45, 90)) == [ViewSpec(10, -5, 45)]
+    assert into_range(ViewSpec(10, -5, 75), (45, 90)) == []
 
 
 @pytest.fixture(scope="module")

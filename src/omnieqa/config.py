@@ -40,16 +40,19 @@ class SelectorConfig(BaseModel):
 
 class RefineConfig(BaseModel):
     """Question-conditioned refinement of the selected views (`omnieqa.refine`): each view's direction and field
-    of view are searched around where it looks, coarse to fine. At every step size s of `steps` the view is turned
-    by -s, 0 or +s in yaw and pitch or its fov changed by +-s (kept in `fov_range`); the best move by match
-    probability is taken when it gains more than `min_gain`. Then each view is widened to `frame_fov`."""
+    of view are searched around where it looks, coarse to fine. Each view's fov is first set into `fov_range`;
+    then at every step size s of `steps` the view is turned by -s, 0 or +s in yaw and pitch or its fov changed by
+    +-s (kept in `fov_range`); the best move by match probability is taken when it gains more than `min_gain`.
+    Then each view is widened to `frame_fov`."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    steps: tuple[float, ...] = Field((30.0, 15.0, 7.5), min_length=1, description="step sizes in degrees, "
-                                     "coarse to fine")
-    fov_range: tuple[float, float] = Field((90.0, 120.0), description="smallest and largest fov, degrees (by "
-                                           "default never narrower than a cube face, so a refined view keeps a "
-                                           "face's context)")
+    steps: tuple[float, ...] = Field((45.0, 15.0), min_length=1, description="step sizes in degrees, coarse "
+                                     "to fine (by default the first reaches a face's seams, the second makes a "
+                                     "15-degree lattice within 60 degrees of the start)")
+    fov_range: tuple[float, float] = Field((60.0, 60.0), description="smallest and largest fov the search looks "
+                                           "through, degrees; a view is first set into it (by default every view "
+                                           "is searched at 60 degrees, where lite's probability finds the "
+                                           "evidence best, and then framed)")
     min_gain: float = Field(0.0, ge=0.0, description="a move must raise the match probability by more than this")
     frame_fov: float | None = Field(120.0, description="after the search, widen each view to this fov, degrees "
                                     "(None: keep the searched fov)")

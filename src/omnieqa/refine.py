@@ -2,17 +2,26 @@
 
 The six fixed faces split objects at their seams and rarely point where a question needs to look (the paper's
 stated limitation). After selection, each chosen view's yaw, pitch and field of view are searched near where it
-looks, coarse to fine: at every step size s (`RefineConfig.steps`, degrees) the view is first turned by -s, 0 or
-+s in yaw and in pitch (8 turns), then its fov narrowed or widened by s (within `fov_range`). Each round's moved
+looks, coarse to fine, through fields of view in `RefineConfig.fov_range`: each view is first set into that range
+(its fov clamped, whatever that does to its probability, so that the search compares like with like); then at
+every step size s (`RefineConfig.steps`, degrees) the view is turned by -s, 0 or +s in yaw and in pitch (8 turns),
+then its fov narrowed or widened by s (within `fov_range`; a one-fov range probes no zooms). Each round's moved
 views of all K are encoded in one batch (kept in the memory's view store, so a view is encoded once per memory)
 and scored against the question, and each view takes its best move when that raises its match probability by
 more than `min_gain`. Then each view is framed: widened to `frame_fov` (120 degrees by default) where it looks,
-whatever that does to its probability, because the probability of a tight view is no guide to whether the
-evidence is whole in it (on the seam rooms of `benchmarks/adaptive.py` with lite, framing took the share of
-questions with an object whole in a selected view from 0.42 to 0.79). A move, framing included, is taken only if
-it keeps DAGS's diversity constraint among the refined views: the moved view's cosine similarity to every other
-chosen view stays below tau, or at least no higher than it was (a relaxed DAGS selection may start above tau).
-Whole perspective frames cannot turn, and are kept as they are.
+whatever that does to its probability.
+
+The defaults locate, then frame. The search looks through 60-degree views because a tight view's probability says
+where the evidence is, not whether it is whole: on seam rooms of `benchmarks/adaptive.py` not used for its table
+(seeds 3-8), the most probable 60-degree view near each object, framed at 120 degrees, held the object whole for
+0.96 of the questions, the most probable 90-degree view for 0.67 and 120-degree view for 0.38. The steps, 45 then
+15 degrees, reach a cube face's seams in the first step (where the seam rooms' objects are split) and every
+direction of a 15-degree lattice within 60 degrees of the start in the second.
+
+A move, entering the range and framing included, is taken only if it keeps DAGS's diversity constraint among the
+refined views: the moved view's cosine similarity to every other chosen view stays below tau, or at least no
+higher than it was (a relaxed DAGS selection may start above tau). Whole perspective frames cannot turn, and are
+kept as they are.
 """
 
 from __future__ import annotations
@@ -59,6 +68,13 @@ def zooms(spec: ViewSpec, step: float, fov_range: tuple[float, float]) -> list[V
     return [v for v in dict.fromkeys(moved) if v != spec]
 
 
+def into_range(spec: ViewSpec, fov_range: tuple[float, float]) -> list[ViewSpec]:
+    """`spec` with its fov clamped into fov_range, the view the search starts from ([] when it is in range)."""
+    yaw, pitch, fov = spec.angles
+    moved = ViewSpec(yaw, pitch, min(fov_range[1], max(fov_range[0], fov)))
+    return [moved] if moved != spec else []
+
+
 def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddings: np.ndarray, score: Scorer,
                  config: RefineConfig, tau: float) -> Refinement:
     """Refine `views` (selection order) whose relevance (K,) and L2-normalised embeddings (K, D) are given;
@@ -91,6 +107,8 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
                 moves += 1
         return len(flat)
 
+    # the search compares views of fov_range only: its start is set into the range whatever its probability
+    probed += round_(lambda v: into_range(v, config.fov_range), None)
     for step in config.steps:
         probed += round_(lambda v: turns(v, step), config.min_gain)
         probed += round_(lambda v: zooms(v, step, config.fov_range), config.min_gain)
