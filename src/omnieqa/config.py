@@ -43,7 +43,8 @@ class RefineConfig(BaseModel):
     of view are searched around where it looks, coarse to fine. Each view's fov is first set into `fov_range`;
     then at every step size s of `steps` the view is turned by -s, 0 or +s in yaw and pitch or its fov changed by
     +-s (kept in `fov_range`); the best move by match probability is taken when it gains more than `min_gain`.
-    Then each view is widened to `frame_fov`."""
+    Views that then look at the same place (`merge_deg`) are merged and the freed slots refilled from the next
+    candidates. Then each view is widened to `frame_fov`."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     steps: tuple[float, ...] = Field((45.0, 15.0), min_length=1, description="step sizes in degrees, coarse "
@@ -56,6 +57,10 @@ class RefineConfig(BaseModel):
     min_gain: float = Field(0.0, ge=0.0, description="a move must raise the match probability by more than this")
     frame_fov: float | None = Field(120.0, description="after the search, widen each view to this fov, degrees "
                                     "(None: keep the searched fov)")
+    merge_deg: float | None = Field(40.0, gt=0.0, lt=180.0, description="after the search, two views of one frame "
+                                    "whose axes are at most this many degrees apart are one view (the more probable, "
+                                    "in the earlier slot) and the freed slot goes to the next candidate by relevance, "
+                                    "searched the same way (None: never merge)")
 
     @field_validator("steps")
     @classmethod

@@ -21,7 +21,7 @@ from .episode import Episode
 from .errors import OmniEQAError
 from .memory import KEEPS, EpisodeMemory, ProjectionSettings, build_memory, default_cache_dir
 from .models import Scores, load_model
-from .refine import refine_views
+from .refine import Reserve, refine_views
 from .selection import Selection, dags, mmr, top_k, uniform
 from .views import CandidateView, auto_face_size, candidate_views, materialize, view_layout
 
@@ -82,7 +82,7 @@ class SelectionResult:
         r = self.refined
         return [{**_view_row(v, None if r.score is None else r.score[j],
                              None if r.probability is None else r.probability[j]), "refined_from": c.id}
-                for j, (v, c) in enumerate(zip(r.views, self.chosen))]
+                for j, (v, c) in enumerate(zip(r.views, r.origins))]
 
     def to_json(self, candidates: bool = False) -> dict:
         """The JSON object of `omnieqa select --json`; all candidates with `candidates`. Every view carries where
@@ -101,13 +101,14 @@ class SelectionResult:
 @dataclass(frozen=True)
 class RefinedViews:
     """Refined views in selection order with their raw scores and probabilities (K,), as `SelectionResult`'s are
-    for candidates; `moves` and `probed` as in `refine.Refinement`."""
+    for candidates; `moves`, `probed` and `origins` (the view each was refined from) as in `refine.Refinement`."""
 
     views: tuple[CandidateView, ...]
     score: np.ndarray | None
     probability: np.ndarray | None
     moves: int
     probed: int
+    origins: tuple[CandidateView, ...]
 
 
 def _view_row(view: CandidateView, score, probability) -> dict:
@@ -264,12 +265,15 @@ class Pipeline:
             return np.array([r[2] for r in rows]), np.stack([r[3] for r in rows])
 
         chosen = list(result.selection.indices)
+        taken = set(chosen)
+        order = [int(i) for i in np.argsort(-result.relevance, kind="stable") if i not in taken]
         refined = refine_views(result.chosen, result.relevance[chosen], embeddings[chosen], score,
-                               self.config.refine, self.config.selector.tau)
+                               self.config.refine, self.config.selector.tau,
+                               Reserve(result.views, result.relevance, embeddings, order))
         final = [known(v) for v in refined.views]
         return RefinedViews(refined.views, np.array([f[0] for f in final]),
                             None if result.probability is None else np.array([f[1] for f in final]),
-                            refined.moves, refined.probed)
+                            refined.moves, refined.probed, refined.origins)
 
     def _scores(self, memory: EpisodeMemory, questions: list[str], cache) -> Scores:
         if cache is None:

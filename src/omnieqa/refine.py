@@ -33,19 +33,34 @@ import numpy as np
 
 from .config import RefineConfig
 from .layouts import ViewSpec
+from .projection.geometry import camera_rotation
 from .views import CandidateView
 
 
 @dataclass(frozen=True)
 class Refinement:
     """The refined views in selection order, with their relevance (what the selector thresholds) and (K, D)
-    embeddings; `moves` counts the moves taken, `probed` the views scored."""
+    embeddings; `origins` the view each was refined from (a chosen one, or a reserve candidate that took a merged
+    view's slot); `moves` counts the moves taken, `probed` the views scored."""
 
     views: tuple[CandidateView, ...]
     relevance: np.ndarray
     embeddings: np.ndarray
     moves: int
     probed: int
+    origins: tuple[CandidateView, ...] = ()
+
+
+@dataclass(frozen=True)
+class Reserve:
+    """The candidates a merged view's slot may go to: `order` indexes `views` (N), `relevance` (N,) and their
+    L2-normalised `embeddings` (N, D) in the order they are offered (the selector's relevance order, the chosen
+    left out)."""
+
+    views: Sequence[CandidateView]
+    relevance: np.ndarray
+    embeddings: np.ndarray
+    order: Sequence[int]
 
 
 #: scores views: (relevance (P,), embeddings (P, D)) of the given views
@@ -76,23 +91,23 @@ def into_range(spec: ViewSpec, fov_range: tuple[float, float]) -> list[ViewSpec]
 
 
 def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddings: np.ndarray, score: Scorer,
-                 config: RefineConfig, tau: float) -> Refinement:
+                 config: RefineConfig, tau: float, reserve: Reserve | None = None) -> Refinement:
     """Refine `views` (selection order) whose relevance (K,) and L2-normalised embeddings (K, D) are given;
-    `score` scores any views of the episode. See the module docstring."""
-    views = list(views)
+    `score` scores any views of the episode; with a `reserve` (and `config.merge_deg`), views that end looking
+    at the same place are merged and the freed slots refilled from it. See the module docstring."""
+    views, origins = list(views), list(views)
     relevance = np.asarray(relevance, np.float64).copy()
     embeddings = np.asarray(embeddings, np.float64).copy()
     moves = probed = 0
 
-    def round_(moved, gain: float | None) -> int:
-        """Probe every view's `moved` views in one batch; each view takes its best admissible one. Returns the
-        number of views probed."""
-        nonlocal moves
-        probes = {i: [CandidateView.looking(v.frame, s) for s in moved(v.spec)]
-                  for i, v in enumerate(views) if v.face is not None}
+    def round_(moved, gain: float | None, movable: Sequence[int]) -> None:
+        """Probe the `movable` views' `moved` views in one batch; each takes its best admissible one."""
+        nonlocal moves, probed
+        probes = {i: [CandidateView.looking(views[i].frame, s) for s in moved(views[i].spec)]
+                  for i in movable if views[i].face is not None}
         flat = [p for i in probes for p in probes[i]]
         if not flat:
-            return 0
+            return
         probe_relevance, probe_embeddings = score(flat)
         probe_embeddings = np.asarray(probe_embeddings, np.float64)
         start = 0
@@ -105,17 +120,84 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
                 relevance[i] = probe_relevance[best]
                 embeddings[i] = probe_embeddings[best]
                 moves += 1
-        return len(flat)
+        probed += len(flat)
 
-    # the search compares views of fov_range only: its start is set into the range whatever its probability
-    probed += round_(lambda v: into_range(v, config.fov_range), None)
-    for step in config.steps:
-        probed += round_(lambda v: turns(v, step), config.min_gain)
-        probed += round_(lambda v: zooms(v, step, config.fov_range), config.min_gain)
+    def search(movable: Sequence[int]) -> None:
+        # the search compares views of fov_range only: its start is set into the range whatever its probability
+        round_(lambda v: into_range(v, config.fov_range), None, movable)
+        for step in config.steps:
+            round_(lambda v: turns(v, step), config.min_gain, movable)
+            round_(lambda v: zooms(v, step, config.fov_range), config.min_gain, movable)
+
+    search(range(len(views)))
+    if config.merge_deg is not None and reserve is not None and len(views) > 1:
+        k, offered, spare = len(views), iter(reserve.order), []
+        for _ in range(k):  # at most k slots refilled, each searched once more: probes at most double
+            keep = _merged(views, relevance, config.merge_deg)
+            if len(keep) == len(views):
+                break
+            spare += [(views[i], relevance[i], embeddings[i], origins[i]) for i in set(range(len(views))) - set(keep)]
+            views, origins = [views[i] for i in keep], [origins[i] for i in keep]
+            relevance, embeddings = relevance[keep], embeddings[keep]
+            added = _refill(views, embeddings, offered, reserve, k - len(views), config.merge_deg, tau)
+            if not added:
+                break
+            views += [reserve.views[c] for c in added]
+            origins += [reserve.views[c] for c in added]
+            relevance = np.concatenate([relevance, reserve.relevance[added]])
+            embeddings = np.vstack([embeddings, reserve.embeddings[added]])
+            search(range(len(views) - len(added), len(views)))
+        for view, rel, emb, origin in spare[:k - len(views)]:  # the reserve ran dry: merged views come back
+            views.append(view)
+            origins.append(origin)
+            relevance = np.append(relevance, rel)
+            embeddings = np.vstack([embeddings, emb])
     if config.frame_fov is not None:
-        probed += round_(lambda v: [ViewSpec(v.yaw_deg, v.pitch_deg, config.frame_fov)]
-                         if v.fov_deg < config.frame_fov else [], None)
-    return Refinement(tuple(views), relevance, embeddings, moves, probed)
+        round_(lambda v: [ViewSpec(v.yaw_deg, v.pitch_deg, config.frame_fov)]
+               if v.fov_deg < config.frame_fov else [], None, range(len(views)))
+    return Refinement(tuple(views), relevance, embeddings, moves, probed, tuple(origins))
+
+
+def _axis(view: CandidateView) -> np.ndarray:
+    return camera_rotation(view.spec.yaw_deg, view.spec.pitch_deg)[:, 2]
+
+
+def _same_place(a: CandidateView, b: CandidateView, merge_deg: float) -> bool:
+    """Whether two views look at the same place: one frame, axes at most merge_deg apart (whole frames never)."""
+    return a.frame == b.frame and a.face is not None and b.face is not None and \
+        float(_axis(a) @ _axis(b)) >= np.cos(np.radians(merge_deg)) - 1e-12
+
+
+def _merged(views: Sequence[CandidateView], relevance: np.ndarray, merge_deg: float) -> list[int]:
+    """The views that stay, slot by slot, when each view absorbs the later ones that look at the same place: the
+    more relevant of a pair stays, in the earlier slot."""
+    keep, dropped = [], set()
+    for i in range(len(views)):
+        if i in dropped:
+            continue
+        winner = i
+        for j in range(i + 1, len(views)):
+            if j not in dropped and _same_place(views[i], views[j], merge_deg):
+                dropped.add(j)
+                winner = j if relevance[j] > relevance[winner] else winner
+        keep.append(winner)
+    return keep
+
+
+def _refill(views: list[CandidateView], embeddings: np.ndarray, offered, reserve: Reserve, n: int,
+            merge_deg: float, tau: float) -> list[int]:
+    """The next n reserve candidates from `offered` that look at no place a view (or an earlier pick) looks at
+    and keep DAGS's test (cosine similarity below tau to each); fewer when the reserve runs dry."""
+    picked: list[int] = []
+    for c in offered:
+        cand = reserve.views[c]
+        taken = [*views, *(reserve.views[p] for p in picked)]
+        sims = np.concatenate([embeddings @ reserve.embeddings[c], reserve.embeddings[picked] @ reserve.embeddings[c]])
+        if not any(_same_place(cand, v, merge_deg) for v in taken) and (not len(sims) or sims.max() < tau):
+            picked.append(c)
+            if len(picked) == n:
+                break
+    return picked
 
 
 def _best_move(i: int, rows: range, relevance: np.ndarray, embeddings: np.ndarray, probe_relevance: np.ndarray,
