@@ -154,7 +154,10 @@ def test_pipeline_refines_with_stored_views(lite_pipeline, sample_episode_dir, m
     result = pipeline.select(episode, "Where is the bathtub?")
     chosen, refined = result.chosen, result.refined
     assert refined is not None and len(refined.views) == 5 and result.selected == list(refined.views)
-    assert refined.moves >= 1 and all(v.frame == c.frame for v, c in zip(refined.views, chosen))
+    assert refined.moves >= 1 and all(v.frame == o.frame for v, o in zip(refined.views, refined.origins))
+    # each origin is a chosen view or, where merged views freed a slot, a candidate the selector did not choose
+    assert set(chosen) & set(refined.origins) and len(set(refined.origins)) == 5
+    assert all(o in result.views for o in refined.origins)
     assert all(v.spec.fov_deg == 120.0 for v in refined.views)  # framed
     # each refined view's stored probability is its pixels' probability, computed here from scratch
     model = pipeline.model
