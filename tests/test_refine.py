@@ -17,7 +17,7 @@ from omnieqa.episode import load_episode
 from omnieqa.layouts import ViewSpec
 from omnieqa.pipeline import Pipeline
 from omnieqa.projection import equirect_to_perspective
-from omnieqa.refine import into_range, refine_views, turns, zooms
+from omnieqa.refine import Reserve, into_range, refine_views, turns, zooms
 from omnieqa.views import CandidateView, decode_size, read_equirect_frame
 
 
@@ -127,6 +127,61 @@ def test_default_steps_reach_every_direction_within_60_degrees(face, i, j, off_y
         final = out.views[0].spec
         assert _angle(_direction(final.yaw_deg, final.pitch_deg), target) < within
         assert final.fov_deg == 60.0 and out.probed <= 1 + 2 * 8
+
+
+def _reserve(views, score):
+    rel, emb = score(views)
+    return Reserve(views, rel, emb, list(range(len(views))))
+
+
+def test_adjacent_faces_that_find_one_seam_merge_and_free_a_slot():
+    """Front and right both find an object on their shared seam: they become one view there (the more probable,
+    in the first slot) and the second slot goes to the first reserve candidate looking elsewhere; one looking at
+    the same place is passed over."""
+    score = _target_scorer(_direction(45.0, 0.0), best_fov=60.0)
+    start = [CandidateView(0, "front"), CandidateView(0, "right")]
+    rel, emb = score(start)
+    same_place, elsewhere = CandidateView.looking(0, ViewSpec(40.0, 5.0, 90.0)), CandidateView(1, "back")
+    reserve = _reserve([same_place, elsewhere, CandidateView(2, "left")], score)
+    out = refine_views(start, rel, emb, score, RefineConfig(frame_fov=None), tau=0.97, reserve=reserve)
+    assert out.views[0] == CandidateView.looking(0, ViewSpec(45.0, 0.0, 60.0))
+    assert out.origins == (CandidateView(0, "front"), elsewhere) and out.views[1].frame == 1
+    unmerged = refine_views(start, rel, emb, score, RefineConfig(frame_fov=None, merge_deg=None), tau=0.97,
+                            reserve=reserve)
+    assert unmerged.origins == tuple(start) and unmerged.views[0] == out.views[0]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 2), st.sampled_from(["front", "right", "back", "left", "top"])),
+                min_size=2, max_size=5, unique=True), st.floats(-180, 180), st.floats(-60, 60),
+       st.floats(0.8, 0.999), st.floats(20.0, 60.0),
+       st.lists(st.sampled_from(["front", "right", "back", "left", "bottom"]), min_size=5, max_size=5))
+def test_merging_keeps_k_views_diversity_and_reserve_order(views, yaw, pitch, tau, merge_deg, reserve_faces):
+    """All views pulled to one target: after merging, K views come back, none of one frame looking within
+    merge_deg of another (the reserve, one frame each, never runs dry), each no less relevant than its origin set
+    into the search's range, reserve candidates taken in their order and each below tau to every other view."""
+    start = [CandidateView(f, face) for f, face in views]
+    score = _target_scorer(_direction(yaw, pitch))
+    rel, emb = score(start)
+    reserve = _reserve([CandidateView(10 + i, face) for i, face in enumerate(reserve_faces)], score)
+    config = RefineConfig(frame_fov=None, merge_deg=merge_deg)
+    out = refine_views(start, rel, emb, score, config, tau=tau, reserve=reserve)
+    assert len(out.views) == len(start) and len(set(out.origins)) == len(start)
+    axes = [_direction(v.spec.yaw_deg, v.spec.pitch_deg) for v in out.views]
+    for i in range(len(start)):
+        for j in range(i + 1, len(start)):
+            assert out.views[i].frame != out.views[j].frame or _angle(axes[i], axes[j]) > merge_deg - 1e-6
+    entered = [CandidateView.looking(o.frame, (into_range(o.spec, config.fov_range) or [o.spec])[0])
+               for o in out.origins]
+    assert np.all(out.relevance >= score(entered)[0] - 1e-9)
+    taken = [reserve.views.index(o) for o in out.origins if o not in start]
+    assert taken == sorted(taken) and all(v.frame == o.frame for v, o in zip(out.views, out.origins))
+    sims = out.embeddings @ out.embeddings.T
+    for i, o in enumerate(out.origins):
+        if o not in start:
+            assert max(sims[i, j] for j in range(len(start)) if j != i) < tau
+    assert np.allclose(out.embeddings, score(list(out.views))[1])
+    assert np.allclose(out.relevance, score(list(out.views))[0])
 
 
 def test_moves():

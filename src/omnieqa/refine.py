@@ -18,6 +18,15 @@ where the evidence is, not whether it is whole: on seam rooms of `benchmarks/ada
 15 degrees, reach a cube face's seams in the first step (where the seam rooms' objects are split) and every
 direction of a 15-degree lattice within 60 degrees of the start in the second.
 
+Views that the search brings to one place are merged (`merge_deg`, 40 degrees: two 120-degree views that far apart
+share two thirds of their width): of two views of one frame whose axes end at most merge_deg apart, the more
+probable stays, in the earlier slot, and the freed slot goes to the next candidate in the selector's relevance
+order (the `Reserve` the pipeline passes) that looks at no place a view already looks at and passes DAGS's test
+(similarity below tau to every view), searched the same way; at most K - 1 slots are refilled, and if the
+reserve runs dry the merged views come back. Two adjacent faces that both find an object on their seam thus
+become one view there, and a view goes to evidence the selector ranked just below its K (on the seam rooms
+above, the whole-object share went from 0.90 to 0.94 with about 105 views probed per question instead of 87).
+
 A move, entering the range and framing included, is taken only if it keeps DAGS's diversity constraint among the
 refined views: the moved view's cosine similarity to every other chosen view stays below tau, or at least no
 higher than it was (a relaxed DAGS selection may start above tau). Whole perspective frames cannot turn, and are
@@ -132,16 +141,18 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
     search(range(len(views)))
     if config.merge_deg is not None and reserve is not None and len(views) > 1:
         k, offered, spare = len(views), iter(reserve.order), []
-        for _ in range(k):  # at most k slots refilled, each searched once more: probes at most double
+        budget = k - 1  # slots refilled in all, each searched once: probes at most double
+        while budget > 0:
             keep = _merged(views, relevance, config.merge_deg)
             if len(keep) == len(views):
                 break
-            spare += [(views[i], relevance[i], embeddings[i], origins[i]) for i in set(range(len(views))) - set(keep)]
+            spare += [(views[i], relevance[i], embeddings[i], origins[i]) for i in range(len(views)) if i not in keep]
             views, origins = [views[i] for i in keep], [origins[i] for i in keep]
             relevance, embeddings = relevance[keep], embeddings[keep]
-            added = _refill(views, embeddings, offered, reserve, k - len(views), config.merge_deg, tau)
+            added = _refill(views, embeddings, offered, reserve, min(k - len(views), budget), config.merge_deg, tau)
             if not added:
                 break
+            budget -= len(added)
             views += [reserve.views[c] for c in added]
             origins += [reserve.views[c] for c in added]
             relevance = np.concatenate([relevance, reserve.relevance[added]])
