@@ -30,13 +30,18 @@ def _angle(a, b):
     return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
 
 
-def _target_scorer(target, best_fov=90.0):
+def _target_scorer(target, best_fov=90.0, frames=0):
     """Relevance falls with the angle between a view's axis and `target` and with its fov's distance from
-    best_fov; the embedding is the axis (views looking alike are similar)."""
+    best_fov; the embedding is the axis (views looking alike are similar), with `frames` > 0 joined by a one-hot
+    of the frame (of that many), so that views of two frames are at most 0.5 similar."""
+    def embed(v):
+        axis = _direction(v.spec.yaw_deg, v.spec.pitch_deg)
+        return axis if not frames else np.concatenate([axis, np.eye(frames)[v.frame]]) / np.sqrt(2)
+
     def score(views):
         rel = np.array([-_angle(_direction(v.spec.yaw_deg, v.spec.pitch_deg), target)
                         - abs(v.spec.fov_deg - best_fov) / 10 for v in views])
-        return rel, np.stack([_direction(v.spec.yaw_deg, v.spec.pitch_deg) for v in views])
+        return rel, np.stack([embed(v) for v in views])
     return score
 
 
@@ -155,13 +160,14 @@ def test_adjacent_faces_that_find_one_seam_merge_and_free_a_slot():
 @given(st.lists(st.tuples(st.integers(0, 2), st.sampled_from(["front", "right", "back", "left", "top"])),
                 min_size=2, max_size=5, unique=True), st.floats(-180, 180), st.floats(-60, 60),
        st.floats(0.8, 0.999), st.floats(20.0, 60.0),
-       st.lists(st.sampled_from(["front", "right", "back", "left", "bottom"]), min_size=5, max_size=5))
+       st.lists(st.sampled_from(["front", "right", "back", "left", "bottom"]), min_size=4, max_size=4))
 def test_merging_keeps_k_views_diversity_and_reserve_order(views, yaw, pitch, tau, merge_deg, reserve_faces):
     """All views pulled to one target: after merging, K views come back, none of one frame looking within
-    merge_deg of another (the reserve, one frame each, never runs dry), each no less relevant than its origin set
-    into the search's range, reserve candidates taken in their order and each below tau to every other view."""
+    merge_deg of another (the reserve, one frame each and under 0.5 similar to any other frame's views, never runs
+    dry), each no less relevant than its origin set into the search's range, reserve candidates taken in their
+    order and each below tau to every other view."""
     start = [CandidateView(f, face) for f, face in views]
-    score = _target_scorer(_direction(yaw, pitch))
+    score = _target_scorer(_direction(yaw, pitch), frames=15)
     rel, emb = score(start)
     reserve = _reserve([CandidateView(10 + i, face) for i, face in enumerate(reserve_faces)], score)
     config = RefineConfig(frame_fov=None, merge_deg=merge_deg)
