@@ -36,6 +36,7 @@ kept as they are.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Callable, Sequence
 
 import numpy as np
@@ -169,14 +170,15 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
     return Refinement(tuple(views), relevance, embeddings, moves, probed, tuple(origins))
 
 
-def _axis(view: CandidateView) -> np.ndarray:
-    return camera_rotation(view.spec.yaw_deg, view.spec.pitch_deg)[:, 2]
+@lru_cache(maxsize=4096)
+def _axis(spec: ViewSpec) -> np.ndarray:
+    return camera_rotation(spec.yaw_deg, spec.pitch_deg)[:, 2]
 
 
 def _same_place(a: CandidateView, b: CandidateView, merge_deg: float) -> bool:
     """Whether two views look at the same place: one frame, axes at most merge_deg apart (whole frames never)."""
     return a.frame == b.frame and a.face is not None and b.face is not None and \
-        float(_axis(a) @ _axis(b)) >= np.cos(np.radians(merge_deg)) - 1e-12
+        float(_axis(a.spec) @ _axis(b.spec)) >= np.cos(np.radians(merge_deg)) - 1e-12
 
 
 def _merged(views: Sequence[CandidateView], relevance: np.ndarray, merge_deg: float) -> list[int]:
@@ -201,10 +203,10 @@ def _refill(views: list[CandidateView], embeddings: np.ndarray, offered, reserve
     and keep DAGS's test (cosine similarity below tau to each); fewer when the reserve runs dry."""
     picked: list[int] = []
     for c in offered:
-        cand = reserve.views[c]
-        taken = [*views, *(reserve.views[p] for p in picked)]
         sims = np.concatenate([embeddings @ reserve.embeddings[c], reserve.embeddings[picked] @ reserve.embeddings[c]])
-        if not any(_same_place(cand, v, merge_deg) for v in taken) and (not len(sims) or sims.max() < tau):
+        if len(sims) and sims.max() >= tau:  # DAGS's test first: one product, and most fail it in a long episode
+            continue
+        if not any(_same_place(reserve.views[c], v, merge_deg) for v in [*views, *(reserve.views[p] for p in picked)]):
             picked.append(c)
             if len(picked) == n:
                 break
