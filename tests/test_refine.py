@@ -17,7 +17,7 @@ from omnieqa.episode import load_episode
 from omnieqa.layouts import ViewSpec
 from omnieqa.pipeline import Pipeline
 from omnieqa.projection import equirect_to_perspective
-from omnieqa.refine import refine_views, turns, zooms
+from omnieqa.refine import Reserve, into_range, refine_views, turns, zooms
 from omnieqa.views import CandidateView, decode_size, read_equirect_frame
 
 
@@ -30,13 +30,18 @@ def _angle(a, b):
     return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
 
 
-def _target_scorer(target, best_fov=90.0):
+def _target_scorer(target, best_fov=90.0, frames=0):
     """Relevance falls with the angle between a view's axis and `target` and with its fov's distance from
-    best_fov; the embedding is the axis (views looking alike are similar)."""
+    best_fov; the embedding is the axis (views looking alike are similar), with `frames` > 0 joined by a one-hot
+    of the frame (of that many), so that views of two frames are at most 0.5 similar."""
+    def embed(v):
+        axis = _direction(v.spec.yaw_deg, v.spec.pitch_deg)
+        return axis if not frames else np.concatenate([axis, np.eye(frames)[v.frame]]) / np.sqrt(2)
+
     def score(views):
         rel = np.array([-_angle(_direction(v.spec.yaw_deg, v.spec.pitch_deg), target)
                         - abs(v.spec.fov_deg - best_fov) / 10 for v in views])
-        return rel, np.stack([_direction(v.spec.yaw_deg, v.spec.pitch_deg) for v in views])
+        return rel, np.stack([embed(v) for v in views])
     return score
 
 
@@ -48,7 +53,8 @@ def test_search_finds_the_best_view(face, dyaw, dpitch, best_fov):
     target = _direction(start.spec.yaw_deg + dyaw, dpitch)
     score = _target_scorer(target, best_fov)
     rel, emb = score([start])
-    out = refine_views([start], rel, emb, score, RefineConfig(fov_range=(60.0, 120.0), frame_fov=None), tau=0.97)
+    config = RefineConfig(steps=(30.0, 15.0, 7.5), fov_range=(60.0, 120.0), frame_fov=None)
+    out = refine_views([start], rel, emb, score, config, tau=0.97)
     final = out.views[0].spec
     assert _angle(_direction(final.yaw_deg, final.pitch_deg), target) < 7.5  # within the finest step
     assert final.fov_deg == best_fov and out.views[0].frame == 3
@@ -67,7 +73,9 @@ def test_refinement_keeps_diversity_and_never_loses(views, yaw, pitch, tau):
     score = _target_scorer(_direction(yaw, pitch))
     rel, emb = score(start)
     searched = refine_views(start, rel, emb, score, RefineConfig(frame_fov=None), tau=tau)
-    assert np.all(searched.relevance >= rel)
+    # never loses against where the search starts: each view set into the search's fov range
+    entered = [CandidateView.looking(v.frame, into_range(v.spec, RefineConfig().fov_range)[0]) for v in start]
+    assert np.all(searched.relevance >= score(entered)[0])
     out = refine_views(start, rel, emb, score, RefineConfig(frame_fov=110.0), tau=tau)
     assert [v.spec.yaw_deg for v in out.views] == [v.spec.yaw_deg for v in searched.views]
     # the scorer's embedding ignores the fov, so framing never changes similarity: every view is widened
@@ -82,12 +90,116 @@ def test_refinement_keeps_diversity_and_never_loses(views, yaw, pitch, tau):
     assert np.allclose(out.relevance, score(list(out.views))[0])
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from(["front", "right", "back", "left", "top", "bottom"]), st.integers(30, 150).map(float),
+       st.tuples(st.integers(40, 300), st.integers(0, 80)).map(lambda t: (t[0] / 2, t[1] / 2)),
+       st.sampled_from([None, 100.0, 130.0]),
+       st.floats(-180, 180), st.floats(-80, 80))
+def test_search_looks_through_fov_range_only(face, start_fov, low_width, frame_fov, yaw, pitch):
+    """A view outside fov_range is set into it whatever its probability (the scorer prefers 90 degrees, outside
+    most ranges drawn here), every view the search ends on is in the range, it is no less relevant than its start
+    set into the range, and framing then widens it to frame_fov."""
+    low, high = low_width[0], min(low_width[0] + low_width[1], 179.0)
+    config = RefineConfig(fov_range=(low, high), frame_fov=frame_fov)
+    face_spec = CandidateView(0, face).spec
+    start = [CandidateView.looking(0, ViewSpec(face_spec.yaw_deg, face_spec.pitch_deg, start_fov))]
+    score = _target_scorer(_direction(yaw, pitch), best_fov=90.0)
+    rel, emb = score(start)
+    searched = refine_views(start, rel, emb, score, config.model_copy(update={"frame_fov": None}), tau=0.97)
+    assert low <= searched.views[0].spec.fov_deg <= high
+    entered = into_range(start[0].spec, (low, high)) or [start[0].spec]
+    assert entered[0].fov_deg == min(high, max(low, start_fov))
+    assert searched.relevance[0] >= score([CandidateView.looking(0, entered[0])])[0][0]
+    framed = refine_views(start, rel, emb, score, config, tau=0.97).views[0].spec
+    assert framed.angles[:2] == searched.views[0].spec.angles[:2]
+    assert framed.fov_deg == (searched.views[0].spec.fov_deg if frame_fov is None
+                              else max(frame_fov, searched.views[0].spec.fov_deg))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.sampled_from(["front", "right", "back", "left"]), st.integers(-4, 4), st.integers(-3, 3),
+       st.floats(-7.5, 7.5), st.floats(-7.5, 7.5))
+def test_default_steps_reach_every_direction_within_60_degrees(face, i, j, off_yaw, off_pitch):
+    """The default steps (45, then 15 degrees) reach the neighbouring faces' seams and every point of a 15-degree
+    lattice within 60 degrees of the start: a target on the lattice is found exactly, one off it to within half a
+    lattice cell (diagonal)."""
+    start = CandidateView(2, face)
+    for dyaw, dpitch, within in ((15.0 * i, 15.0 * j, 1e-3), (15.0 * i + off_yaw, 15.0 * j + off_pitch, 10.61)):
+        target = _direction(start.spec.yaw_deg + dyaw, dpitch)
+        score = _target_scorer(target, best_fov=60.0)
+        rel, emb = score([start])
+        out = refine_views([start], rel, emb, score, RefineConfig(frame_fov=None), tau=0.97)
+        final = out.views[0].spec
+        assert _angle(_direction(final.yaw_deg, final.pitch_deg), target) < within
+        assert final.fov_deg == 60.0 and out.probed <= 1 + 2 * 8
+
+
+def _reserve(views, score):
+    rel, emb = score(views)
+    return Reserve(views, rel, emb, list(range(len(views))))
+
+
+def test_adjacent_faces_that_find_one_seam_merge_and_free_a_slot():
+    """Front and right both find an object on their shared seam: they become one view there (the more probable,
+    in the first slot) and the second slot goes to the first reserve candidate looking elsewhere; one looking at
+    the same place is passed over."""
+    score = _target_scorer(_direction(45.0, 0.0), best_fov=60.0)
+    start = [CandidateView(0, "front"), CandidateView(0, "right")]
+    rel, emb = score(start)
+    same_place, elsewhere = CandidateView.looking(0, ViewSpec(40.0, 5.0, 90.0)), CandidateView(1, "back")
+    reserve = _reserve([same_place, elsewhere, CandidateView(2, "left")], score)
+    out = refine_views(start, rel, emb, score, RefineConfig(frame_fov=None), tau=0.97, reserve=reserve)
+    assert out.views[0] == CandidateView.looking(0, ViewSpec(45.0, 0.0, 60.0))
+    assert out.origins == (CandidateView(0, "front"), elsewhere) and out.views[1].frame == 1
+    unmerged = refine_views(start, rel, emb, score, RefineConfig(frame_fov=None, merge_deg=None), tau=0.97,
+                            reserve=reserve)
+    assert unmerged.origins == tuple(start) and unmerged.views[0] == out.views[0]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 2), st.sampled_from(["front", "right", "back", "left", "top"])),
+                min_size=2, max_size=5, unique=True), st.floats(-180, 180), st.floats(-60, 60),
+       st.floats(0.8, 0.999), st.floats(20.0, 60.0),
+       st.lists(st.sampled_from(["front", "right", "back", "left", "bottom"]), min_size=4, max_size=4))
+def test_merging_keeps_k_views_diversity_and_reserve_order(views, yaw, pitch, tau, merge_deg, reserve_faces):
+    """All views pulled to one target: after merging, K views come back, none of one frame looking within
+    merge_deg of another (the reserve, one frame each and under 0.5 similar to any other frame's views, never runs
+    dry), each no less relevant than its origin set into the search's range, reserve candidates taken in their
+    order and each below tau to every other view."""
+    start = [CandidateView(f, face) for f, face in views]
+    score = _target_scorer(_direction(yaw, pitch), frames=15)
+    rel, emb = score(start)
+    reserve = _reserve([CandidateView(10 + i, face) for i, face in enumerate(reserve_faces)], score)
+    config = RefineConfig(frame_fov=None, merge_deg=merge_deg)
+    out = refine_views(start, rel, emb, score, config, tau=tau, reserve=reserve)
+    assert len(out.views) == len(start) and len(set(out.origins)) == len(start)
+    axes = [_direction(v.spec.yaw_deg, v.spec.pitch_deg) for v in out.views]
+    for i in range(len(start)):
+        for j in range(i + 1, len(start)):
+            assert out.views[i].frame != out.views[j].frame or _angle(axes[i], axes[j]) > merge_deg - 1e-6
+    entered = [CandidateView.looking(o.frame, (into_range(o.spec, config.fov_range) or [o.spec])[0])
+               for o in out.origins]
+    assert np.all(out.relevance >= score(entered)[0] - 1e-9)
+    taken = [reserve.views.index(o) for o in out.origins if o not in start]
+    assert taken == sorted(taken) and all(v.frame == o.frame for v, o in zip(out.views, out.origins))
+    sims = out.embeddings @ out.embeddings.T
+    for i, o in enumerate(out.origins):
+        if o not in start:
+            assert max(sims[i, j] for j in range(len(start)) if j != i) < tau
+    assert np.allclose(out.embeddings, score(list(out.views))[1])
+    assert np.allclose(out.relevance, score(list(out.views))[0])
+
+
 def test_moves():
     got = turns(ViewSpec(170, 80, 110), 15)
     assert len(got) == 8 and ViewSpec(170, 80, 110) not in got
     assert ViewSpec(-175, 90, 110) in got and ViewSpec(155, 65, 110) in got  # yaw wraps, pitch clamps
     assert zooms(ViewSpec(0, 0, 110), 15, (60, 120)) == [ViewSpec(0, 0, 95), ViewSpec(0, 0, 120)]
     assert zooms(ViewSpec(0, 0, 120), 15, (60, 120)) == [ViewSpec(0, 0, 105)]  # clamped: the view itself
+    assert zooms(ViewSpec(0, 0, 60), 15, (60, 60)) == []  # a one-fov range: no zooms to probe
+    assert into_range(ViewSpec(10, -5, 90), (60, 60)) == [ViewSpec(10, -5, 60)]
+    assert into_range(ViewSpec(10, -5, 30), (45, 90)) == [ViewSpec(10, -5, 45)]
+    assert into_range(ViewSpec(10, -5, 75), (45, 90)) == []
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +215,10 @@ def test_pipeline_refines_with_stored_views(lite_pipeline, sample_episode_dir, m
     result = pipeline.select(episode, "Where is the bathtub?")
     chosen, refined = result.chosen, result.refined
     assert refined is not None and len(refined.views) == 5 and result.selected == list(refined.views)
-    assert refined.moves >= 1 and all(v.frame == c.frame for v, c in zip(refined.views, chosen))
+    assert refined.moves >= 1 and all(v.frame == o.frame for v, o in zip(refined.views, refined.origins))
+    # each origin is a chosen view or, where merged views freed a slot, a candidate the selector did not choose
+    assert set(chosen) & set(refined.origins) and len(set(refined.origins)) == 5
+    assert all(o in result.views for o in refined.origins)
     assert all(v.spec.fov_deg == 120.0 for v in refined.views)  # framed
     # each refined view's stored probability is its pixels' probability, computed here from scratch
     model = pipeline.model

@@ -2,41 +2,75 @@
 
 The six fixed faces split objects at their seams and rarely point where a question needs to look (the paper's
 stated limitation). After selection, each chosen view's yaw, pitch and field of view are searched near where it
-looks, coarse to fine: at every step size s (`RefineConfig.steps`, degrees) the view is first turned by -s, 0 or
-+s in yaw and in pitch (8 turns), then its fov narrowed or widened by s (within `fov_range`). Each round's moved
+looks, coarse to fine, through fields of view in `RefineConfig.fov_range`: each view is first set into that range
+(its fov clamped, whatever that does to its probability, so that the search compares like with like); then at
+every step size s (`RefineConfig.steps`, degrees) the view is turned by -s, 0 or +s in yaw and in pitch (8 turns),
+then its fov narrowed or widened by s (within `fov_range`; a one-fov range probes no zooms). Each round's moved
 views of all K are encoded in one batch (kept in the memory's view store, so a view is encoded once per memory)
 and scored against the question, and each view takes its best move when that raises its match probability by
 more than `min_gain`. Then each view is framed: widened to `frame_fov` (120 degrees by default) where it looks,
-whatever that does to its probability, because the probability of a tight view is no guide to whether the
-evidence is whole in it (on the seam rooms of `benchmarks/adaptive.py` with lite, framing took the share of
-questions with an object whole in a selected view from 0.42 to 0.79). A move, framing included, is taken only if
-it keeps DAGS's diversity constraint among the refined views: the moved view's cosine similarity to every other
-chosen view stays below tau, or at least no higher than it was (a relaxed DAGS selection may start above tau).
-Whole perspective frames cannot turn, and are kept as they are.
+whatever that does to its probability.
+
+The defaults locate, then frame. The search looks through 60-degree views because a tight view's probability says
+where the evidence is, not whether it is whole: on seam rooms of `benchmarks/adaptive.py` not used for its table
+(seeds 3-8), the most probable 60-degree view near each object, framed at 120 degrees, held the object whole for
+0.96 of the questions, the most probable 90-degree view for 0.67 and 120-degree view for 0.38. The steps, 45 then
+15 degrees, reach a cube face's seams in the first step (where the seam rooms' objects are split) and every
+direction of a 15-degree lattice within 60 degrees of the start in the second.
+
+Views that the search brings to one place are merged (`merge_deg`, 40 degrees: two 120-degree views that far apart
+share two thirds of their width): of two views of one frame whose axes end at most merge_deg apart, the more
+probable stays, in the earlier slot, and the freed slot goes to the next candidate in the selector's relevance
+order (the `Reserve` the pipeline passes) that looks at no place a view already looks at and passes DAGS's test
+(similarity below tau to every view), searched the same way; at most K - 1 slots are refilled, and if the
+reserve runs dry the merged views come back. Two adjacent faces that both find an object on their seam thus
+become one view there, and a view goes to evidence the selector ranked just below its K (on the seam rooms
+above, the whole-object share went from 0.90 to 0.94 with about 105 views probed per question instead of 87).
+
+A move, entering the range and framing included, is taken only if it keeps DAGS's diversity constraint among the
+refined views: the moved view's cosine similarity to every other chosen view stays below tau, or at least no
+higher than it was (a relaxed DAGS selection may start above tau). Whole perspective frames cannot turn, and are
+kept as they are.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Callable, Sequence
 
 import numpy as np
 
 from .config import RefineConfig
 from .layouts import ViewSpec
+from .projection.geometry import camera_rotation
 from .views import CandidateView
 
 
 @dataclass(frozen=True)
 class Refinement:
     """The refined views in selection order, with their relevance (what the selector thresholds) and (K, D)
-    embeddings; `moves` counts the moves taken, `probed` the views scored."""
+    embeddings; `origins` the view each was refined from (a chosen one, or a reserve candidate that took a merged
+    view's slot); `moves` counts the moves taken, `probed` the views scored."""
 
     views: tuple[CandidateView, ...]
     relevance: np.ndarray
     embeddings: np.ndarray
     moves: int
     probed: int
+    origins: tuple[CandidateView, ...] = ()
+
+
+@dataclass(frozen=True)
+class Reserve:
+    """The candidates a merged view's slot may go to: `order` indexes `views` (N), `relevance` (N,) and their
+    L2-normalised `embeddings` (N, D) in the order they are offered (the selector's relevance order, the chosen
+    left out)."""
+
+    views: Sequence[CandidateView]
+    relevance: np.ndarray
+    embeddings: np.ndarray
+    order: Sequence[int]
 
 
 #: scores views: (relevance (P,), embeddings (P, D)) of the given views
@@ -59,24 +93,31 @@ def zooms(spec: ViewSpec, step: float, fov_range: tuple[float, float]) -> list[V
     return [v for v in dict.fromkeys(moved) if v != spec]
 
 
+def into_range(spec: ViewSpec, fov_range: tuple[float, float]) -> list[ViewSpec]:
+    """`spec` with its fov clamped into fov_range, the view the search starts from ([] when it is in range)."""
+    yaw, pitch, fov = spec.angles
+    moved = ViewSpec(yaw, pitch, min(fov_range[1], max(fov_range[0], fov)))
+    return [moved] if moved != spec else []
+
+
 def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddings: np.ndarray, score: Scorer,
-                 config: RefineConfig, tau: float) -> Refinement:
+                 config: RefineConfig, tau: float, reserve: Reserve | None = None) -> Refinement:
     """Refine `views` (selection order) whose relevance (K,) and L2-normalised embeddings (K, D) are given;
-    `score` scores any views of the episode. See the module docstring."""
-    views = list(views)
+    `score` scores any views of the episode; with a `reserve` (and `config.merge_deg`), views that end looking
+    at the same place are merged and the freed slots refilled from it. See the module docstring."""
+    views, origins = list(views), list(views)
     relevance = np.asarray(relevance, np.float64).copy()
     embeddings = np.asarray(embeddings, np.float64).copy()
     moves = probed = 0
 
-    def round_(moved, gain: float | None) -> int:
-        """Probe every view's `moved` views in one batch; each view takes its best admissible one. Returns the
-        number of views probed."""
-        nonlocal moves
-        probes = {i: [CandidateView.looking(v.frame, s) for s in moved(v.spec)]
-                  for i, v in enumerate(views) if v.face is not None}
+    def round_(moved, gain: float | None, movable: Sequence[int]) -> None:
+        """Probe the `movable` views' `moved` views in one batch; each takes its best admissible one."""
+        nonlocal moves, probed
+        probes = {i: [CandidateView.looking(views[i].frame, s) for s in moved(views[i].spec)]
+                  for i in movable if views[i].face is not None}
         flat = [p for i in probes for p in probes[i]]
         if not flat:
-            return 0
+            return
         probe_relevance, probe_embeddings = score(flat)
         probe_embeddings = np.asarray(probe_embeddings, np.float64)
         start = 0
@@ -89,15 +130,87 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
                 relevance[i] = probe_relevance[best]
                 embeddings[i] = probe_embeddings[best]
                 moves += 1
-        return len(flat)
+        probed += len(flat)
 
-    for step in config.steps:
-        probed += round_(lambda v: turns(v, step), config.min_gain)
-        probed += round_(lambda v: zooms(v, step, config.fov_range), config.min_gain)
+    def search(movable: Sequence[int]) -> None:
+        # the search compares views of fov_range only: its start is set into the range whatever its probability
+        round_(lambda v: into_range(v, config.fov_range), None, movable)
+        for step in config.steps:
+            round_(lambda v: turns(v, step), config.min_gain, movable)
+            round_(lambda v: zooms(v, step, config.fov_range), config.min_gain, movable)
+
+    search(range(len(views)))
+    if config.merge_deg is not None and reserve is not None and len(views) > 1:
+        k, offered, spare = len(views), iter(reserve.order), []
+        budget = k - 1  # slots refilled in all, each searched once: probes at most double
+        while budget > 0:
+            keep = _merged(views, relevance, config.merge_deg)
+            if len(keep) == len(views):
+                break
+            spare += [(views[i], relevance[i], embeddings[i], origins[i]) for i in range(len(views)) if i not in keep]
+            views, origins = [views[i] for i in keep], [origins[i] for i in keep]
+            relevance, embeddings = relevance[keep], embeddings[keep]
+            added = _refill(views, embeddings, offered, reserve, min(k - len(views), budget), config.merge_deg, tau)
+            if not added:
+                break
+            budget -= len(added)
+            views += [reserve.views[c] for c in added]
+            origins += [reserve.views[c] for c in added]
+            relevance = np.concatenate([relevance, reserve.relevance[added]])
+            embeddings = np.vstack([embeddings, reserve.embeddings[added]])
+            search(range(len(views) - len(added), len(views)))
+        for view, rel, emb, origin in spare[:k - len(views)]:  # the reserve ran dry: merged views come back
+            views.append(view)
+            origins.append(origin)
+            relevance = np.append(relevance, rel)
+            embeddings = np.vstack([embeddings, emb])
     if config.frame_fov is not None:
-        probed += round_(lambda v: [ViewSpec(v.yaw_deg, v.pitch_deg, config.frame_fov)]
-                         if v.fov_deg < config.frame_fov else [], None)
-    return Refinement(tuple(views), relevance, embeddings, moves, probed)
+        round_(lambda v: [ViewSpec(v.yaw_deg, v.pitch_deg, config.frame_fov)]
+               if v.fov_deg < config.frame_fov else [], None, range(len(views)))
+    return Refinement(tuple(views), relevance, embeddings, moves, probed, tuple(origins))
+
+
+@lru_cache(maxsize=4096)
+def _axis(spec: ViewSpec) -> np.ndarray:
+    return camera_rotation(spec.yaw_deg, spec.pitch_deg)[:, 2]
+
+
+def _same_place(a: CandidateView, b: CandidateView, merge_deg: float) -> bool:
+    """Whether two views look at the same place: one frame, axes at most merge_deg apart (whole frames never)."""
+    return a.frame == b.frame and a.face is not None and b.face is not None and \
+        float(_axis(a.spec) @ _axis(b.spec)) >= np.cos(np.radians(merge_deg)) - 1e-12
+
+
+def _merged(views: Sequence[CandidateView], relevance: np.ndarray, merge_deg: float) -> list[int]:
+    """The views that stay, slot by slot, when each view absorbs the later ones that look at the same place: the
+    more relevant of a pair stays, in the earlier slot."""
+    keep, dropped = [], set()
+    for i in range(len(views)):
+        if i in dropped:
+            continue
+        winner = i
+        for j in range(i + 1, len(views)):
+            if j not in dropped and _same_place(views[i], views[j], merge_deg):
+                dropped.add(j)
+                winner = j if relevance[j] > relevance[winner] else winner
+        keep.append(winner)
+    return keep
+
+
+def _refill(views: list[CandidateView], embeddings: np.ndarray, offered, reserve: Reserve, n: int,
+            merge_deg: float, tau: float) -> list[int]:
+    """The next n reserve candidates from `offered` that look at no place a view (or an earlier pick) looks at
+    and keep DAGS's test (cosine similarity below tau to each); fewer when the reserve runs dry."""
+    picked: list[int] = []
+    for c in offered:
+        sims = np.concatenate([embeddings @ reserve.embeddings[c], reserve.embeddings[picked] @ reserve.embeddings[c]])
+        if len(sims) and sims.max() >= tau:  # DAGS's test first: one product, and most fail it in a long episode
+            continue
+        if not any(_same_place(reserve.views[c], v, merge_deg) for v in [*views, *(reserve.views[p] for p in picked)]):
+            picked.append(c)
+            if len(picked) == n:
+                break
+    return picked
 
 
 def _best_move(i: int, rows: range, relevance: np.ndarray, embeddings: np.ndarray, probe_relevance: np.ndarray,
