@@ -19,7 +19,7 @@
    questions (the best of three passes, each measuring every method in turn), `ours-refine` (and ring:8) against
    `ours`, on an episode of OpenEQA's size (170 frames: the seam rooms over and over, so the content-addressed
    memory encodes only the distinct ones; 1020 cube faces to score) and on a seam episode itself (two frames,
-   where the ~150 views refinement probes outnumber the 12 candidates).
+   where the ~105 views refinement probes outnumber the 12 candidates).
    The cold refinement (first pass on that episode, probes encoded) is printed beside it.
 
 Methods: `ours` (cube, the paper's), `ours:candidates=ring:8`, `ours-refine` (cube then refined), each with the

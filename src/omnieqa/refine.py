@@ -13,7 +13,7 @@ whatever that does to its probability.
 
 The defaults locate, then frame. The search looks through 60-degree views because a tight view's probability says
 where the evidence is, not whether it is whole: on seam rooms of `benchmarks/adaptive.py` not used for its table
-(seeds 3-8), the most probable 60-degree view near each object, framed at 120 degrees, held the object whole for
+(seeds 3-8; lite's fp32 320 px model of the time), the most probable 60-degree view near each object, framed at 120 degrees, held the object whole for
 0.96 of the questions, the most probable 90-degree view for 0.67 and 120-degree view for 0.38. The steps, 45 then
 15 degrees, reach a cube face's seams in the first step (where the seam rooms' objects are split) and every
 direction of a 15-degree lattice within 60 degrees of the start in the second.
@@ -25,7 +25,8 @@ order (the `Reserve` the pipeline passes) that looks at no place a view already 
 (similarity below tau to every view), searched the same way; at most K - 1 slots are refilled, and if the
 reserve runs dry the merged views come back. Two adjacent faces that both find an object on their seam thus
 become one view there, and a view goes to evidence the selector ranked just below its K (on the seam rooms
-above, the whole-object share went from 0.90 to 0.94 with about 105 views probed per question instead of 87).
+above, the whole-object share went from 0.90 to 0.94 with that model, 0.77 either way with the int8 448 px one,
+with about 105 views probed per question instead of 87).
 
 A move, entering the range and framing included, is taken only if it keeps DAGS's diversity constraint among the
 refined views: the moved view's cosine similarity to every other chosen view stays below tau, or at least no
