@@ -76,6 +76,14 @@ def test_table_output_and_report(base_args, tmp_path):
         assert row["view"] in page
     assert "scores.png" in parser.refs and "timeline.png" in parser.refs
     assert QUESTION.replace('"', "&quot;") in page or QUESTION in page
+    # a second report into the same folder replaces the first's views, so the folder holds one selection
+    (out / "notes.txt").write_text("mine")
+    again = runner.invoke(app, ["select", *base_args, "--out", str(out), "-k", "2", "--method", "rag-blip-cube"])
+    assert again.exit_code == 0, again.output
+    second = json.loads((out / "selection.json").read_text())["selected"]
+    assert sorted(p.name for p in out.glob("view_*.png")) == sorted(
+        f"view_{rank:02d}_{row['view'].replace('/', '_')}.png" for rank, row in enumerate(second, 1))
+    assert len(list(out.glob("where_*.png"))) == 2 and (out / "notes.txt").read_text() == "mine"
 
 
 def test_user_errors_exit_2(base_args, sample_episode_dir, tmp_path):

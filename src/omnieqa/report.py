@@ -1,6 +1,6 @@
 """The selection report: what was chosen for a question, where each view looks, and why.
 
-`write_selection_report(out, ...)` writes into `out`:
+`write_selection_report(out, ...)` writes into `out` (replacing an earlier report's files there):
 - `selection.json` (the `--json` object, with all candidates);
 - `view_01_000123_front.png` ...: the selected views at answer resolution, in selection order;
 - `where_01_000123_front.png` ...: each selected view's footprint on a thumbnail of its 360-degree frame;
@@ -113,6 +113,8 @@ def write_selection_report(out: str | Path, episode: Episode, result, pixels: Se
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    for stale in [*out.glob("view_[0-9][0-9]_*.png"), *out.glob("where_[0-9][0-9]_*.png")]:
+        stale.unlink()  # an earlier report's views: left there, the folder would mix two selections
     payload = result.to_json(candidates=True)
     if extra:
         payload.update(extra)
