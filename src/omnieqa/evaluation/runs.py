@@ -59,6 +59,7 @@ class PredictionLog:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.keys: set[Key] = set()
+        self.answerers: set[str] = set()  # every answerer a prediction here names
         if self.path.exists():
             data = self.path.read_bytes()
             good = data.rfind(b"\n") + 1
@@ -67,7 +68,10 @@ class PredictionLog:
                     f.truncate(good)
             for line in data[:good].splitlines():
                 if line.strip():
-                    self.keys.add(record_key(json.loads(line)))
+                    record = json.loads(line)
+                    self.keys.add(record_key(record))
+                    if record.get("answerer") is not None:
+                        self.answerers.add(record["answerer"])
         self.path.parent.mkdir(parents=True, exist_ok=True)
 
     def __contains__(self, key: Key) -> bool:
@@ -157,10 +161,10 @@ def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequenc
         raise ParameterError("no questions selected (check --source, --subset, --questions and --limit)")
     episodes = shard_episodes(list(by_episode(questions)), shard)
     root = Path(frames_root)
-    done = PredictionLog(out).keys
-    if done:
-        check_resumable(out, answerer, interpolation)
-    if not any((root / e).is_dir() for e in episodes) and not done:
+    done = PredictionLog(out)
+    if done.keys:
+        check_resumable(done, answerer, interpolation)
+    if not any((root / e).is_dir() for e in episodes) and not done.keys:
         problem = ("folder not found" if not root.is_dir() else
                    f"none of the {len(episodes)} episodes of this run is in it (expected folders such as "
                    f"{root / episodes[0]})" if episodes else "this shard has no episodes")
@@ -168,11 +172,11 @@ def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequenc
     return configs
 
 
-def check_resumable(out: str | Path, answerer: str | None, interpolation: str | None) -> None:
-    """Refuse to append to `out` what would not be comparable with the predictions already there: answers of
+def check_resumable(log: PredictionLog, answerer: str | None, interpolation: str | None) -> None:
+    """Refuse to append to `log` what would not be comparable with the predictions already there: answers of
     another answerer (every record names its own) or views cut with another `--interpolation` (recorded in the
     run's manifest `<out>.run.json`; runs that predate the field are not checked for it)."""
-    made_by = {r.get("answerer") for r in read_jsonl(out)} - {None}
+    out, made_by = log.path, log.answerers
     if answerer is not None and made_by and made_by != {answerer}:
         raise ParameterError(f"{out}: its predictions were made with --answerer {', '.join(sorted(made_by))}; this "
                              f"run asks for {answerer}. Resume with the same answerer or write to another --out")
