@@ -113,11 +113,11 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
     seconds = time.perf_counter() - start
     title = f"{episode.name}: {len(rows)} of {len(episode)} frames, {face_size}px faces"
     sheet = write_image(out / "contact_sheet.png", assemble_sheet(rows, title))
-    views = candidate_views(episode, candidates)
+    views = candidate_views(episode, settings.candidates)
     result = IngestResult(episode.name, len(episode), len(views), face_size, round(seconds, 3), out, sheet,
                           memory.root if memory else None, memory.disk_bytes() if memory else 0)
     summary = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(result).items()}
-    summary.update(root=str(episode.root), candidates=parse_layout(candidates).spec, interpolation=interpolation,
+    summary.update(root=str(episode.root), candidates=settings.candidates, interpolation=interpolation,
                    no_rotation=no_rotation,
                    model=memory.model.spec if memory else None, memory_key=memory.key if memory else None,
                    keep=keep if memory else None, view_ids=[v.id for v in views], **(extra or {}))

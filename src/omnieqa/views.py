@@ -114,8 +114,15 @@ def iter_episode_views(episode: Episode, names: Sequence[str], face_size: int, i
     frame decoded at a time (at the resolution of `decode_fov`, as `materialize` decodes it), the views (layout
     names: cube faces or "y45p-10f75") in the given order."""
     for frame in episode.frames:
-        image = read_equirect_frame(frame, decode_size(face_size, decode_fov))
-        yield frame, image, dict(zip(names, project_views(image, names, face_size, interpolation)))
+        image, views = _decoded_views(frame, names, face_size, interpolation, decode_fov)
+        yield frame, image, dict(zip(names, views))
+
+
+def _decoded_views(frame: Frame, names: Sequence[str], face_size: int, interpolation: str,
+                   decode_fov: float) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The frame decoded at the resolution views of `decode_fov` degrees need, and its named views from it."""
+    image = read_equirect_frame(frame, decode_size(face_size, decode_fov))
+    return image, project_views(image, names, face_size, interpolation)
 
 
 def project_views(image: np.ndarray, names: Iterable[str], face_size: int,
@@ -146,7 +153,6 @@ def materialize(episode: Episode, views: Iterable[CandidateView], face_size: int
             pixels[index, None] = read_frame(frame)
         names = [n for n in faces if n is not None]
         if names:
-            image = read_equirect_frame(frame, decode_size(face_size, decode_fov))
-            pixels.update({(index, n): p for n, p in zip(names, project_views(image, names, face_size,
-                                                                                interpolation))})
+            _, projected = _decoded_views(frame, names, face_size, interpolation, decode_fov)
+            pixels.update({(index, n): p for n, p in zip(names, projected)})
     return [pixels[v.frame, v.face] for v in views]
