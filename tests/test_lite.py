@@ -217,18 +217,63 @@ def test_pixels_shrink_by_area_and_enlarge_bilinearly(lite):
 
 def test_packaged_reference_is_what_the_reference_panoramas_give(lite):
     """The shipped p_ref is reproducible: benchmarks/lite_reference.py's average over the reference set's faces."""
-    import importlib.util
-
-    script = Path(__file__).resolve().parent.parent / "benchmarks" / "lite_reference.py"
-    spec = importlib.util.spec_from_file_location("lite_reference", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _benchmark("lite_reference")
     computed, faces = module.reference_distribution(lite, module.IMAGES)
     prior, _ = reference_prior()
     assert faces == 12 and prior.sum() == pytest.approx(1.0, abs=1e-4)
     # Here the int8 model reproduces it to 3e-9; total variation 0.01 leaves room for another CPU's int8 kernels
     # and still refuses a reference made with the fp32 model (0.07 away).
     assert 0.5 * np.abs(prior - computed).sum() <= 0.01
+
+
+def _benchmark(name: str):
+    import importlib.util
+    import sys
+
+    folder = Path(__file__).resolve().parent.parent / "benchmarks"
+    sys.path.insert(0, str(folder))  # the benchmarks import each other
+    try:
+        spec = importlib.util.spec_from_file_location(name, folder / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(folder))
+    return module
+
+
+def test_packaged_maps_are_what_calibrate_fits(lite):
+    """Both shipped maps are reproducible: benchmarks/calibrate.py's fits on the evidence set's fit split."""
+    from omnieqa.models.calibration import packaged_calibrations
+
+    match, redundancy = _benchmark("calibrate").fit_maps(lite, "log")
+    for fitted, packaged in ((match, packaged_calibrations()["lite"]),
+                             (redundancy, packaged_calibrations("redundancy")["lite"])):
+        assert fitted.transform == packaged.transform and fitted.fitted_on == packaged.fitted_on
+        # here both agree to 1e-6; the margin is for another CPU's int8 kernels
+        assert fitted.slope == pytest.approx(packaged.slope, rel=0.02)
+        assert fitted.intercept == pytest.approx(packaged.intercept, abs=0.05)
+
+
+def test_mmr_does_not_show_a_walk_place_twice(lite, tmp_path):
+    """On the evidence set as a walk (each panorama, then itself turned 4 degrees: the next frame's views are
+    near-duplicates, cosine 0.96-0.99), MMR on lite's redundancy map never picks two views of one place. On the
+    cosine itself some get through: unrelated views have cosines of 0.17-0.75, so a near-duplicate's penalty is
+    not far enough above theirs."""
+    from omnieqa.evaluation.runs import parse_method
+    from omnieqa.pipeline import Pipeline
+
+    evidence = _benchmark("evidence")
+    frames, questions = evidence.load_set()
+    walk = load_episode(evidence.walk_folder(frames, tmp_path / "walk"))
+    repeats = {}
+    for method in ("mmr", "mmr:similarity=cosine"):
+        pipeline = Pipeline(parse_method(method).override(model="lite"), model=lite, cache_dir=tmp_path / "cache",
+                            show_progress=False)
+        results = pipeline.select_many(walk, [q.question for q in questions])
+        places = [[evidence.walk_place(r.views[i].id) for i in r.selection.indices] for r in results]
+        assert all(len(p) == 5 for p in places)
+        repeats[method] = sum(len(set(p)) < len(p) for p in places)
+    assert repeats["mmr"] == 0 and repeats["mmr:similarity=cosine"] >= 3
 
 
 def test_lite_text_embedding_equals_sentence_transformers(lite):

@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from omnieqa.config import SelectorConfig
+from omnieqa.models.calibration import Calibration
 from omnieqa.pipeline import run_selector
 from omnieqa.projection import FACES
 from omnieqa.selection import dags, mmr, top_k, uniform
@@ -201,14 +202,14 @@ def test_dags_k_larger_than_n_and_ties():
     assert sel.indices == (0, 1, 2) and sel.fallback is None
 
 
-def literal_mmr(r, e, K, lam, layout=None):
+def literal_mmr(r, e, K, lam, layout=None, sim=lambda cosine: cosine):
     e = [np.asarray(v) / np.linalg.norm(v) for v in e]
     S = []
     V = list(range(len(r)))
     rank = literal_tie_rank(len(r), min(K, len(r)), layout)
     for _ in range(min(K, len(r))):
         def value(c):
-            penalty = max((float(np.dot(e[c], e[s])) for s in S), default=0.0)
+            penalty = max((float(sim(np.dot(e[c], e[s]))) for s in S), default=0.0)
             return lam * r[c] - (1 - lam) * penalty
         best = max((c for c in V if c not in S), key=lambda c: (value(c), -rank[c]))
         S.append(best)
@@ -223,6 +224,33 @@ def test_mmr_equals_literal_equation(case, lam):
     scores, emb, k, _, _, layout = case
     got = mmr(scores, emb, k, lam, *(layout or (None, None)))
     assert list(got.indices) == literal_mmr(scores, emb, k, lam, layout)
+
+
+@settings(max_examples=300, deadline=None)
+@given(cases(noises=(0.01, 0.1, 1.0)), st.sampled_from([0.1, 0.5, 0.9]), st.floats(0.5, 4.0), st.floats(-6.0, 0.0))
+def test_mmr_weighs_the_redundancy_map_of_the_cosine(case, lam, slope, intercept):
+    """With a redundancy map, the penalty is the map of each cosine (lite's is a log1m Calibration; the map itself is
+    tested against its formula in test_calibration.py, and rounds to float32, which the literal follows)."""
+    scores, emb, k, _, _, layout = case
+    redundancy = Calibration(slope, intercept, "log1m")
+    got = mmr(scores, emb, k, lam, *(layout or (None, None)), redundancy=redundancy)
+    assert list(got.indices) == literal_mmr(scores, emb, k, lam, layout, sim=lambda c: redundancy(np.array([c]))[0])
+
+
+def test_run_selector_gives_mmr_the_map_unless_told_cosine():
+    """`similarity` picks what MMR weighs; DAGS never sees the map."""
+    rng = np.random.default_rng(3)
+    views = [CandidateView(f, face) for f in range(4) for face in FACES]
+    relevance, emb = rng.uniform(size=24), rng.normal(size=(24, 8))
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    redundancy = Calibration(2.0, -5.0, "log1m")
+    mapped = run_selector(SelectorConfig(name="mmr"), views, 5, relevance, emb, redundancy)
+    cosine = run_selector(SelectorConfig(name="mmr", similarity="cosine"), views, 5, relevance, emb, redundancy)
+    frames, horizontal = view_layout(views)
+    assert mapped == mmr(relevance, emb, 5, 0.5, frames, horizontal, redundancy=redundancy)
+    assert cosine == mmr(relevance, emb, 5, 0.5, frames, horizontal) and mapped != cosine
+    assert run_selector(SelectorConfig(name="dags"), views, 5, relevance, emb, redundancy) == \
+        run_selector(SelectorConfig(name="dags"), views, 5, relevance, emb)
 
 
 @settings(max_examples=300, deadline=None)

@@ -33,6 +33,10 @@ class SelectorConfig(BaseModel):
     tau: float = 0.97
     lam: float = Field(0.5, ge=0.0, le=1.0)
     threshold_on: Literal["probability", "score"] = "probability"
+    similarity: Literal["redundancy", "cosine"] = Field(
+        "redundancy", description="what MMR's penalty weighs: 'redundancy', the model's calibrated probability that "
+        "a candidate shows what a chosen view shows (lite and CLIP with a fitted map; other models have none and "
+        "use the cosine), or 'cosine', the embeddings' cosine (the paper's MMR). DAGS's tau always tests the cosine")
     uniform: Literal["temporal", "index"] = Field(
         "temporal", description="uniform sampling (the uniform selector, DAGS's fallback) and ties in relevance: "
         "'temporal' spreads K moments in time, a horizontal face from each; 'index' spreads over the candidate "

@@ -32,9 +32,11 @@ class SelectionError(OmniEQAError, ValueError):
 
 
 def run_selector(config: SelectorConfig, views: Sequence[CandidateView], k: int,
-                 relevance: np.ndarray | None = None, embeddings: np.ndarray | None = None) -> Selection:
+                 relevance: np.ndarray | None = None, embeddings: np.ndarray | None = None,
+                 redundancy=None) -> Selection:
     """Apply the configured selector to the candidates `views`, told each one's frame and whether it is
-    horizontal unless `config.uniform` is "index"."""
+    horizontal unless `config.uniform` is "index"; MMR weighs `redundancy` (the model's map, or None) of the
+    cosine unless `config.similarity` is "cosine"."""
     layout = view_layout(views) if config.uniform == "temporal" else (None, None)
     if config.name == "uniform":
         return uniform(len(views), k, *layout)
@@ -44,7 +46,8 @@ def run_selector(config: SelectorConfig, views: Sequence[CandidateView], k: int,
         return top_k(relevance, k, *layout)
     if config.name == "dags":
         return dags(relevance, embeddings, k, config.gamma, config.tau, *layout)
-    return mmr(relevance, embeddings, k, config.lam, *layout)
+    return mmr(relevance, embeddings, k, config.lam, *layout,
+               redundancy=redundancy if config.similarity == "redundancy" else None)
 
 
 @dataclass
@@ -214,6 +217,7 @@ class Pipeline:
         opened = time.perf_counter()
         scores = self._scores(memory, cleaned, score_cache) if memory else None
         embeddings = memory.embeddings() if memory else None
+        redundancy = memory.model.redundancy if memory else None
         per_question_scoring = (time.perf_counter() - opened) / len(cleaned)
         threshold_on = self.config.selector.threshold_on
         relevance_on = None if scores is None else \
@@ -224,7 +228,7 @@ class Pipeline:
             relevance = scores[q].relevance(threshold_on)[0] if scores else None
             for kk in ks:
                 t0 = time.perf_counter()
-                selection = run_selector(self.config.selector, views, kk, relevance, embeddings)
+                selection = run_selector(self.config.selector, views, kk, relevance, embeddings, redundancy)
                 seconds = {"ingest": (opened - start) if q == 0 and kk == ks[0] else 0.0,
                            "scoring": per_question_scoring if kk == ks[0] else 0.0,
                            "selection": time.perf_counter() - t0}

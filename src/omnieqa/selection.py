@@ -196,10 +196,12 @@ def dags(scores, embeddings, k: int, gamma: float = 0.1, tau: float = 0.97, fram
     return Selection(tuple(chosen), fallback)
 
 
-def mmr(scores, embeddings, k: int, lam: float = 0.5, frames=None, horizontal=None) -> Selection:
+def mmr(scores, embeddings, k: int, lam: float = 0.5, frames=None, horizontal=None, redundancy=None) -> Selection:
     """Maximal marginal relevance (the supplementary's equation): repeatedly take
     argmax_c [lam * r_c - (1 - lam) * max_{s in S} sim(e_c, e_s)], the max over an empty S being 0; a tied
-    maximum goes to the lowest tie rank (see the module docstring)."""
+    maximum goes to the lowest tie rank (see the module docstring). sim is the embeddings' cosine, or
+    `redundancy(cosine)` when a map is given (a model's calibrated probability that one view shows what another
+    shows, `omnieqa.models.calibration`), which puts the penalty on the relevance's probability scale."""
     scores = _check_scores(scores)
     emb = _check_embeddings(embeddings, scores.size)
     k = min(_check_k(k), scores.size)
@@ -216,5 +218,6 @@ def mmr(scores, embeddings, k: int, lam: float = 0.5, frames=None, horizontal=No
         best = int(tied[np.argmin(rank[tied])])
         chosen.append(best)
         available[best] = False
-        max_sim = np.maximum(max_sim, emb @ emb[best])
+        sim = emb @ emb[best]
+        max_sim = np.maximum(max_sim, sim if redundancy is None else redundancy(sim))
     return Selection(tuple(chosen))

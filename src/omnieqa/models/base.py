@@ -4,7 +4,8 @@
   embedding), batched, on the model's device. Returns `Features`: named CPU tensors whose first dimension is the
   view, so an episode's features can be stored per frame and concatenated again.
 - `score(features, questions)`: the question-dependent part, batched over all candidates and questions.
-- `embed(features)`: L2-normalised view embeddings for the diversity constraint.
+- `embed(features)`: L2-normalised view embeddings for the diversity constraint; `redundancy`, a map of their
+  cosine to the probability that one view shows what another shows (MMR's penalty), or None (the cosine itself).
 
 `state_keys` names the heavy features that `score` needs but that can be recomputed from the views (BLIP-2's
 vision states); a memory with a disk budget keeps only `embedding_key` and re-encodes on demand.
@@ -15,13 +16,16 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass
-from typing import Protocol, Sequence, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 import torch
 
 from ..checks import check_device
 from ..errors import ParameterError
+
+if TYPE_CHECKING:
+    from .calibration import Calibration
 
 Features = dict[str, torch.Tensor]
 
@@ -68,6 +72,7 @@ class RelevanceModel(Protocol):
     state_keys: tuple[str, ...]    # the heavy, recomputable part of it
     embedding_key: str
     has_probability: bool
+    redundancy: Calibration | None  # see the module docstring
 
     def describe(self) -> dict:
         """The one canonical, JSON-able description of what produces this model's features and scores, from which

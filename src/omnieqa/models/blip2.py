@@ -90,6 +90,7 @@ class Blip2Relevance:
     state_keys = ("vision",)
     embedding_key = "embedding"
     has_probability = True
+    redundancy = None  # MMR weighs the cosine of the Q-Former embeddings, as the paper does
 
     def __init__(self, source: str = DEFAULT_CHECKPOINT, adapter: str | None = None, device=None,
                  dtype: torch.dtype | None = None, encode_batch: int | None = None, score_batch: int | None = None,

@@ -2,7 +2,8 @@
 pairs, so that every relevance model's `probability` means what BLIP-2's does (how likely this view shows what the
 question asks about) and one gamma, tau and lam serve every model.
 
-    p = sigmoid(slope * t(score) + intercept),   t = log(max(score, floor)) or the identity,   slope > 0
+    p = sigmoid(slope * t(score) + intercept),   slope > 0,
+    t = log(max(score, floor)), the identity, or -log(max(1 - score, floor)) ("log1m", for a cosine: p -> 1 at 1)
 
 The map is monotone increasing (ranking by probability is ranking by score) and lies in (0, 1). It is fitted with
 the matching pairs weighted to BLIP-2's prior: its ITM head learnt from one matching pair per two hard negatives
@@ -12,6 +13,17 @@ below BLIP-2's gamma 0.1 just because matching faces are rare in an episode. The
 ship in `models/data/calibration.json`, keyed by model spec; `benchmarks/calibrate.py` refits them on the
 labelled evidence set's `fit` questions (`benchmarks/data/evidence/`), and `benchmarks/evidence.py` prints the
 reliability table of the result on the held-out questions.
+
+A second map of the same form serves MMR: its redundancy, the probability that a candidate view shows the evidence
+a chosen view shows, as a logistic map of t = -log(1 - cosine) of the two views' embeddings ("log1m"), so that a
+view identical to a chosen one is fully redundant (p -> 1 as the cosine -> 1; on the identity of the cosine the
+fit reached only 0.29 there, and MMR took near-duplicate frames of a walk). It is fitted on pairs of faces of the
+same labelled questions, one face showing a question's evidence, the pair matching when the other does too, at
+the set's own odds (a view shares its evidence with few others). Without it lam weighs a
+probability against a cosine whose spread depends on the embedding: lite's pooled features span cosines 0.17-0.75
+between unrelated views, so the penalty outweighed the relevance and MMR took ceilings and other rooms. With it
+both terms of MMR are probabilities. BLIP-2 keeps the paper's cosine. The maps ship in
+`models/data/redundancy.json`; a checkpoint folder's `omnieqa_redundancy.json` overrides it.
 """
 
 from __future__ import annotations
@@ -25,8 +37,10 @@ import numpy as np
 
 from ..errors import OmniEQAError
 
-TRANSFORMS = ("log", "identity")
-PACKAGED = "data/calibration.json"
+TRANSFORMS = ("log", "identity", "log1m")
+#: what a map gives -> (its packaged table, its file in a checkpoint folder)
+MAPS = {"match": ("data/calibration.json", "omnieqa_calibration.json"),
+        "redundancy": ("data/redundancy.json", "omnieqa_redundancy.json")}
 
 
 ITM_PRIOR = 1 / 3  # BLIP-2's ITM: one matching pair per two hard negatives
@@ -66,7 +80,9 @@ class Calibration:
 
     def _t(self, score: np.ndarray) -> np.ndarray:
         score = np.asarray(score, dtype=np.float64)
-        return np.log(np.maximum(score, self.floor)) if self.transform == "log" else score
+        if self.transform == "log":
+            return np.log(np.maximum(score, self.floor))
+        return -np.log(np.maximum(1.0 - score, self.floor)) if self.transform == "log1m" else score
 
     def __call__(self, score) -> np.ndarray:
         """Match probabilities, float32, the shape of `score`."""
@@ -118,21 +134,23 @@ class Calibration:
             raise CalibrationError(f"{where}: {exc}") from None
 
 
-def packaged_calibrations() -> dict[str, Calibration]:
-    """The maps that ship with the package, by model spec."""
-    data = json.loads(resources.files("omnieqa.models").joinpath(PACKAGED).read_text())
-    return {spec: Calibration.from_json(entry, f"{PACKAGED}[{spec!r}]") for spec, entry in data.items()}
+def packaged_calibrations(what: str = "match") -> dict[str, Calibration]:
+    """The maps of kind `what` ("match" or "redundancy", see the module docstring) that ship with the package,
+    by model spec."""
+    packaged = MAPS[what][0]
+    data = json.loads(resources.files("omnieqa.models").joinpath(packaged).read_text())
+    return {spec: Calibration.from_json(entry, f"{packaged}[{spec!r}]") for spec, entry in data.items()}
 
 
-def calibration_for(spec: str, folder: str | Path | None = None) -> Calibration | None:
-    """The map for a model: `omnieqa_calibration.json` in its checkpoint folder when there is one, else the
-    packaged map for its spec, else None."""
-    if folder is not None and (path := Path(folder) / "omnieqa_calibration.json").is_file():
+def calibration_for(spec: str, folder: str | Path | None = None, what: str = "match") -> Calibration | None:
+    """The map of kind `what` for a model: its file in the checkpoint folder (`omnieqa_calibration.json`,
+    `omnieqa_redundancy.json`) when there is one, else the packaged map for its spec, else None."""
+    if folder is not None and (path := Path(folder) / MAPS[what][1]).is_file():
         try:
             return Calibration.from_json(json.loads(path.read_text()), str(path))
         except json.JSONDecodeError as exc:
             raise CalibrationError(f"{path}: not JSON ({exc})") from None
-    return packaged_calibrations().get(spec)
+    return packaged_calibrations(what).get(spec)
 
 
 def write_calibration(spec: str, calibration: Calibration, path: Path) -> None:

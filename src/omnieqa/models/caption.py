@@ -65,6 +65,7 @@ class CaptionRelevance:
     state_keys: tuple[str, ...] = ()
     embedding_key = "caption_embedding"
     has_probability = False
+    redundancy = None
 
     def __init__(self, answerer: str, device=None, **answerer_kwargs):
         from ..answer import load_answerer

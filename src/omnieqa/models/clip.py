@@ -5,7 +5,9 @@ diversity embedding. SigLIP's probability is its own sigmoid, sigmoid(exp(t) cos
 (its softmax is over a batch of texts, not a match probability): its probability is a logistic map of the cosine
 fitted on labelled evidence (`calibration.py`), read from `omnieqa_calibration.json` in the checkpoint folder
 or the packaged table (`python benchmarks/calibrate.py --model clip:<folder>` writes the former). A checkpoint
-with no fitted map has no probability, and thresholds then apply to the cosine itself.
+with no fitted map has no probability, and thresholds then apply to the cosine itself. Likewise MMR weighs a
+CLIP's fitted redundancy map (`omnieqa_redundancy.json`, written by the same command) when it has one, else the
+cosine.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ class _DualEncoderRelevance:
     feature_keys = ("image",)
     state_keys: tuple[str, ...] = ()
     embedding_key = "image"
+    redundancy = None
     model_class = ""
     kind = ""
     text_padding = "longest"
@@ -95,7 +98,9 @@ class ClipRelevance(_DualEncoderRelevance):
 
     def __init__(self, source: str, *args, **kwargs):
         super().__init__(source, *args, **kwargs)
-        self.calibration = calibration_for(self.spec, source if Path(source).is_dir() else None)
+        folder = source if Path(source).is_dir() else None
+        self.calibration = calibration_for(self.spec, folder)
+        self.redundancy = calibration_for(self.spec, folder, "redundancy")
         self.has_probability = self.calibration is not None
 
     def describe(self) -> dict:

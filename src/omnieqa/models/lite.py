@@ -17,7 +17,8 @@ The denominator depends on the question only, so it leaves each question's ranki
 question on one scale: a label such as "home theater" that the classifier gives every room no longer outscores
 the evidence of a rarer one. The match probability is a logistic map of log(score) fitted on labelled evidence
 (`calibration.py`, `benchmarks/calibrate.py`), so presets' gamma, tau and lam mean for `lite` what they mean for
-BLIP-2. The view embedding is the L2-normalised pooled feature.
+BLIP-2. The view embedding is the L2-normalised pooled feature; MMR weighs its cosine through a second fitted map,
+the probability that one view shows what another shows (`calibration.py`), so that lam weighs two probabilities.
 
 Good at: large furniture, fixtures and room types (bed, sofa, washbasin, refrigerator, stove, television,
 wardrobe). Bad at: small objects inside a view (ImageNet labels describe the whole view), things with no
@@ -130,7 +131,8 @@ class LiteRelevance:
     embedding_key = "embedding"
 
     def __init__(self, device=None, encode_batch: int = 8, tau: float = TAU, cache_dir: str | Path | None = None,
-                 backend: str = "auto", calibration: Calibration | None = None, input_size: int = INPUT_SIZE):
+                 backend: str = "auto", calibration: Calibration | None = None, input_size: int = INPUT_SIZE,
+                 redundancy: Calibration | None = None):
         from ..memory import default_cache_dir
 
         self.device = pick_device(device)
@@ -144,6 +146,7 @@ class LiteRelevance:
         self.minilm = MiniLM(self.device)
         self.calibration = calibration if calibration is not None else calibration_for("lite")
         self.has_probability = self.calibration is not None
+        self.redundancy = redundancy if redundancy is not None else calibration_for("lite", what="redundancy")
         self._vision = None
         self.weights_digest = files_digest([weights_path()])
         minilm_digest = files_digest(self.minilm.files, self.minilm.path)
