@@ -56,6 +56,7 @@ def test_blip2_embedding_is_mean_of_query_outputs(tiny_blip2, views):
     got = model.embed(model.encode(views))
     np.testing.assert_allclose(got, expected, atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-6)
+    assert model.redundancy is None  # MMR weighs this embedding's cosine, as the paper does
 
 
 def test_scoring_precision_is_scoped(tiny_blip2, views):
@@ -141,6 +142,7 @@ def test_dual_encoders_equal_their_forward(kind, tiny_clip, tiny_siglip, views):
         np.testing.assert_allclose(scores.score, cos, atol=1e-5)
     emb = model.embed(features)
     np.testing.assert_allclose(emb, torch.nn.functional.normalize(out.image_embeds, dim=-1).numpy(), atol=1e-5)
+    assert model.redundancy is None  # no fitted map in the folder: MMR weighs the cosine
 
 
 @pytest.mark.parametrize("kind", ["blip", "clip", "siglip"])
