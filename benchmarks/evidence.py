@@ -188,19 +188,24 @@ def main(argv=None) -> int:
           f"{len(frames)} panoramas, {6 * len(frames)} cube faces")
     print(f"{'model':<10} {'method':<22} " + " ".join(f"{s + ' r@1':>{max(9, len(s) + 4)}} {s + ' r@5':>{max(9, len(s) + 4)}}" for s in splits))
     tables: dict[str, dict[str, list[tuple]]] = {"match": {}, "redundancy": {}}
-    for spec in args.models:
-        model = None if spec == "uniform" else load_model(spec, device="cpu")
-        pool = MemoryPool()
-        methods = ["uniform"] if spec == "uniform" else args.methods
-        for method in methods:
-            if method == "uniform":
-                config = load_preset("multi-frame").override(name="uniform", candidates="cube")
-            else:
-                config = parse_method(method)
-                config = config.override(model=spec) if config.model else config
-            pipeline = Pipeline(config, model=model if config.model else None, cache_dir=cache, show_progress=False,
-                                memories=pool)
-            results = pipeline.select_many(episode, [q.question for q in questions])
+    # each model is loaded once and its memories opened once, for the single panoramas and the walk alike
+    models = {spec: None if spec == "uniform" else load_model(spec, device="cpu") for spec in args.models}
+    pools = {spec: MemoryPool() for spec in args.models}
+
+    def run(spec: str, method: str, on):
+        """(the method's config with `spec`, its pipeline, its results on the episode `on`)."""
+        if method == "uniform":
+            config = load_preset("multi-frame").override(name="uniform", candidates="cube")
+        else:
+            config = parse_method(method)
+            config = config.override(model=spec) if config.model else config
+        pipeline = Pipeline(config, model=models[spec] if config.model else None, cache_dir=cache,
+                            show_progress=False, memories=pools[spec])
+        return config, pipeline, pipeline.select_many(on, [q.question for q in questions])
+
+    for spec, model in models.items():
+        for method in ["uniform"] if spec == "uniform" else args.methods:
+            config, pipeline, results = run(spec, method, episode)
             selected = [[r.views[i].id for i in r.selection.indices] for r in results]
             cells = []
             for name, idx in splits.items():
@@ -231,21 +236,16 @@ def main(argv=None) -> int:
         print(f"\nthe same set as a walk ({len(walk.frames)} frames: each panorama, then itself turned 4 degrees); "
               "'repeats': questions whose K=5 views show one place twice")
         print(f"{'model':<10} {'method':<22} {'all r@5':>9} {'objects r@5':>12} {'repeats':>8}")
+        objects = [questions[i] for i in splits["objects"]]
         for spec in args.models:
-            if spec == "uniform":
-                continue
-            model = load_model(spec, device="cpu")
-            for method in args.methods:
-                config = parse_method(method)
-                if not config.model or config.candidates != "cube":
+            for method in [] if spec == "uniform" else args.methods:
+                if parse_method(method).candidates != "cube":
                     continue
-                pipeline = Pipeline(config.override(model=spec), model=model, cache_dir=cache, show_progress=False)
-                results = pipeline.select_many(walk, [q.question for q in questions])
+                _, _, results = run(spec, method, walk)
                 places = [[walk_place(r.views[i].id) for i in r.selection.indices] for r in results]
-                objects = [places[i] for i in splits["objects"]]
                 repeats = np.mean([len(set(p)) < len(p) for p in places])
                 print(f"{spec:<10} {method:<22} {recall(places, questions, 5):>9.2f} "
-                      f"{recall(objects, [questions[i] for i in splits['objects']], 5):>12.2f} {repeats:>8.2f}",
+                      f"{recall([places[i] for i in splits['objects']], objects, 5):>12.2f} {repeats:>8.2f}",
                       flush=True)
     if tables["match"]:
         write_reliability_png(tables, args.png)
