@@ -18,7 +18,7 @@ from omnieqa.layouts import ViewSpec
 from omnieqa.pipeline import Pipeline
 from omnieqa.projection import equirect_to_perspective
 from omnieqa.refine import Reserve, into_range, refine_views, turns, zooms
-from omnieqa.views import CandidateView, decode_size, read_equirect_frame
+from omnieqa.views import CandidateView, read_equirect_frame
 
 
 def _direction(yaw, pitch):
@@ -226,7 +226,7 @@ def test_pipeline_refines_with_stored_views(lite_pipeline, sample_episode_dir, m
     pixels = pipeline.materialize(episode, result)
     by_index = {f.index: f for f in episode.frames}
     for view, image in zip(result.selected, pixels):
-        frame = read_equirect_frame(by_index[view.frame], decode_size(64, memory.settings.decode_fov))
+        frame = read_equirect_frame(by_index[view.frame], 64, memory.settings.decode_fov)
         assert np.array_equal(image, equirect_to_perspective(frame, *view.spec.angles, 64))
     direct = model.score(model.encode(pixels), [result.question])
     np.testing.assert_allclose(refined.probability, direct.probability[0], atol=1e-5)

@@ -94,9 +94,10 @@ def read_frame(frame: Frame, face_size: int | None = None) -> np.ndarray:
     return read_image(frame.path, reduce=reduce)
 
 
-def read_equirect_frame(frame: Frame, face_size: int | None = None) -> np.ndarray:
-    """`read_frame`, checking that the decoded image is 2:1; the error names the frame's file."""
-    image = read_frame(frame, face_size)
+def read_equirect_frame(frame: Frame, face_size: int | None = None, decode_fov: float = 90.0) -> np.ndarray:
+    """`read_frame` at the resolution views of `face_size` px and `decode_fov` degrees need (`decode_size`),
+    checking that the decoded image is 2:1; the error names the frame's file."""
+    image = read_frame(frame, None if face_size is None else decode_size(face_size, decode_fov))
     h, w = image.shape[:2]
     if w != 2 * h:
         raise ImageError(frame.path, f"is {w}x{h}, not 2:1 as an equirectangular frame must be")
@@ -121,7 +122,7 @@ def iter_episode_views(episode: Episode, names: Sequence[str], face_size: int, i
 def _decoded_views(frame: Frame, names: Sequence[str], face_size: int, interpolation: str,
                    decode_fov: float) -> tuple[np.ndarray, list[np.ndarray]]:
     """The frame decoded at the resolution views of `decode_fov` degrees need, and its named views from it."""
-    image = read_equirect_frame(frame, decode_size(face_size, decode_fov))
+    image = read_equirect_frame(frame, face_size, decode_fov)
     return image, project_views(image, names, face_size, interpolation)
 
 

@@ -22,7 +22,7 @@ from ..episode import Frame
 from ..episode import Episode
 from ..memory import EpisodeMemory, FrameStore, Keep, ProjectionSettings, split_per_frame
 from ..models.base import Features, RelevanceModel
-from ..views import decode_size, project_views, read_equirect_frame, read_frame
+from ..views import project_views, read_equirect_frame, read_frame
 
 
 @dataclass
@@ -97,7 +97,7 @@ def decode(frame: Frame, settings: ProjectionSettings) -> np.ndarray:
     """The decoded frame as `views.materialize` reads it: JPEG sources at the smallest size the views allow."""
     if settings.candidates == "frames":
         return read_frame(frame)
-    return read_equirect_frame(frame, decode_size(settings.face_size, settings.decode_fov))
+    return read_equirect_frame(frame, settings.face_size, settings.decode_fov)
 
 
 def project(image: np.ndarray, settings: ProjectionSettings) -> list[np.ndarray]:
