@@ -113,8 +113,8 @@ class MethodConfig(BaseModel):
         return check_candidates(candidates)
 
     def override(self, **changes) -> "MethodConfig":
-        """A copy with top-level fields (name, model, k, ...) or selector fields (gamma, tau, lam, threshold_on)
-        replaced; None values are ignored; refine=True/False turns the default refinement on or off."""
+        """A copy with top-level fields (name, model, k, ...) or selector fields (gamma, tau, lam, threshold_on,
+        similarity, uniform) replaced; None values are ignored; refine=True/False turns the default refinement on or off."""
         refine = changes.pop("refine", None)
         changes = {key: value for key, value in changes.items() if value is not None}
         selector_fields = set(SelectorConfig.model_fields) - {"name"}

@@ -82,10 +82,12 @@ class Calibration:
         score = np.asarray(score, dtype=np.float64)
         if self.transform == "log":
             return np.log(np.maximum(score, self.floor))
-        return -np.log(np.maximum(1.0 - score, self.floor)) if self.transform == "log1m" else score
+        if self.transform == "log1m":
+            return -np.log(np.maximum(1.0 - score, self.floor))
+        return score
 
     def __call__(self, score) -> np.ndarray:
-        """Match probabilities, float32, the shape of `score`."""
+        """The map's probabilities (match or redundancy), float32, the shape of `score`."""
         z = self.slope * self._t(score) + self.intercept
         return (0.5 * (1.0 + np.tanh(0.5 * z))).astype(np.float32)  # sigmoid without overflow
 
