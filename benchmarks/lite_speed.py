@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     from omnieqa.episode import load_episode
     from omnieqa.memory import ProjectionSettings, build_memory
     from omnieqa.models.lite import LiteRelevance
-    from omnieqa.models.lite_vision import OnnxModel, torch_model
+    from omnieqa.models.lite_vision import HEAD, OnnxModel, torch_model
 
     tmp = Path(tempfile.mkdtemp())
     cache = tmp / "cache"
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.frames} frames of "
           f"{episode.size[0]}x{episode.size[1]} ({views} cube faces of {episode.size[0] // 4} px)")
 
-    eager = torch_model("cpu")
+    eager = torch_model("cpu").net  # EfficientNet-Lite0's own forward (mean pooling), not lite's GeM head
     x8, x1 = (torch.randn(n, 3, REFERENCE_SIZE, REFERENCE_SIZE) for n in (8, 1))
     with torch.inference_mode():
         eager(x8)
@@ -123,7 +123,7 @@ def main(argv=None) -> int:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     int8 = OnnxModel(model.vision.path, threads=1)
-    fp32 = OnnxModel(next(p for p in (cache / "lite").glob(f"*-{model.input_size}px.onnx")), threads=1)
+    fp32 = OnnxModel(next(p for p in (cache / "lite").glob(f"*-{model.input_size}px-{HEAD}.onnx")), threads=1)
     lite_x8 = torch.randn(8, 3, model.input_size, model.input_size)
     single = LiteRelevance(device="cpu", cache_dir=cache)  # its ONNX Runtime session takes torch's one thread
     single.vision

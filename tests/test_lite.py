@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from omnieqa.cli import app
@@ -107,7 +109,7 @@ def test_int8_model_is_rebuilt_when_missing_and_refused_when_wrong(tmp_path, mon
     size = 96
     digest = files_digest([lite_vision.weights_path()])
     first = load_vision(torch.device("cpu"), digest, tmp_path, "int8", size)
-    [path] = (tmp_path / "lite").glob("*-96px-int8-*.onnx")
+    [path] = (tmp_path / "lite").glob("*-96px-*-int8-*.onnx")
     x = lite_vision.calibration_pixels(size)
     assert x.shape == (20, 3, 96, 96)
     before = first.run(x)
@@ -120,7 +122,7 @@ def test_int8_model_is_rebuilt_when_missing_and_refused_when_wrong(tmp_path, mon
     monkeypatch.setattr(lite_vision, "INT8_MIN_COSINE", 1.001)  # no real quantisation reaches it
     with pytest.raises(ExportError, match="int8 EfficientNet-Lite0 differs from the fp32 export"):
         load_vision(torch.device("cpu"), digest, tmp_path, "int8", size)
-    assert list((tmp_path / "lite").glob("*-96px-int8-*.onnx")) == [path], "a refused file is not kept"
+    assert list((tmp_path / "lite").glob("*-96px-*-int8-*.onnx")) == [path], "a refused file is not kept"
 
 
 def test_lite_features_and_embeddings(lite):
@@ -131,12 +133,34 @@ def test_lite_features_and_embeddings(lite):
     np.testing.assert_allclose(f["probs"].sum(-1).numpy(), 1.0, atol=1e-5)
     emb = lite.embed(f)
     np.testing.assert_allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-6)
-    # the head (what every backend exports) equals the package's own forward (extract_features, pooling,
-    # dropout-free classifier)
+    # The head (what every backend exports): with a power of 1 it is the package's own forward (extract_features,
+    # mean pooling, dropout-free classifier); with GEM_P its probabilities are the classifier on the generalised
+    # mean of the feature map, computed here in float64 numpy, and its embedding is still that map's mean.
     with torch.no_grad():
         head = torch_model("cpu")
-        ref = head.net(lite.pixels(views)).softmax(-1)
-        torch.testing.assert_close(head(lite.pixels(views))[0], ref, atol=1e-5, rtol=1e-4)
+        x = lite.pixels(views)
+        plain = lite_vision._Head(head.net, gem_p=1.0)
+        torch.testing.assert_close(plain(x)[0], head.net(x).softmax(-1), atol=1e-5, rtol=1e-4)
+        fmap = head.net.extract_features(x).double().numpy()
+        weight, bias = (t.double().numpy() for t in (head.net._fc.weight, head.net._fc.bias))
+        probs, pooled = head(x)
+        plain_probs = plain(x)[0]
+    assert head.gem_p == lite_vision.GEM_P > 1
+    logits = (fmap ** head.gem_p).mean(axis=(2, 3)) ** (1 / head.gem_p) @ weight.T + bias
+    expected = np.exp(logits - logits.max(1, keepdims=True))
+    np.testing.assert_allclose(probs.numpy(), expected / expected.sum(1, keepdims=True), atol=1e-6, rtol=1e-4)
+    np.testing.assert_allclose(pooled.numpy(), fmap.mean(axis=(2, 3)), atol=1e-5, rtol=1e-5)
+    assert not np.allclose(probs.numpy(), plain_probs.numpy(), atol=1e-4), "the power changes the probabilities"
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 4), st.integers(1, 6), st.floats(1.0, 4.0), st.integers(0, 2**32 - 1))
+def test_gem_pool_lies_between_the_mean_and_the_max(channels, side, p, seed):
+    """The power mean inequality: for non-negative maps, mean <= GeM_p <= max, with equality to the mean at p=1."""
+    x = torch.from_numpy(np.random.default_rng(seed).random((2, channels, side, side)) ** 3)
+    gem = lite_vision.gem_pool(x, p)
+    assert bool((gem >= x.mean(dim=(2, 3)) - 1e-12).all()) and bool((gem <= x.amax(dim=(2, 3)) + 1e-12).all())
+    torch.testing.assert_close(lite_vision.gem_pool(x, 1.0), x.mean(dim=(2, 3)))
 
 
 def test_question_labels_take_each_class_by_its_best_name(lite):
@@ -188,6 +212,9 @@ def test_fingerprint_follows_weight_bytes_vocabulary_and_calibration(lite, tmp_p
 
     assert load_model("lite", device="cpu", calibration=Calibration(1.0, 0.0, "log")).describe() != lite.describe()
     assert load_model("lite", device="cpu", input_size=224).describe() != lite.describe()
+    with monkeypatch.context() as mp:  # the pooling the classifier reads
+        mp.setattr(lite_module, "HEAD", "gem1")
+        assert load_model("lite", device="cpu").describe() != lite.describe()
     # int8 and fp32 features differ: their memories too; the fp32 ONNX and eager torch agree to 1e-5: one key
     fp32 = load_model("lite", device="cpu", backend="onnx").describe()
     assert fp32 != lite.describe() and fp32 == load_model("lite", device="cpu", backend="torch").describe()
