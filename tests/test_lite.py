@@ -88,7 +88,7 @@ def test_onnx_features_equal_eager_torch_on_real_views(lite_cache, sample_faces)
 def test_int8_features_stay_close_to_fp32_torch_on_real_views(lite, sample_faces):
     """The default CPU model is the int8 one; on 12 of the sample episode's faces (none a calibration view) its
     features stay within the measured error of eager fp32 torch (measured: pooled-feature cosine 0.946 at least
-    and 0.974 on average, the same top-1 class for 10 of 12, total variation 0.08 on average): cosine >= 0.93
+    and 0.976 on average, the same top-1 class for 10 of 12, total variation 0.10 on average): cosine >= 0.93
     for every face and 0.96 on average, the same top-1 class for at least 3 in 4, total variation <= 0.15 on
     average. Per-tensor weights (cosine ~0.75) or a quantised classifier (total variation ~0.29) break these."""
     _, pixels = sample_faces

@@ -193,8 +193,8 @@ _QUESTION = typer.Argument(..., help="The question about the episode.")
 _METHOD = typer.Option("ours", "--method", help=f"Preset: {', '.join(preset_names())}.")
 _MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's. lite (offline, "
                                                   "CPU, int8) finds large furniture and fixtures, misses small "
-                                                  "objects, colours and text: evidence recall@5 0.77, top-1 0.50 "
-                                                  "with ours, 0.73 and 0.50 with mmr (benchmarks/evidence.py) "
+                                                  "objects, colours and text: evidence recall@5 0.79, top-1 0.50 "
+                                                  "with ours, 0.75 and 0.50 with mmr (benchmarks/evidence.py) "
                                                   "[default: the preset's].")
 _K = typer.Option(None, "-k", help="How many views [default: the preset's, 5].")
 _GAMMA = typer.Option(None, help="DAGS threshold on the match probability (the raw score only for a model with "

@@ -25,8 +25,8 @@ order (the `Reserve` the pipeline passes) that looks at no place a view already 
 (similarity below tau to every view), searched the same way; at most K - 1 slots are refilled, and if the
 reserve runs dry the merged views come back. Two adjacent faces that both find an object on their seam thus
 become one view there, and a view goes to evidence the selector ranked just below its K (on the seam rooms
-above, the whole-object share went from 0.90 to 0.94 with that model, 0.77 either way with the int8 448 px one,
-with about 105 views probed per question instead of 87).
+above, the whole-object share went from 0.90 to 0.94 with that model and from 0.77 to 0.79 with the int8 448 px
+one, with about 105 views probed per question instead of 87).
 
 A move, entering the range and framing included, is taken only if it keeps DAGS's diversity constraint among the
 refined views: the moved view's cosine similarity to every other chosen view stays below tau, or at least no
