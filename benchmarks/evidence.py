@@ -15,9 +15,10 @@ MMR; the same for a model without a map).
 It then prints the reliability table of each model's match probability over all (question, face) pairs of the
 test split (evidence frequency weighted to BLIP-2's prior of one match per two non-matches, the odds the map is
 fitted on, see calibration.py), and of its redundancy probability over the test split's (evidence face, other face)
-pairs (calibrate.py), and writes both as a PNG. Last, the methods on the set as a walk: each panorama followed by
+pairs (calibrate.py), and writes both as a PNG. Then the methods on the set as a walk: each panorama followed by
 itself turned 4 degrees, since the frames of a real walk follow each other closely, with how often K=5 views show
-one place twice.
+one place twice. Last, the methods on the unseen set (`benchmarks/data/evidence/unseen/`): 29 questions over four
+other real indoor panoramas that nothing was fitted or chosen on, a check of how the numbers above carry over.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from omnieqa.models.calibration import ITM_PRIOR
 
 REPO = Path(__file__).resolve().parent.parent
 DATA = REPO / "benchmarks" / "data" / "evidence"
+UNSEEN = DATA / "unseen" / "questions.json"
 METHODS = ("ours", "mmr", "mmr:similarity=cosine", "rag-blip-cube", "multi-frame")
 
 
@@ -167,6 +169,7 @@ def main(argv=None) -> int:
     parser.add_argument("--cache", type=Path, default=None, help="memory cache folder [default: a temporary one]")
     parser.add_argument("--png", type=Path, default=REPO / "runs" / "evidence_reliability.png")
     parser.add_argument("--no-walk", dest="walk", action="store_false", help="skip the walk table")
+    parser.add_argument("--no-unseen", dest="unseen", action="store_false", help="skip the unseen set's table")
     args = parser.parse_args(argv)
 
     from omnieqa.config import load_preset
@@ -192,8 +195,8 @@ def main(argv=None) -> int:
     models = {spec: None if spec == "uniform" else load_model(spec, device="cpu") for spec in args.models}
     pools = {spec: MemoryPool() for spec in args.models}
 
-    def run(spec: str, method: str, on):
-        """(the method's config with `spec`, its pipeline, its results on the episode `on`)."""
+    def run(spec: str, method: str, on, asked=questions):
+        """(the method's config with `spec`, its pipeline, its results for `asked` on the episode `on`)."""
         if method == "uniform":
             config = load_preset("multi-frame").override(name="uniform", candidates="cube")
         else:
@@ -201,7 +204,7 @@ def main(argv=None) -> int:
             config = config.override(model=spec) if config.model else config
         pipeline = Pipeline(config, model=models[spec] if config.model else None, cache_dir=cache,
                             show_progress=False, memories=pools[spec])
-        return config, pipeline, pipeline.select_many(on, [q.question for q in questions])
+        return config, pipeline, pipeline.select_many(on, [q.question for q in asked])
 
     for spec, model in models.items():
         for method in ["uniform"] if spec == "uniform" else args.methods:
@@ -247,6 +250,22 @@ def main(argv=None) -> int:
                 print(f"{spec:<10} {method:<22} {recall(places, questions, 5):>9.2f} "
                       f"{recall([places[i] for i in splits['objects']], objects, 5):>12.2f} {repeats:>8.2f}",
                       flush=True)
+    if args.unseen:
+        unseen_frames, unseen = load_set(UNSEEN)
+        other = load_episode(episode_folder(unseen_frames, Path(tmp.name) / "unseen"))
+        objects = [q for q in unseen if q.kind in ("large", "small")]
+        print(f"\nthe unseen set ({len(unseen)} questions, {len(objects)} about objects, {len(unseen_frames)} other "
+              "real indoor panoramas): nothing was fitted or chosen on it")
+        print(f"{'model':<10} {'method':<22} {'all r@1':>9} {'all r@5':>9} {'objects r@1':>12} {'objects r@5':>12}")
+        for spec in args.models:
+            for method in ["uniform"] if spec == "uniform" else args.methods:
+                if method != "uniform" and parse_method(method).candidates != "cube":
+                    continue  # four whole frames: nothing to choose 5 of
+                _, _, results = run(spec, method, other, unseen)
+                selected = [[r.views[i].id for i in r.selection.indices] for r in results]
+                picked = [views for views, q in zip(selected, unseen) if q.kind in ("large", "small")]
+                print(f"{spec:<10} {method:<22} {recall(selected, unseen, 1):>9.2f} {recall(selected, unseen, 5):>9.2f} "
+                      f"{recall(picked, objects, 1):>12.2f} {recall(picked, objects, 5):>12.2f}", flush=True)
     if tables["match"]:
         write_reliability_png(tables, args.png)
         print(f"reliability diagram: {args.png}")
