@@ -262,6 +262,7 @@ def _benchmark(name: str):
     try:
         spec = importlib.util.spec_from_file_location(name, folder / f"{name}.py")
         module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module  # dataclasses look their module up there
         spec.loader.exec_module(module)
     finally:
         sys.path.remove(str(folder))
@@ -301,6 +302,35 @@ def test_mmr_does_not_show_a_walk_place_twice(lite, tmp_path):
         assert all(len(p) == 5 for p in places)
         repeats[method] = sum(len(set(p)) < len(p) for p in places)
     assert repeats["mmr"] == 0 and repeats["mmr:similarity=cosine"] >= 3
+
+
+def test_unseen_set_is_labelled_on_its_own_panoramas():
+    """The unseen set's labels name its own frames' cube faces, and none of its panoramas is (a re-encoding of) one
+    the project was fitted or chosen on: the evidence set's, the sample episode's, lite's reference set."""
+    import cv2
+
+    from omnieqa.projection import FACES
+
+    evidence = _benchmark("evidence")
+    frames, questions = evidence.load_set(evidence.UNSEEN)
+    assert len(frames) == 4 and len(questions) == 29
+    kinds = {q.kind for q in evidence.load_set()[1]}
+    for q in questions:
+        assert q.split == "unseen" and q.kind in kinds and q.evidence, q
+        for view in q.evidence:
+            frame, face = view.split("/")
+            assert 0 <= int(frame) < len(frames) and face in FACES, (q.question, view)
+
+    def thumb(path):
+        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        assert image is not None and image.shape[1] == 2 * image.shape[0], path
+        return cv2.resize(image, (64, 32), interpolation=cv2.INTER_AREA).astype(np.float64)
+
+    seen = set(evidence.load_set()[0]) | set(lite_vision.reference_folder().glob("*.jpg"))
+    seen |= set(Path(evidence.REPO / "examples" / "sample_episode").glob("*.jpg"))
+    for new in frames:
+        for old in seen:
+            assert np.abs(thumb(new) - thumb(old)).mean() > 10, (new.name, old.name)
 
 
 def test_lite_text_embedding_equals_sentence_transformers(lite):
