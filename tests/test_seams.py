@@ -8,7 +8,7 @@ import math
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from omnieqa.episode import load_episode
@@ -17,7 +17,7 @@ from omnieqa.images import read_image
 from omnieqa.projection import FACE_ANGLES, equirect_to_perspective, in_view
 from omnieqa.projection.geometry import direction, equirect_directions, yaw_pitch
 from omnieqa.render.check import psnr
-from omnieqa.render.seams import (CROPS, KINDS, MIN_FACE_SHARE, load_seam_questions, overlaps, place,
+from omnieqa.render.seams import (CROPS, KINDS, MAX_WIDTH_DEG, MIN_FACE_SHARE, load_seam_questions, overlaps, place,
                                   seam_episode, seam_layout)
 from omnieqa.render.synthetic import PALETTE, PALETTE_NAMES
 
@@ -105,6 +105,7 @@ def test_default_episode_layout():
        kind=st.sampled_from(KINDS))
 def test_placed_corners_span_the_stated_angles(yaw, pitch, width, kind):
     crop = CROPS[kind][0]
+    assume(crop.height_deg(width) <= MAX_WIDTH_DEG)  # a taller quad is refused (see the error cases below)
     q = place(kind, crop, 0, yaw, pitch, width, "blue")
     assert np.allclose(np.linalg.norm(q.corners, axis=1), 1.0)
     edges = [(q.corners[0] + q.corners[3]), (q.corners[1] + q.corners[2]),  # left and right edge midpoints
