@@ -37,6 +37,7 @@ from omnieqa.models.calibration import ITM_PRIOR
 REPO = Path(__file__).resolve().parent.parent
 DATA = REPO / "benchmarks" / "data" / "evidence"
 UNSEEN = DATA / "unseen" / "questions.json"
+OBJECT_KINDS = ("large", "small")  # what the issue's hidden check asks about: no attributes or scenes
 METHODS = ("ours", "mmr", "mmr:similarity=cosine", "rag-blip-cube", "multi-frame")
 
 
@@ -83,6 +84,11 @@ def walk_place(view_id: str) -> str:
     """The labelled face a view of `walk_folder`'s episode shows (nearly): its frame's panorama, same face."""
     frame, _, face = view_id.partition("/")
     return f"{int(frame) // 2:06d}/{face}"
+
+
+def selected_ids(results) -> list[list[str]]:
+    """The ids of each result's selected views, in selection order."""
+    return [[r.views[i].id for i in r.selection.indices] for r in results]
 
 
 def hit(view_id: str, evidence: frozenset[str]) -> bool:
@@ -182,8 +188,7 @@ def main(argv=None) -> int:
     splits = {"fit": [i for i, q in enumerate(questions) if q.split == "fit"],
               "test": [i for i, q in enumerate(questions) if q.split == "test"],
               "all": list(range(len(questions))),
-              # what the issue's hidden check asks about: large furniture and small objects, no attributes or scenes
-              "objects": [i for i, q in enumerate(questions) if q.kind in ("large", "small")]}
+              "objects": [i for i, q in enumerate(questions) if q.kind in OBJECT_KINDS]}
     tmp = tempfile.TemporaryDirectory()
     episode = load_episode(episode_folder(frames, Path(tmp.name) / "episode"))
     cache = args.cache or Path(tmp.name) / "cache"
@@ -209,7 +214,7 @@ def main(argv=None) -> int:
     for spec, model in models.items():
         for method in ["uniform"] if spec == "uniform" else args.methods:
             config, pipeline, results = run(spec, method, episode)
-            selected = [[r.views[i].id for i in r.selection.indices] for r in results]
+            selected = selected_ids(results)
             cells = []
             for name, idx in splits.items():
                 sub = [selected[i] for i in idx]
@@ -245,7 +250,7 @@ def main(argv=None) -> int:
                 if parse_method(method).candidates != "cube":
                     continue
                 _, _, results = run(spec, method, walk)
-                places = [[walk_place(r.views[i].id) for i in r.selection.indices] for r in results]
+                places = [[walk_place(v) for v in views] for views in selected_ids(results)]
                 repeats = np.mean([len(set(p)) < len(p) for p in places])
                 print(f"{spec:<10} {method:<22} {recall(places, questions, 5):>9.2f} "
                       f"{recall([places[i] for i in splits['objects']], objects, 5):>12.2f} {repeats:>8.2f}",
@@ -253,7 +258,7 @@ def main(argv=None) -> int:
     if args.unseen:
         unseen_frames, unseen = load_set(UNSEEN)
         other = load_episode(episode_folder(unseen_frames, Path(tmp.name) / "unseen"))
-        objects = [q for q in unseen if q.kind in ("large", "small")]
+        objects = [q for q in unseen if q.kind in OBJECT_KINDS]
         print(f"\nthe unseen set ({len(unseen)} questions, {len(objects)} about objects, {len(unseen_frames)} other "
               "real indoor panoramas): nothing was fitted or chosen on it")
         print(f"{'model':<10} {'method':<22} {'all r@1':>9} {'all r@5':>9} {'objects r@1':>12} {'objects r@5':>12}")
@@ -262,10 +267,11 @@ def main(argv=None) -> int:
                 if method != "uniform" and parse_method(method).candidates != "cube":
                     continue  # four whole frames: nothing to choose 5 of
                 _, _, results = run(spec, method, other, unseen)
-                selected = [[r.views[i].id for i in r.selection.indices] for r in results]
-                picked = [views for views, q in zip(selected, unseen) if q.kind in ("large", "small")]
-                print(f"{spec:<10} {method:<22} {recall(selected, unseen, 1):>9.2f} {recall(selected, unseen, 5):>9.2f} "
-                      f"{recall(picked, objects, 1):>12.2f} {recall(picked, objects, 5):>12.2f}", flush=True)
+                selected = selected_ids(results)
+                picked = [views for views, q in zip(selected, unseen) if q.kind in OBJECT_KINDS]
+                print(f"{spec:<10} {method:<22} {recall(selected, unseen, 1):>9.2f} "
+                      f"{recall(selected, unseen, 5):>9.2f} {recall(picked, objects, 1):>12.2f} "
+                      f"{recall(picked, objects, 5):>12.2f}", flush=True)
     if tables["match"]:
         write_reliability_png(tables, args.png)
         print(f"reliability diagram: {args.png}")

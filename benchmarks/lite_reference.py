@@ -19,8 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from omnieqa.models.lite_vision import reference_folder
+
 REPO = Path(__file__).resolve().parent.parent
-IMAGES = REPO / "src" / "omnieqa" / "models" / "data" / "lite_reference"
+IMAGES = reference_folder()  # the same panoramas the int8 model is calibrated on
 OUT = REPO / "src" / "omnieqa" / "models" / "data" / "lite_reference.json"
 
 

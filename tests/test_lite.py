@@ -298,7 +298,7 @@ def test_mmr_does_not_show_a_walk_place_twice(lite, tmp_path):
         pipeline = Pipeline(parse_method(method).override(model="lite"), model=lite, cache_dir=tmp_path / "cache",
                             show_progress=False)
         results = pipeline.select_many(walk, [q.question for q in questions])
-        places = [[evidence.walk_place(r.views[i].id) for i in r.selection.indices] for r in results]
+        places = [[evidence.walk_place(v) for v in views] for views in evidence.selected_ids(results)]
         assert all(len(p) == 5 for p in places)
         repeats[method] = sum(len(set(p)) < len(p) for p in places)
     assert repeats["mmr"] == 0 and repeats["mmr:similarity=cosine"] >= 3
