@@ -13,10 +13,11 @@ whatever that does to its probability.
 
 The defaults locate, then frame. The search looks through 60-degree views because a tight view's probability says
 where the evidence is, not whether it is whole: on seam rooms of `benchmarks/adaptive.py` not used for its table
-(seeds 3-8; lite's fp32 320 px model of the time), the most probable 60-degree view near each object, framed at 120 degrees, held the object whole for
-0.96 of the questions, the most probable 90-degree view for 0.67 and 120-degree view for 0.38. The steps, 45 then
-15 degrees, reach a cube face's seams in the first step (where the seam rooms' objects are split) and every
-direction of a 15-degree lattice within 60 degrees of the start in the second.
+(seeds 3-8; lite's fp32 320 px model of the time), the most probable 60-degree view near each object, framed at
+120 degrees, held the object whole for 0.96 of the questions, the most probable 90-degree view for 0.67 and
+120-degree view for 0.38. The steps, 45 then 15 degrees, reach a cube face's seams in the first step (where the
+seam rooms' objects are split) and every direction of a 15-degree lattice within 60 degrees of the start in the
+second.
 
 Views that the search brings to one place are merged (`merge_deg`, 40 degrees: two 120-degree views that far apart
 share two thirds of their width): of two views of one frame whose axes end at most merge_deg apart, the more

@@ -5,14 +5,14 @@ int8 (the default CPU path: about twice as fast as the fp32 export, which pays f
 All return what `lite` keeps per view: ImageNet class probabilities (N, 1000), the classifier applied to a
 generalised mean of the last feature map (`GEM_P`), and that map's mean, the pooled features (N, 1280). The fp32
 ONNX file is exported once per weights file, input size and head into the cache folder, named by the weights'
-content hash, the size and `HEAD`, and checked against the torch forward on export. The int8 file is made from it once,
-offline, by ONNX Runtime's static quantisation: QDQ, uint8 activations and per-channel int8 weights (the fast x86
-kernels; per-tensor weights lose the depthwise convolutions), activation ranges the min/max over the views of the
-packaged reference panoramas (`data/lite_reference/`, never evidence), and the classifier and softmax kept in
-fp32 (quantising the 1000-way classifier alone quadrupled the error in the probabilities). It is named by
-everything it depends on (weights, size, recipe, calibration images, ONNX Runtime version) and checked against
-the fp32 export on those views before it is used (a wrong file is never used); `tests/test_lite.py` checks every
-path against eager torch on real views.
+content hash, the size and `HEAD`, and checked against the torch forward on export. The int8 file is made from it
+once, offline, by ONNX Runtime's static quantisation: QDQ, uint8 activations and per-channel int8 weights (the
+fast x86 kernels; per-tensor weights lose the depthwise convolutions), activation ranges the min/max over the
+views of the packaged reference panoramas (`data/lite_reference/`, never evidence), and the classifier and softmax
+kept in fp32 (quantising the 1000-way classifier alone quadrupled the error in the probabilities). It is named by
+everything it depends on (weights, size, head, recipe, calibration images, ONNX Runtime version) and checked
+against the fp32 export on those views before it is used (a wrong file is never used); `tests/test_lite.py` checks
+every path against eager torch on real views.
 """
 
 from __future__ import annotations
@@ -45,9 +45,10 @@ GEM_P = 1.25
 HEAD = f"gem{GEM_P:g}"  # names the exports and enters lite's fingerprint: it changes every probability
 BACKENDS = ("auto", "torch", "onnx", "int8")
 _EXPORT_ATOL = 1e-4  # fp32 kernels differ in summation order only: probabilities agree to ~1e-6
-# The int8 model on the reference views against the fp32 export (measured at 448 px: pooled-feature cosine 0.94 at
-# least and 0.98 on average, the same top-1 class for 85% of views); a broken quantisation (per-tensor weights:
-# cosine 0.6-0.75, the same top-1 class for 17%) fails both.
+# The int8 model on the 20 calibration views against the fp32 export (measured at 448 px, mean or GeM head alike:
+# pooled-feature cosine 0.903 at least and 0.955 on average, the same top-1 class for 14 of 20 views, so the
+# check has no margin here); a broken quantisation (per-tensor weights: cosine 0.6-0.75, the same top-1 class for
+# 17%) fails both.
 INT8_MIN_COSINE = 0.9
 INT8_MIN_TOP1 = 0.7
 QUANT_RECIPE = "qdq:u8-activations:s8-per-channel-weights:minmax:fp32-classifier:v1"
