@@ -110,6 +110,8 @@ def test_int8_model_is_rebuilt_when_missing_and_refused_when_wrong(tmp_path, mon
     digest = files_digest([lite_vision.weights_path()])
     first = load_vision(torch.device("cpu"), digest, tmp_path, "int8", size)
     [path] = (tmp_path / "lite").glob("*-96px-*-int8-*.onnx")
+    assert f"-96px-{lite_vision.HEAD}-int8-" in path.name, "named by the head the classifier reads"
+    assert (tmp_path / "lite" / (path.name.split("-int8-")[0] + ".onnx")).is_file(), "its fp32 export too"
     x = lite_vision.calibration_pixels(size)
     assert x.shape == (20, 3, 96, 96)
     before = first.run(x)
