@@ -10,7 +10,7 @@ TORCH_PIN ?= torch==2.13.0
 DEMO_OUT ?= runs/demo
 PIP := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: demo test install bench clean chromium
+.PHONY: demo test install bench clean chromium qemu
 
 install: $(STAMP)
 
@@ -44,7 +44,14 @@ chromium:
 		echo "installing chromium (the service page's browser test)"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; fi
 
-test: $(STAMP) chromium
+# The test that lite's int8 model computes the same features on a CPU without VNNI runs it on qemu-user's emulated
+# Haswell: installed when missing on x86-64 where apt-get can run as root (elsewhere that one test is skipped).
+qemu:
+	@if ! command -v qemu-x86_64 >/dev/null && [ "$$(uname -m)" = x86_64 ] && command -v apt-get >/dev/null && \
+		[ "$$(id -u)" = 0 ]; then echo "installing qemu-user (lite's int8 test on an emulated CPU)"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq qemu-user >/dev/null; fi
+
+test: $(STAMP) chromium qemu
 	$(PY) -m pytest -q
 
 $(VENV)/.omnieqa-bench: $(STAMP)

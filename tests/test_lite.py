@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import platform
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -125,6 +127,25 @@ def test_int8_model_is_rebuilt_when_missing_and_refused_when_wrong(tmp_path, mon
     with pytest.raises(ExportError, match="int8 EfficientNet-Lite0 differs from the fp32 export"):
         load_vision(torch.device("cpu"), digest, tmp_path, "int8", size)
     assert list((tmp_path / "lite").glob("*-96px-*-int8-*.onnx")) == [path], "a refused file is not kept"
+
+
+@pytest.mark.skipif(shutil.which("qemu-x86_64") is None or platform.machine() != "x86_64",
+                    reason="needs x86-64 and qemu-user's qemu-x86_64 (`make test` installs it where apt-get can)")
+def test_int8_features_are_the_same_on_a_cpu_without_vnni(lite_cache, tmp_path):
+    """On x86 without VNNI, ONNX Runtime's fast int8 kernels saturate; lite's sessions make it use exact ones, so
+    an emulated Haswell computes bit for bit the pooled features this machine does, and the probabilities up to
+    the fp32 classifier's rounding, where ONNX Runtime's default session computes others (`benchmarks/int8_cpus.py`
+    prints how far)."""
+    int8 = load_vision(torch.device("cpu"), files_digest([lite_vision.weights_path()]), lite_cache, "int8")
+    pixels = lite_vision.calibration_pixels(INPUT_SIZE)[:2]
+    module = _benchmark("int8_cpus")
+    here, haswell = (module.outputs(int8.path, pixels, tmp_path, cpu) for cpu in (None, "Haswell"))
+    assert not haswell["vnni"], "the emulated CPU has no VNNI"
+    if here["vnni"]:
+        np.testing.assert_array_equal(here["f0"], here["f1"], err_msg="where VNNI is, the option changes no bit")
+        assert np.abs(haswell["f0"] - here["f0"]).max() > 0.1, "ONNX Runtime's default kernels saturate there"
+    np.testing.assert_array_equal(haswell["f1"], here["f1"])
+    np.testing.assert_allclose(haswell["p1"], here["p1"], rtol=0, atol=1e-7)  # AVX2's float sums, not AVX-512's
 
 
 def test_lite_features_and_embeddings(lite):

@@ -47,8 +47,8 @@ BACKENDS = ("auto", "torch", "onnx", "int8")
 _EXPORT_ATOL = 1e-4  # fp32 kernels differ in summation order only: probabilities agree to ~1e-6
 # The int8 model on the 20 calibration views against the fp32 export (measured at 448 px, mean or GeM head alike:
 # pooled-feature cosine 0.903 at least and 0.955 on average, the same top-1 class for 14 of 20 views, so the
-# check has no margin here); a broken quantisation (per-tensor weights: cosine 0.6-0.75, the same top-1 class for
-# 17%) fails both.
+# check has no margin, and on x86 without VNNI it passes only because OnnxModel asks for exact int8 kernels); a
+# broken quantisation (per-tensor weights: cosine 0.6-0.75, the same top-1 class for 17%) fails both.
 INT8_MIN_COSINE = 0.9
 INT8_MIN_TOP1 = 0.7
 QUANT_RECIPE = "qdq:u8-activations:s8-per-channel-weights:minmax:fp32-classifier:v1"
@@ -76,10 +76,11 @@ def reference_folder() -> Path:
 
 def quantisation_key() -> str:
     """What the int8 model depends on besides the weights and the input size: the recipe, the calibration
-    images' bytes and the ONNX Runtime version that quantises and runs it."""
+    images' bytes, and the ONNX Runtime version that quantises and runs it with its exact x86 kernels (before those,
+    a CPU without VNNI stored other features under the same key)."""
     folder = reference_folder()
     return (f"{QUANT_RECIPE}:{CALIBRATION_LAYOUT}:{files_digest(sorted(folder.glob('*.jpg')))}:"
-            f"ort{importlib.metadata.version('onnxruntime')}")
+            f"ort{importlib.metadata.version('onnxruntime')}:x64quantprecision")
 
 
 def weights_path() -> Path:
@@ -162,6 +163,13 @@ class OnnxModel:
         options.inter_op_num_threads = 1
         # Spinning worker threads would steal the cores from torch (MiniLM, projection) between runs.
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        # On x86 without VNNI (AVX2, AVX-512 before Cascade Lake) the fast uint8 x int8 kernels add pairs of
+        # products in 16 bits with saturation: on an emulated Haswell the int8 model's pooled cosine to fp32 on the
+        # calibration views fell to 0.699 at least and 0.856 on average (0.903 and 0.955 here), which the int8
+        # check refuses. This makes ONNX Runtime use exact kernels there, and changes no bit where VNNI is: the
+        # emulated Haswell computes the pooled features this machine does, bit for bit
+        # (`benchmarks/int8_cpus.py`, `tests/test_lite.py`).
+        options.add_session_config_entry("session.x64quantprecision", "1")
         self.path = Path(path)
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
