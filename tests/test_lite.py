@@ -59,15 +59,17 @@ def test_visible_objects_rank_first(lite, sample_faces):
     features = lite.encode(pixels)
     scores = lite.score(features, list(VISIBLE))
     ids = [v.id for v in views]
-    # the lift, computed here in float64 from its parts: label match with the view over that with the reference
+    # the expected lift, computed here in float64 from its parts: each class's probability in the view over its
+    # probability in the reference, weighed by the question's label distribution
     q = lite.question_labels(list(VISIBLE)).double().numpy()
     prior, _ = reference_prior()
-    expected = (q @ features["probs"].double().numpy().T) / (q @ prior)[:, None]
+    expected = np.einsum("qc,vc->qv", q, features["probs"].double().numpy() / prior)
     np.testing.assert_allclose(scores.score, expected, rtol=1e-4)
     np.testing.assert_allclose(scores.probability, lite.calibration(scores.score), rtol=1e-6)
     for row, p, (question, faces) in zip(scores.score, scores.probability, VISIBLE.items()):
         best = int(np.argmax(row))
         assert ids[best] in faces, (question, ids[best])
+        assert max(r for r, i in zip(row, ids) if i not in faces) <= 0.82 * row[best], "by a clear margin"
         assert p[best] >= 0.1, "calibrated to BLIP-2's odds, the evidence clears the paper's gamma"
 
 
@@ -103,6 +105,19 @@ def test_int8_features_stay_close_to_fp32_torch_on_real_views(lite, sample_faces
     assert float(cosine.min()) >= 0.93 and float(cosine.mean()) >= 0.96, cosine
     assert float((got["probs"].argmax(-1) == probs.argmax(-1)).float().mean()) >= 0.75
     assert float(0.5 * (got["probs"] - probs).abs().sum(-1).mean()) <= 0.15
+
+
+def test_a_typical_view_scores_one_for_every_question(lite):
+    """The expected lift puts every question on one scale: a view whose class distribution is the reference's
+    scores 1, whatever the question; one that shows a question's classes more than a typical view does scores
+    higher."""
+    questions = ["Where is the sofa?", "Is there a red bottle?", "What is it?", "How many beds are there?"]
+    typical = {"probs": lite.reference[None].clone(), "embedding": torch.zeros(1, 1280)}
+    np.testing.assert_allclose(lite.score(typical, questions).score, 1.0, rtol=1e-5)
+    q = lite.question_labels(questions[:1])[0]
+    more = lite.reference + 0.5 * q * lite.reference.sum() / q.sum()  # the sofa question's classes, boosted
+    boosted = {"probs": (more / more.sum())[None], "embedding": torch.zeros(1, 1280)}
+    assert lite.score(boosted, questions[:1]).score[0, 0] > 1.2
 
 
 def test_int8_model_is_rebuilt_when_missing_and_refused_when_wrong(tmp_path, monkeypatch):
