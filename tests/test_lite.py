@@ -59,11 +59,12 @@ def test_visible_objects_rank_first(lite, sample_faces):
     features = lite.encode(pixels)
     scores = lite.score(features, list(VISIBLE))
     ids = [v.id for v in views]
-    # the expected lift, computed here in float64 from its parts: each class's probability in the view over its
-    # probability in the reference, weighed by the question's label distribution
+    # the geometric lift, computed here in float64 from its parts: each class's probability in the view over its
+    # probability in the reference, their product with the question's label distribution as exponents
     q = lite.question_labels(list(VISIBLE)).double().numpy()
     prior, _ = reference_prior()
-    expected = np.einsum("qc,vc->qv", q, features["probs"].double().numpy() / prior)
+    ratio = features["probs"].double().numpy() / prior
+    expected = np.array([[np.prod(ratio[v] ** q[i]) for v in range(len(ratio))] for i in range(len(q))])
     np.testing.assert_allclose(scores.score, expected, rtol=1e-4)
     np.testing.assert_allclose(scores.probability, lite.calibration(scores.score), rtol=1e-6)
     for row, p, (question, faces) in zip(scores.score, scores.probability, VISIBLE.items()):
@@ -108,7 +109,7 @@ def test_int8_features_stay_close_to_fp32_torch_on_real_views(lite, sample_faces
 
 
 def test_a_typical_view_scores_one_for_every_question(lite):
-    """The expected lift puts every question on one scale: a view whose class distribution is the reference's
+    """The geometric lift puts every question on one scale: a view whose class distribution is the reference's
     scores 1, whatever the question; one that shows a question's classes more than a typical view does scores
     higher."""
     questions = ["Where is the sofa?", "Is there a red bottle?", "What is it?", "How many beds are there?"]

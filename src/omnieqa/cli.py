@@ -193,9 +193,9 @@ _QUESTION = typer.Argument(..., help="The question about the episode.")
 _METHOD = typer.Option("ours", "--method", help=f"Preset: {', '.join(preset_names())}.")
 _MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's. lite (offline, "
                                                   "CPU, int8) finds large furniture and fixtures, misses small "
-                                                  "objects, colours and text: evidence recall@5 0.80, top-1 0.52 "
-                                                  "with ours, 0.79 and 0.52 with mmr on the labelled rooms; on four "
-                                                  "unseen rooms recall@5 0.55 (ours), 0.62 (mmr), top-1 0.28 "
+                                                  "objects, colours and text: evidence recall@5 0.79, top-1 0.55 "
+                                                  "with ours, 0.77 and 0.55 with mmr on the labelled rooms; on four "
+                                                  "unseen rooms recall@5 0.52 (ours), 0.59 (mmr), top-1 0.28 "
                                                   "(benchmarks/evidence.py) "
                                                   "[default: the preset's].")
 _K = typer.Option(None, "-k", help="How many views [default: the preset's, 5].")

@@ -7,19 +7,20 @@ the face counts) and its pooled 1280-d features; all-MiniLM-L6-v2 (`gt-all-minil
 content words and every name of every class: its ImageNet name and the everyday names people ask with
 (`data/lite_aliases.tsv`: "sofa, couch" for studio couch, "sink, basin" for washbasin, ...). With q(c) =
 softmax_c(max_name cos(name_c, q) / tau), tau = 0.05 (MiniLM's zero-shot label distribution of the question; 0.05
-is the temperature MiniLM was trained at), the raw score is an expected lift:
+is the temperature MiniLM was trained at), the raw score is a geometric lift:
 
-    score(view, q) = sum_c q(c) p(c | view) / p_ref(c)
+    score(view, q) = exp(sum_c q(c) log(p(c | view) / p_ref(c)))
 
-how many times likelier the view shows each label the question may mean than a typical indoor view does, averaged
-over those labels by q, p_ref being the mean class distribution of the cube faces of a fixed reference set of real
+the geometric mean, weighed by q, of how many times likelier than a typical indoor view the view shows each label
+the question may mean, p_ref being the mean class distribution of the cube faces of a fixed reference set of real
 indoor panoramas (`data/lite_reference.json`, made by `benchmarks/lite_reference.py`; never the episode's own
 views). A typical view scores 1 for every question, so every question is on one scale: a label such as "home
 theater" that the classifier gives every room no longer outscores the evidence of a rarer one. Each class is
-divided by its own reference probability, so among the labels a question may mean the rarer ones, which say
-more, weigh more: on the evidence set's fit half this ranks the evidence better (mean reciprocal rank 0.653
-against 0.634) than the lift of the expectations, sum_c q(c) p(c | view) / sum_c q(c) p_ref(c), which ranks as
-the plain label match does. The match probability is a logistic map of log(score) fitted on labelled evidence
+divided by its own reference probability, so the rarer of the labels a question may mean weigh more, and the
+geometric mean keeps one label's noise from outweighing the others. On the evidence set's fit half this ranks the
+evidence best (mean reciprocal rank of the first evidence face 0.661) of the arithmetic mean of the same ratios
+(0.653) and the ratio of the means, sum_c q(c) p(c | view) / sum_c q(c) p_ref(c) (0.634, the score before; it
+ranks each question's views as the plain label match does). The match probability is a logistic map of log(score) fitted on labelled evidence
 (`calibration.py`, `benchmarks/calibrate.py`), so presets' gamma, tau and lam mean for `lite` what they mean for
 BLIP-2. The view embedding is the L2-normalised pooled feature; MMR weighs its cosine through a second fitted map,
 the probability that one view shows what another shows (`calibration.py`), so that lam weighs two probabilities.
@@ -58,7 +59,8 @@ from .minilm import MiniLM
 TAU = 0.05
 FEATURE_FORMAT = 3  # bump when encode's output changes meaning (3: probabilities from the GeM head)
 REFERENCE = "data/lite_reference.json"
-SCORE = "expected-lift"  # enters the fingerprint: the module docstring's score, not the ratio of expectations
+SCORE = "geometric-lift"  # enters the fingerprint: the module docstring's score
+PROB_FLOOR = 1e-30  # a class probability that underflowed to 0 (fp16, another backend) has a finite log
 # Interrogative and function words carry no object: "Where is the bed?" is matched as "bed".
 _STOP = frozenset("""where what which who whom whose when why how is are was were be been am do does did can could
 would should will shall may might must there here the a an any some this that these those of in on at to for from
@@ -220,9 +222,11 @@ class LiteRelevance:
         return torch.stack([self._question_labels[w] for w in words])
 
     def score(self, features: Features, questions: Sequence[str]) -> Scores:
-        """`RelevanceModel.score`: the lift of the module docstring, (Q, N), and its calibrated probability."""
+        """`RelevanceModel.score`: the geometric lift of the module docstring, (Q, N), and its calibrated
+        probability."""
         q = self.question_labels(questions)
-        rel = ((q / self.reference) @ features["probs"].float().T).numpy()
+        log_lift = features["probs"].float().clamp_min(PROB_FLOOR).log() - self.reference.log()  # (N, 1000)
+        rel = torch.exp(q @ log_lift.T).numpy()
         return Scores(score=rel, probability=self.calibration(rel) if self.calibration else None)
 
     def embed(self, features: Features) -> np.ndarray:
