@@ -66,6 +66,8 @@ def test_visible_objects_rank_first(lite, sample_faces):
     ratio = features["probs"].double().numpy() / prior
     expected = np.array([[np.prod(ratio[v] ** q[i]) for v in range(len(ratio))] for i in range(len(q))])
     np.testing.assert_allclose(scores.score, expected, rtol=1e-4)
+    # a memory scores its prepared features, the log-lifts computed once: the same scores
+    np.testing.assert_allclose(lite.score(lite.prepare(features), list(VISIBLE)).score, scores.score, rtol=1e-6)
     np.testing.assert_allclose(scores.probability, lite.calibration(scores.score), rtol=1e-6)
     for row, p, (question, faces) in zip(scores.score, scores.probability, VISIBLE.items()):
         best = int(np.argmax(row))

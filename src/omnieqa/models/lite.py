@@ -203,7 +203,12 @@ class LiteRelevance:
         return {"probs": torch.cat(probs), "embedding": torch.cat(pooled)}
 
     def prepare(self, features: Features) -> Features:
-        return features
+        """`RelevanceModel.prepare`: adds every view's log-lift of every class, log(p(c | view) / p_ref(c)),
+        (N, 1000), computed once per memory rather than once per question."""
+        return {**features, "log_lift": self._log_lift(features)}
+
+    def _log_lift(self, features: Features) -> torch.Tensor:
+        return features["probs"].float().clamp_min(PROB_FLOOR).log() - self.reference.log()
 
     def question_labels(self, questions: Sequence[str]) -> torch.Tensor:
         """(Q, 1000) MiniLM's zero-shot label distribution of each question's content words, each class matched
@@ -225,7 +230,7 @@ class LiteRelevance:
         """`RelevanceModel.score`: the geometric lift of the module docstring, (Q, N), and its calibrated
         probability."""
         q = self.question_labels(questions)
-        log_lift = features["probs"].float().clamp_min(PROB_FLOOR).log() - self.reference.log()  # (N, 1000)
+        log_lift = features["log_lift"] if "log_lift" in features else self._log_lift(features)
         rel = torch.exp(q @ log_lift.T).numpy()
         return Scores(score=rel, probability=self.calibration(rel) if self.calibration else None)
 
