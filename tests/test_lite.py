@@ -147,11 +147,21 @@ def test_int8_model_is_rebuilt_when_missing_and_refused_when_wrong(tmp_path, mon
     assert list((tmp_path / "lite").glob("*-96px-*-int8-*.onnx")) == [path], "a refused file is not kept"
 
 
+@pytest.mark.parametrize("machine, features, saturating", [
+    ("x86_64", {"AVX2": True, "AVX512F": True, "AVX512VNNI": True}, False),  # Cascade Lake and later
+    ("x86_64", {"AVX2": True, "AVX512F": True, "AVX512VNNI": False}, True),  # Skylake-SP
+    ("AMD64", {"AVX2": True}, True),  # Windows' name; Haswell, Zen 1-3
+    ("aarch64", {}, False), ("arm64", {}, False),  # NEON and dot-product kernels do not pair in 16 bits
+])
+def test_only_x86_without_vnni_gets_the_exact_int8_kernels(machine, features, saturating):
+    assert lite_vision.saturating_int8_cpu(machine, features) is saturating
+
+
 @pytest.mark.skipif(shutil.which("qemu-x86_64") is None or platform.machine() != "x86_64",
                     reason="needs x86-64 and qemu-user's qemu-x86_64 (`make test` installs it where apt-get can)")
 def test_int8_features_are_the_same_on_a_cpu_without_vnni(lite_cache, tmp_path):
-    """On x86 without VNNI, ONNX Runtime's fast int8 kernels saturate; lite's sessions make it use exact ones, so
-    an emulated Haswell computes bit for bit the pooled features this machine does, and the probabilities up to
+    """On x86 without VNNI, ONNX Runtime's fast int8 kernels saturate; lite's sessions there make it use exact
+    ones, so an emulated Haswell computes bit for bit the pooled features this machine does, and the probabilities up to
     the fp32 classifier's rounding, where ONNX Runtime's default session computes others (`benchmarks/int8_cpus.py`
     prints how far)."""
     int8 = load_vision(torch.device("cpu"), files_digest([lite_vision.weights_path()]), lite_cache, "int8")
@@ -160,7 +170,7 @@ def test_int8_features_are_the_same_on_a_cpu_without_vnni(lite_cache, tmp_path):
     here, haswell = (module.outputs(int8.path, pixels, tmp_path, cpu) for cpu in (None, "Haswell"))
     assert not haswell["vnni"], "the emulated CPU has no VNNI"
     if here["vnni"]:
-        np.testing.assert_array_equal(here["f0"], here["f1"], err_msg="where VNNI is, the option changes no bit")
+        np.testing.assert_array_equal(here["f0"], here["f1"], err_msg="where VNNI is, the fast kernels are exact")
         assert np.abs(haswell["f0"] - here["f0"]).max() > 0.1, "ONNX Runtime's default kernels saturate there"
     np.testing.assert_array_equal(haswell["f1"], here["f1"])
     np.testing.assert_allclose(haswell["p1"], here["p1"], rtol=0, atol=1e-7)  # AVX2's float sums, not AVX-512's

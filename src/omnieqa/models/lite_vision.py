@@ -21,6 +21,7 @@ import hashlib
 import importlib.metadata
 import importlib.util
 import os
+import platform
 import tempfile
 import warnings
 from importlib import resources
@@ -151,6 +152,24 @@ def export_onnx(model: _Head, path: Path, size: int = INPUT_SIZE) -> Path:
     return path
 
 
+def saturating_int8_cpu(machine: str | None = None, features: dict[str, bool] | None = None) -> bool:
+    """Whether ONNX Runtime's fast uint8 x int8 kernels saturate on this CPU: x86 without AVX-512 VNNI (AVX2,
+    AVX-512 before Cascade Lake), where they add pairs of products in 16 bits (VPMADDUBSW). On an emulated
+    Haswell they took the int8 model's pooled cosine to fp32 on the calibration views to 0.699 at least and 0.856
+    on average (0.903 and 0.955 here), which the int8 check refuses; with exact kernels it computes this machine's
+    features bit for bit (`benchmarks/int8_cpus.py`). `features`: NumPy's CPUID dispatch table, which sees what
+    the running code can use (an emulated CPU too) but not the 256-bit AVX-VNNI: such CPUs get the exact kernels,
+    right but slower."""
+    if (machine or platform.machine()).lower() not in ("x86_64", "amd64"):
+        return False
+    if features is None:
+        try:
+            from numpy._core._multiarray_umath import __cpu_features__ as features
+        except ImportError:  # NumPy 1.x
+            from numpy.core._multiarray_umath import __cpu_features__ as features
+    return not features.get("AVX512VNNI", False)
+
+
 class OnnxModel:
     """The exported model in an ONNX Runtime session; called like the torch head, on (N, 3, S, S) floats of the
     size it was exported for."""
@@ -163,13 +182,11 @@ class OnnxModel:
         options.inter_op_num_threads = 1
         # Spinning worker threads would steal the cores from torch (MiniLM, projection) between runs.
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        # On x86 without VNNI (AVX2, AVX-512 before Cascade Lake) the fast uint8 x int8 kernels add pairs of
-        # products in 16 bits with saturation: on an emulated Haswell the int8 model's pooled cosine to fp32 on the
-        # calibration views fell to 0.699 at least and 0.856 on average (0.903 and 0.955 here), which the int8
-        # check refuses. This makes ONNX Runtime use exact kernels there, and changes no bit where VNNI is: the
-        # emulated Haswell computes the pooled features this machine does, bit for bit
-        # (`benchmarks/int8_cpus.py`, `tests/test_lite.py`).
-        options.add_session_config_entry("session.x64quantprecision", "1")
+        # On x86 without VNNI the fast uint8 x int8 kernels saturate (`saturating_int8_cpu`); this makes ONNX
+        # Runtime use exact ones there. Where VNNI is they are exact already, and the option would only halve
+        # the int8 model's speed (47.6 against 21.3 ms per view on one thread here, the same bits).
+        if saturating_int8_cpu():
+            options.add_session_config_entry("session.x64quantprecision", "1")
         self.path = Path(path)
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
