@@ -3,11 +3,12 @@ default session computes others.
 
 On x86 without VNNI (AVX2, AVX-512 before Cascade Lake), ONNX Runtime's fast uint8 x int8 kernels add pairs of
 products in 16 bits with saturation (VPMADDUBSW); on such CPUs (`lite_vision.saturating_int8_cpu`) lite's sessions
-(`lite_vision.OnnxModel`) set `session.x64quantprecision`, which makes it use exact kernels. This runs the int8 model on the views it is
-calibrated and checked on, natively and under `qemu-x86_64 -cpu MODEL` (user-mode emulation, Debian's qemu-user;
-QEMU emulates AVX2 but not AVX-512, so its Haswell is a CPU without VNNI), in ONNX Runtime's default session and in
-lite's, and prints for each the pooled-feature cosine to the fp32 export run here, how many views keep fp32's top-1
-class, and the largest difference from the features lite's session computes on this machine.
+(`lite_vision.OnnxModel`) set `session.x64quantprecision`, which makes it use exact kernels. This runs the int8
+model on the views it is calibrated and checked on, natively and under `qemu-x86_64 -cpu MODEL` (user-mode
+emulation, Debian's qemu-user; QEMU emulates AVX2 but not AVX-512, so its Haswell is a CPU without VNNI), in ONNX
+Runtime's default session and in lite's, and prints for each the pooled-feature cosine to the fp32 export run here,
+how many views keep fp32's top-1 class, and the largest difference from the features lite's session computes on this
+machine.
 
     python benchmarks/int8_cpus.py [--views 20] [--cpu Haswell]
 """
