@@ -31,27 +31,30 @@ def child(int8: str, pixels: str, out: str) -> None:
     """Run the int8 model on the saved pixels in both sessions on this (possibly emulated) CPU; save the outputs
     and whether NumPy's CPUID dispatch found VNNI here."""
     import onnxruntime as ort
-    from numpy._core._multiarray_umath import __cpu_features__
 
-    from omnieqa.models.lite_vision import OnnxModel
+    from omnieqa.models.lite_vision import OnnxModel, cpu_features
 
     px = np.load(pixels)
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
     default = ort.InferenceSession(int8, options, providers=["CPUExecutionProvider"]).run(None, {"pixels": px})
     lite = OnnxModel(Path(int8), threads=1).run(px)
-    np.savez(out, p0=default[0], f0=default[1], p1=lite[0], f1=lite[1], vnni=__cpu_features__["AVX512VNNI"])
+    np.savez(out, p0=default[0], f0=default[1], p1=lite[0], f1=lite[1], vnni=cpu_features().get("AVX512VNNI", False))
 
 
-def outputs(int8: Path, pixels: np.ndarray, folder: Path, cpu: str | None = None) -> dict[str, np.ndarray]:
-    """`child`'s outputs for `pixels`, run here (cpu None) or under `qemu-x86_64 -cpu cpu`."""
-    np.save(folder / "pixels.npy", pixels)
-    out = folder / ("native.npz" if cpu is None else f"{cpu}.npz")
-    prefix = [] if cpu is None else ["qemu-x86_64", "-cpu", cpu]
-    # QEMU warns on stderr about each host CPUID bit it cannot emulate
-    subprocess.run(prefix + [sys.executable, __file__, "--child", str(int8), str(folder / "pixels.npy"), str(out)],
-                   check=True, stderr=subprocess.DEVNULL if cpu else None)
-    return dict(np.load(out))
+def outputs(int8: Path, pixels: np.ndarray, folder: Path, cpus=(None,)) -> list[dict[str, np.ndarray]]:
+    """`child`'s outputs for `pixels` on each of `cpus`: None runs here, a name under `qemu-x86_64 -cpu name`."""
+    saved = folder / "pixels.npy"
+    np.save(saved, pixels)
+    runs = []
+    for cpu in cpus:
+        out = folder / f"{cpu or 'native'}.npz"
+        prefix = [] if cpu is None else ["qemu-x86_64", "-cpu", cpu]
+        # QEMU warns on stderr about each host CPUID bit it cannot emulate
+        subprocess.run(prefix + [sys.executable, __file__, "--child", str(int8), str(saved), str(out)],
+                       check=True, stderr=subprocess.DEVNULL if cpu else None)
+        runs.append(dict(np.load(out)))
+    return runs
 
 
 def cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -81,8 +84,8 @@ def main(argv=None) -> int:
     pixels = calibration_pixels(INPUT_SIZE)[:args.views]
     expected = fp32.run(pixels)
     with tempfile.TemporaryDirectory() as tmp:
-        runs = {"this machine": outputs(int8.path, pixels, Path(tmp)),
-                f"qemu -cpu {args.cpu}": outputs(int8.path, pixels, Path(tmp), args.cpu)}
+        runs = dict(zip(("this machine", f"qemu -cpu {args.cpu}"),
+                        outputs(int8.path, pixels, Path(tmp), (None, args.cpu))))
     here = runs["this machine"]
     print(f"{len(pixels)} calibration views, {int8.path.name}; cosine and top-1 against the fp32 export run here")
     print(f"{'CPU':<20} {'VNNI':>4}  {'session':<21} {'cosine min':>10} {'mean':>6} {'top-1':>6} "

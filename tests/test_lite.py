@@ -161,13 +161,13 @@ def test_only_x86_without_vnni_gets_the_exact_int8_kernels(machine, features, sa
                     reason="needs x86-64 and qemu-user's qemu-x86_64 (`make test` installs it where apt-get can)")
 def test_int8_features_are_the_same_on_a_cpu_without_vnni(lite_cache, tmp_path):
     """On x86 without VNNI, ONNX Runtime's fast int8 kernels saturate; lite's sessions there make it use exact
-    ones, so an emulated Haswell computes bit for bit the pooled features this machine does, and the probabilities up to
-    the fp32 classifier's rounding, where ONNX Runtime's default session computes others (`benchmarks/int8_cpus.py`
-    prints how far)."""
+    ones, so an emulated Haswell computes bit for bit the pooled features this machine does, and the probabilities
+    up to the fp32 classifier's rounding, where ONNX Runtime's default session computes others
+    (`benchmarks/int8_cpus.py` prints how far)."""
     int8 = load_vision(torch.device("cpu"), files_digest([lite_vision.weights_path()]), lite_cache, "int8")
     pixels = lite_vision.calibration_pixels(INPUT_SIZE)[:2]
     module = _benchmark("int8_cpus")
-    here, haswell = (module.outputs(int8.path, pixels, tmp_path, cpu) for cpu in (None, "Haswell"))
+    here, haswell = module.outputs(int8.path, pixels, tmp_path, (None, "Haswell"))
     assert not haswell["vnni"], "the emulated CPU has no VNNI"
     if here["vnni"]:
         np.testing.assert_array_equal(here["f0"], here["f1"], err_msg="where VNNI is, the fast kernels are exact")

@@ -152,22 +152,26 @@ def export_onnx(model: _Head, path: Path, size: int = INPUT_SIZE) -> Path:
     return path
 
 
+def cpu_features() -> dict[str, bool]:
+    """NumPy's CPUID dispatch table of this CPU ({"AVX2": True, "AVX512VNNI": False, ...}): what the running code
+    can use, so an emulated CPU's features, not its host's."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__
+    except ImportError:  # NumPy 1.x
+        from numpy.core._multiarray_umath import __cpu_features__
+    return dict(__cpu_features__)
+
+
 def saturating_int8_cpu(machine: str | None = None, features: dict[str, bool] | None = None) -> bool:
     """Whether ONNX Runtime's fast uint8 x int8 kernels saturate on this CPU: x86 without AVX-512 VNNI (AVX2,
     AVX-512 before Cascade Lake), where they add pairs of products in 16 bits (VPMADDUBSW). On an emulated
     Haswell they took the int8 model's pooled cosine to fp32 on the calibration views to 0.699 at least and 0.856
     on average (0.903 and 0.955 here), which the int8 check refuses; with exact kernels it computes this machine's
-    features bit for bit (`benchmarks/int8_cpus.py`). `features`: NumPy's CPUID dispatch table, which sees what
-    the running code can use (an emulated CPU too) but not the 256-bit AVX-VNNI: such CPUs get the exact kernels,
-    right but slower."""
+    features bit for bit (`benchmarks/int8_cpus.py`). `features` (default `cpu_features()`) does not show the
+    256-bit AVX-VNNI: such CPUs get the exact kernels, right but slower."""
     if (machine or platform.machine()).lower() not in ("x86_64", "amd64"):
         return False
-    if features is None:
-        try:
-            from numpy._core._multiarray_umath import __cpu_features__ as features
-        except ImportError:  # NumPy 1.x
-            from numpy.core._multiarray_umath import __cpu_features__ as features
-    return not features.get("AVX512VNNI", False)
+    return not (cpu_features() if features is None else features).get("AVX512VNNI", False)
 
 
 class OnnxModel:
