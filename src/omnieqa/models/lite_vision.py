@@ -34,14 +34,14 @@ import torch
 from ..errors import OmniEQAError
 
 # 448 px, not the 224 px Lite0 was trained at: objects in a 90-degree face are small, and on the evidence set's fit
-# half 448 px ranks the evidence best of 320-512 px (README, "The offline lite model"); the int8 forward at 448
-# costs what the fp32 one did at 320. A multiple of 32, so the static "same" padding of the stride-2 convolutions
-# is the one the weights were trained with.
+# half 448 px ranks the evidence best of 320-512 px (docs/lite.md, "How the input size and the pooling were chosen");
+# the int8 forward at 448 costs what the fp32 one did at 320. A multiple of 32, so the static "same" padding of the
+# stride-2 convolutions is the one the weights were trained with.
 INPUT_SIZE = 448
 # The classifier reads a generalised mean (GeM) of the last feature map instead of its plain mean: a power above 1
-# weighs the positions where a class fires most, so an object that fills part of a face is not averaged away with
-# the walls around it. 1.25 ranks the evidence set's fit half best of 1, 1.25, 1.5, 2 and 3 (README, "The
-# offline lite model"); higher powers drift from the mean the classifier was trained on and rank worse.
+# weighs the positions where a class fires most, so an object that fills part of a face is not averaged away with the
+# walls around it. 1.25 ranks the evidence set's fit half best of 1, 1.25, 1.5, 2 and 3 (docs/lite.md, "How the input
+# size and the pooling were chosen"); higher powers drift from the mean the classifier was trained on and rank worse.
 GEM_P = 1.25
 HEAD = f"gem{GEM_P:g}"  # names the exports and enters lite's fingerprint: it changes every probability
 BACKENDS = ("auto", "torch", "onnx", "int8")
