@@ -33,11 +33,11 @@ Features = dict[str, torch.Tensor]
 @dataclass(frozen=True)
 class Scores:
     """Relevance of N views to Q questions: `score` (Q, N), the raw score (BLIP-2: l_match - l_mismatch; CLIP and
-    SigLIP: cosine similarity; lite: the probability that view and question labels coincide), and `probability`
-    (Q, N), the match probability in [0, 1] with BLIP-2's meaning: how likely this view shows what the question
-    asks about, at the odds of BLIP-2's ITM training (one match per two non-matches). BLIP-2 and SigLIP compute
-    their own; lite and CLIP map their score through a fitted calibration (`calibration.py`). None only for a
-    CLIP checkpoint with no fitted map, where thresholds apply to `score`."""
+    SigLIP: cosine similarity; lite: the geometric lift of the question's labels in the view over a typical view, 1
+    for a typical view), and `probability` (Q, N), the match probability in [0, 1] with BLIP-2's meaning: how likely
+    this view shows what the question asks about, at the odds of BLIP-2's ITM training (one match per two
+    non-matches). BLIP-2 and SigLIP compute their own; lite and CLIP map their score through a fitted calibration
+    (`calibration.py`). None only for a CLIP checkpoint with no fitted map, where thresholds apply to `score`."""
 
     score: np.ndarray
     probability: np.ndarray | None
