@@ -18,7 +18,8 @@ fitted on, see calibration.py), and of its redundancy probability over the test 
 pairs (calibrate.py), and writes both as a PNG. Then the methods on the set as a walk: each panorama followed by
 itself turned 4 degrees, since the frames of a real walk follow each other closely, with how often K=5 views show
 one place twice. Last, the methods on the unseen set (`benchmarks/data/evidence/unseen/`): 29 questions over four
-other real indoor panoramas that nothing was fitted or chosen on, a check of how the numbers above carry over.
+other real indoor panoramas that nothing was fitted on, a check of how the numbers above carry over (not a
+blind one: lite's score and eleven of its aliases were chosen with these numbers already seen).
 """
 
 from __future__ import annotations
@@ -260,7 +261,7 @@ def main(argv=None) -> int:
         other = load_episode(episode_folder(unseen_frames, Path(tmp.name) / "unseen"))
         objects = [q for q in unseen if q.kind in OBJECT_KINDS]
         print(f"\nthe unseen set ({len(unseen)} questions, {len(objects)} about objects, {len(unseen_frames)} other "
-              "real indoor panoramas): nothing was fitted or chosen on it")
+              "real indoor panoramas): nothing was fitted on it")
         print(f"{'model':<10} {'method':<22} {'all r@1':>9} {'all r@5':>9} {'objects r@1':>12} {'objects r@5':>12}")
         for spec in args.models:
             for method in ["uniform"] if spec == "uniform" else args.methods:
