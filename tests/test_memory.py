@@ -6,6 +6,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -126,6 +129,58 @@ def test_killed_build_resumes_and_equals_uninterrupted(blip2, episode_dir, tmp_p
     clean = build_memory(episode, blip2, tmp_path / "clean", SMALL, show_progress=False)
     for key in ("vision", "embedding"):
         torch.testing.assert_close(resumed.features()[key], clean.features()[key], rtol=0, atol=0)
+
+
+# A child process that writes `path` with atomic_write and dies (or waits) between writing its temporary file and
+# renaming it into place, as a SIGKILL mid-write leaves it.
+_WRITER = """import os, sys, time
+from pathlib import Path
+from omnieqa import hashing
+flag = Path(sys.argv[2])
+os.replace = lambda a, b: os._exit(9) if sys.argv[3] == "die" else (flag.touch(), time.sleep(120))
+hashing.atomic_write(Path(sys.argv[1]), b"x" * 4096)
+"""
+
+
+def test_writers_killed_mid_write_leave_files_that_only_they_own(tmp_path):
+    from omnieqa.hashing import remove_orphans
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    flag = tmp_path / "waiting"
+    live = subprocess.Popen([sys.executable, "-c", _WRITER, str(folder / "a.safetensors"), str(flag), "wait"])
+    try:
+        for _ in range(600):
+            if flag.exists():
+                break
+            time.sleep(0.05)
+        assert flag.exists(), "the writer reached its rename"
+        other_host = folder / ".b.safetensors.w1@00000000.x1y2.tmp"  # another host's writer: never ours to judge
+        other_host.write_bytes(b"")
+        unrelated = folder / ".notes.tmp"
+        unrelated.write_bytes(b"")
+        assert remove_orphans(folder) == [], "a live writer's file stays"
+    finally:
+        live.kill()
+        live.wait()
+    (orphan,) = [p for p in folder.glob(".a.safetensors.*.tmp")]
+    assert remove_orphans(folder) == [orphan] and not orphan.exists()
+    assert other_host.exists() and unrelated.exists()
+
+
+def test_a_resumed_build_removes_what_a_killed_writer_left(blip2, episode_dir, tmp_path):
+    episode = load_episode(episode_dir)
+    memory = build_memory(episode, blip2, tmp_path / "cache", SMALL, show_progress=False)
+    store = FrameStore(tmp_path / "cache" / memory.key)
+    victim = store.path(memory.frame_hashes[2])
+    victim.unlink()
+    died = subprocess.run([sys.executable, "-c", _WRITER, str(victim), str(tmp_path / "flag"), "die"])
+    assert died.returncode == 9
+    (orphan,) = victim.parent.glob(f".{victim.name}.*.tmp")
+    counting = CountingModel(blip2)
+    again = build_memory(episode, counting, tmp_path / "cache", SMALL, show_progress=False)
+    assert counting.encoded == 6 and not orphan.exists() and not list(victim.parent.glob(".*.tmp"))
+    torch.testing.assert_close(again.features()["vision"], memory.features()["vision"], rtol=0, atol=0)
 
 
 def test_corrupt_manifest_and_tensor_files_are_rebuilt(blip2, episode_dir, tmp_path):

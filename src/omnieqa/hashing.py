@@ -14,6 +14,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
+import socket
 import tempfile
 import time
 from pathlib import Path
@@ -37,10 +39,23 @@ def file_hash(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def _host() -> str:
+    return hashlib.blake2b(socket.gethostname().encode(), digest_size=4).hexdigest()
+
+
+def _writer() -> str:
+    """This process as the writer of a temporary file: its pid and a digest of its host's name."""
+    return f"w{os.getpid()}@{_host()}"
+
+
+_ORPHAN = re.compile(r"^\..+\.w(\d+)@([0-9a-f]{8})\.[^.]*\.tmp$")
+
+
 def atomic_write(path: Path, data: bytes) -> None:
-    """Write to a temporary name and rename into place: a killed writer leaves no torn file."""
+    """Write to a temporary name and rename into place: a killed writer leaves no torn file, only a temporary
+    one named after it, which `remove_orphans` takes away."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{_writer()}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -50,6 +65,31 @@ def atomic_write(path: Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def remove_orphans(folder: Path) -> list[Path]:
+    """Remove the temporary files of `atomic_write` in `folder` whose writer was a process of this host that no
+    longer runs (killed mid-write); those of live writers and of other hosts are left, and so is one whose pid a
+    new process has taken (never a live writer's file). Returns what it removed."""
+    host = _host()
+    removed = []
+    for tmp in folder.glob(".*.tmp") if folder.is_dir() else ():
+        match = _ORPHAN.match(tmp.name)
+        if match is None or match.group(2) != host or _alive(int(match.group(1))):
+            continue
+        tmp.unlink(missing_ok=True)
+        removed.append(tmp)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # another user's process
+    return True
 
 
 def _signature(stat: os.stat_result) -> str:

@@ -16,7 +16,8 @@ changed since the manifest recorded it (a rewrite that restores size and mtime, 
 changed frame re-encodes that frame only, added frames encode only the new ones, and a changed model, adapter,
 dtype, device type or face size uses another key, i.e. rebuilds. Every other file is written to a
 temporary name and renamed into place, so a killed build leaves no corrupt file and the next build resumes from
-the frames already written (the view store is appended under a lock, and what a killed writer left is dropped).
+the frames already written, removing the temporary files its killed writers left (`hashing.remove_orphans`; the
+engines do so after each run); the view store is appended under a lock, and what a killed writer left is dropped.
 Each frame file carries a checksum of its tensors: a corrupt file is detected when read and re-encoded. With
 keep="embeddings" (a disk budget) the heavy `state_keys` of the model (BLIP-2's vision states, about 1.9 MB per
 view in fp16) are not stored and are recomputed from the frames when a question needs them.
@@ -40,7 +41,7 @@ from safetensors.torch import save as save_safetensors
 from .checks import check_at_least, check_choice, check_face_size
 from .episode import Episode, Frame
 from .errors import EpisodeError, OmniEQAError
-from .hashing import atomic_write, default_cache_dir, hash_recorded
+from .hashing import atomic_write, default_cache_dir, hash_recorded, remove_orphans
 from .models.base import Features, RelevanceModel, Scores, concat_features, description_key
 from .progress import progress_bar
 from .layouts import Layout, check_candidates, parse_layout
@@ -112,6 +113,11 @@ class FrameStore:
 
     def path(self, frame_hash: str) -> Path:
         return self.root / "frames" / f"{frame_hash}.safetensors"
+
+    def remove_orphans(self) -> list[Path]:
+        """Remove what writers of this memory killed mid-write on this host left (`hashing.remove_orphans`)."""
+        return [p for folder in (self.root, self.root / "frames", self.root / "episodes")
+                for p in remove_orphans(folder)]
 
     def write(self, frame_hash: str, features: Features, settings_key: str) -> None:
         tensors = {k: v.contiguous() for k, v in features.items()}
@@ -402,6 +408,8 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
         {"format": FORMAT, "model": model.spec, "fingerprint": description_key(_model_description(model)),
          "description": model.describe(), "projection": asdict(settings),
          "keep": keep, "stored_keys": list(_stored_keys(model, keep))}, indent=2).encode())
+    if encode and todo:
+        store.remove_orphans()  # a build killed mid-write, now resumed
     unique = list({h: f for f, h in todo}.items())  # identical frames are encoded once
     chunks = list(_batched_frames([f for _, f in unique], batch_frames))
     hash_of = {id(f): h for h, f in unique}

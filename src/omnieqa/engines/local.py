@@ -19,7 +19,8 @@ import cv2
 
 from ..models.base import RelevanceModel
 from ..progress import progress_bar
-from .work import Chunk, EncodeReport, FramePlan, device_projection, encode_chunk, plan_chunks, prepare, write_chunk
+from .work import (Chunk, EncodeReport, FramePlan, device_projection, encode_chunk, plan_chunks, prepare,
+                   remove_orphans, write_chunk)
 
 
 def default_workers() -> int:
@@ -50,6 +51,7 @@ class LocalEngine:
             self._run(plans, chunks, on_device, report, show_progress)
         finally:
             cv2.setNumThreads(cv2_threads)
+        remove_orphans(plans)
         report.seconds = time.perf_counter() - start
         return report
 

@@ -33,7 +33,7 @@ from ..errors import OmniEQAError, ParameterError
 from ..progress import progress_bar
 from . import EngineError
 from .work import (Chunk, EncodeReport, FramePlan, device_projection, encode_chunk, plan_chunks, prepare,
-                   write_chunk)
+                   remove_orphans, write_chunk)
 
 RESTARTS = 3  # an actor that keeps dying (out of memory, a bad GPU) fails the run after this many restarts
 
@@ -368,6 +368,7 @@ class RayEngine:
         missing = set(range(len(jobs))) - done
         if missing:
             raise RuntimeError(f"Ray returned no result for chunks {sorted(missing)[:5]}")
+        remove_orphans(plans)
         report.seconds = time.perf_counter() - start
         return report
 

@@ -47,6 +47,13 @@ class FramePlan:
         FrameStore(self.root).write(frame_hash, features, self.key)
 
 
+def remove_orphans(plans: Sequence[FramePlan]) -> None:
+    """After an engine's run: remove what its workers on this host left when killed mid-write (they were
+    restarted and their work redone)."""
+    for root in dict.fromkeys(plan.root for plan in plans):
+        FrameStore(root).remove_orphans()
+
+
 @dataclass(frozen=True)
 class Chunk:
     """Frames of one plan encoded in one batch."""
