@@ -40,10 +40,9 @@ needs MiniLM alone.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
-import os
 import re
-import tempfile
 from importlib import resources
 from pathlib import Path
 from typing import Sequence
@@ -51,6 +50,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ..hashing import atomic_write
 from .base import Features, Scores, batches, l2_normalise, pick_device
 from .calibration import Calibration, calibration_for
 from .lite_vision import (HEAD, INPUT_SIZE, files_digest, load_vision, preprocess, quantisation_key, resolve_backend,
@@ -122,11 +122,9 @@ def cached_text_embeddings(texts: Sequence[str], model_digest: str, embed, cache
         except (OSError, ValueError):
             pass  # a torn or foreign file: recompute and replace it
     values = embed(texts)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npy")
-    with os.fdopen(fd, "wb") as f:
-        np.save(f, values.numpy())
-    os.replace(tmp, path)
+    buffer = io.BytesIO()
+    np.save(buffer, values.numpy())
+    atomic_write(path, buffer.getvalue())
     return values
 
 
