@@ -37,6 +37,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Sequence
 
 REPO = Path(__file__).resolve().parent.parent
 REFERENCE_SIZE = 224  # the goal's reference: one eager forward at EfficientNet-Lite0's own resolution
@@ -86,10 +87,9 @@ def keep_freed_memory() -> bool:
         return False
 
 
-def eager_child(threads: int, keep_freed: bool, views: int) -> None:
-    """In a child process: print {"8": [wall, CPU], "1": [wall, CPU], "faults 8": ..., "faults 1": ...}, seconds
-    per view of the eager forward at 224 px in batches of 8 and of 1, over `views` views each, and the minor page
-    faults per forward."""
+def eager_child(threads: int, keep_freed: bool, views: int, batches: Sequence[int]) -> None:
+    """In a child process: print {"8": [wall, CPU], "faults 8": ..., ...}, for each batch size in `batches` the
+    seconds per view of the eager forward at 224 px over `views` views, and its minor page faults per forward."""
     if keep_freed and not keep_freed_memory():
         raise SystemExit("mallopt is not available here")
     import torch
@@ -100,7 +100,7 @@ def eager_child(threads: int, keep_freed: bool, views: int) -> None:
     eager = torch_model("cpu").net  # EfficientNet-Lite0's own forward (mean pooling), not lite's GeM head
     out = {}
     with torch.inference_mode():
-        for batch in (8, 1):
+        for batch in batches:
             x = torch.randn(batch, 3, REFERENCE_SIZE, REFERENCE_SIZE)
             eager(x), eager(x)
             calls = max(1, views // batch)
@@ -110,13 +110,15 @@ def eager_child(threads: int, keep_freed: bool, views: int) -> None:
     print(json.dumps(out))
 
 
-def eager_references(threads: int, views: int, env: dict) -> dict[str, tuple[float, float]]:
+def eager_references(threads: int, views: int, env: dict, batches: Sequence[int] = (8, 1)) -> dict:
     """The eager forward's (wall, CPU) seconds per view on `threads` threads, each measured in a fresh process:
-    "8" and "1" (the batch) with glibc's default allocator, "8 kept" with freed memory kept
-    (`keep_freed_memory`), absent where that cannot be done."""
+    "8", "1" (each batch of `batches`) with glibc's default allocator, "8 kept" with freed memory kept
+    (`keep_freed_memory`; absent where that cannot be done), and "faults <key>", the minor page faults per
+    forward of each."""
     refs = {}
     for keep_freed in (False, True):
-        cmd = [sys.executable, __file__, "--eager-child", str(threads), "--frames", str(views // 6)]
+        cmd = [sys.executable, __file__, "--eager-child", str(threads), "--frames", str(views // 6), "--batches",
+               ",".join(map(str, (8,) if keep_freed else batches))]
         run = subprocess.run(cmd + ["--keep-freed"] * keep_freed, env=env, capture_output=True, text=True)
         if run.returncode and keep_freed:
             continue
@@ -144,9 +146,10 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--eager-child", type=int, metavar="THREADS", help=argparse.SUPPRESS)
     parser.add_argument("--keep-freed", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--batches", default="8,1", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.eager_child:
-        eager_child(args.eager_child, args.keep_freed, 6 * args.frames)
+        eager_child(args.eager_child, args.keep_freed, 6 * args.frames, [int(b) for b in args.batches.split(",")])
         return 0
 
     import torch
@@ -216,7 +219,7 @@ def main(argv=None) -> int:
                                                             ProjectionSettings(), show_progress=False)), views)
                              for r in range(args.repeats)])
     torch.set_num_threads(threads)
-    one_refs = [eager_references(1, views, env) for _ in range(args.repeats)]
+    one_refs = [eager_references(1, views, env, batches=(8,)) for _ in range(args.repeats)]
     eager1 = median_pair([ref["8"] for ref in one_refs])
     rows = [("eager torch forward at 224 px", eager1)]
     if all("8 kept" in ref for ref in one_refs):
