@@ -1,10 +1,12 @@
 """Rendering speed: equirectangular 2048x1024 frames of a generated textured scene of >= 500k triangles.
 
 Prints seconds per frame split into rendering the six cube faces (moderngl on EGL: Mesa llvmpipe on CPUs, or the
-GPU with --gpu), resampling them with `cubemap_to_equirect`, and PNG writing (cv2, zlib level 1, run-length strategy), medians after a
-warm-up frame (which also builds the cached resampling map and compiles the shaders, reported apart). PNG
-writing is compared in the same process with zlib level 3 and with PIL's `Image.save`, the writer
-OpenEQA's extract-frames.py uses. Goal on 2 CPU cores: <= 1.5 s per frame, PNG writing under a quarter of it.
+GPU with --gpu), resampling them with `cubemap_to_equirect`, and PNG writing (cv2, zlib level 1, run-length
+strategy), medians after a warm-up frame (which compiles the shaders, reported apart). The resampling map's build is
+timed first, against the computation it replaced (every pixel turned into all six faces' axes by one einsum,
+`einsum_cube_to_equirect_map`; tests/test_render.py checks both give the same map). PNG writing is compared in the
+same process with zlib level 3 and with PIL's `Image.save`, the writer OpenEQA's extract-frames.py uses. Goal on 2
+CPU cores: <= 1.5 s per frame, PNG writing under a quarter of it.
 
     python benchmarks/render.py [--frames 5] [--width 2048] [--gpu]
 """
@@ -22,9 +24,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from omnieqa.projection import cubemap_to_equirect
+from omnieqa.hashing import atomic_write
+from omnieqa.projection import FACE_ANGLES, FACES, cubemap_to_equirect
+from omnieqa.projection.geometry import camera_rotation, equirect_directions
+from omnieqa.projection.maps import SamplingMap, _build, cube_to_equirect_map
 from omnieqa.render import Rasterizer, face_size_for, load_scene
-from omnieqa.render.episode_writer import encode_png, write_atomic
+from omnieqa.render.episode_writer import encode_png
 from omnieqa.render.synthetic import box_room
 
 
@@ -32,6 +37,35 @@ def timed(fn):
     start = time.perf_counter()
     out = fn()
     return out, time.perf_counter() - start
+
+
+def einsum_cube_to_equirect_map(face_size: int, out_h: int, out_w: int) -> SamplingMap:
+    """`cube_to_equirect_map` (bilinear) as it was built before issue 24: a (6, H, W, 3) array of every pixel's
+    components in every face's axes, then the face with the largest forward component."""
+    d = equirect_directions(out_h, out_w)
+    rotations = np.stack([camera_rotation(*FACE_ANGLES[f]) for f in FACES])
+    local = np.einsum("hwc,fcr->fhwr", d, rotations)
+    face = np.argmax(local[..., 2], axis=0)
+    pick = np.take_along_axis(local, face[None, ..., None], axis=0)[0]
+    a, b = pick[..., 0] / pick[..., 2], pick[..., 1] / pick[..., 2]
+    col = np.clip((a + 1.0) / 2.0 * face_size - 0.5, 0, face_size - 1)
+    row = np.clip((1.0 - b) / 2.0 * face_size - 0.5, 0, face_size - 1) + face * face_size
+    return _build(col, row, (6 * face_size, face_size), "bilinear", wrap_columns=False)
+
+
+def map_build_times(width: int) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(wall, CPU) seconds to build the resampling map of a width x width / 2 frame: the einsum way, then ours.
+    CPU time is printed beside wall time because a shared machine's load stretches the wall time."""
+    face, height = face_size_for(width), width // 2
+
+    def both(fn) -> tuple[float, float]:
+        cpu = time.process_time()
+        _, wall = timed(fn)
+        return wall, time.process_time() - cpu
+
+    old = both(lambda: einsum_cube_to_equirect_map(face, height, width))
+    cube_to_equirect_map.cache_clear()
+    return old, both(lambda: cube_to_equirect_map(face, height, width))
 
 
 def main() -> None:
@@ -42,6 +76,9 @@ def main() -> None:
     parser.add_argument("--scene", type=Path, default=Path(tempfile.gettempdir()) / "omnieqa-bench-room.glb")
     args = parser.parse_args()
 
+    (old_wall, old_cpu), (new_wall, new_cpu) = map_build_times(args.width)
+    print(f"resampling map build at {args.width} px wide: {new_wall:.3f} s wall, {new_cpu:.3f} s CPU (the einsum "
+          f"it replaced: {old_wall:.3f} s wall, {old_cpu:.3f} s CPU)")
     if not args.scene.exists():
         # 6 walls of 100x100 quads (120k triangles) with 1024 px textures, 300 textured spheres (384k triangles)
         _, seconds = timed(lambda: box_room(args.scene, subdivisions=100, texture_size=1024, clutter=300))
@@ -61,9 +98,9 @@ def main() -> None:
             pose[:3, 3] = rng.uniform([-3, 1.2, -3], [3, 1.8, 3])
             faces, t_render = timed(lambda: raster.render_cube(pose, face))
             frame, t_resample = timed(lambda: cubemap_to_equirect(faces, args.width // 2, args.width))
-            _, t_png = timed(lambda: write_atomic(out / f"{k:05d}-rgb.png", encode_png(frame)))
+            _, t_png = timed(lambda: atomic_write(out / f"{k:05d}-rgb.png", encode_png(frame)))
             if k == 0:
-                print(f"warm-up frame (shaders, resampling map): {t_render + t_resample + t_png:.2f} s")
+                print(f"warm-up frame (shaders): {t_render + t_resample + t_png:.2f} s")
                 continue
             rows.append((t_render, t_resample, t_png))
     render_s, resample_s, png_s = (statistics.median(c) for c in zip(*rows))

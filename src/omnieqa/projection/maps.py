@@ -117,13 +117,25 @@ def cube_to_equirect_map(face_size: int, out_h: int, out_w: int, interpolation: 
     that face, so interpolation never reads a neighbouring face of the stack.
     """
     check_interpolation(interpolation)
-    d = equirect_directions(out_h, out_w)
-    rotations = np.stack([camera_rotation(*FACE_ANGLES[f]) for f in FACES])  # (6, 3, 3)
-    local = np.einsum("hwc,fcr->fhwr", d, rotations)  # components along (right, up, forward) of each face
-    face = np.argmax(local[..., 2], axis=0)
-    pick = np.take_along_axis(local, face[None, ..., None], axis=0)[0]
-    a = pick[..., 0] / pick[..., 2]
-    b = pick[..., 1] / pick[..., 2]
+    d = np.moveaxis(equirect_directions(out_h, out_w), -1, 0)  # (3, H, W): x, y, z
+    rotations = np.stack([camera_rotation(*FACE_ANGLES[f]) for f in FACES])  # (6, 3, 3), entries 0 and +-1
+    # Each face's rotation only permutes and negates axes: its (right, up, forward) components of a direction are
+    # single components of it, signed. So the map needs no (6, H, W, 3) array of every face's components (that
+    # took 8-25 s at 2048 px wide), only whole-image selections, and every value is exactly what the rotations give.
+    axis = np.argmax(np.abs(rotations), axis=1)  # (6, 3): which of x, y, z is the face's right, up, forward
+    sign = np.take_along_axis(rotations, axis[:, None, :], axis=1)[:, 0, :]  # (6, 3): +-1
+    face = np.zeros((out_h, out_w), np.intp)  # the face looking most along each pixel's direction
+    best = sign[0, 2] * d[axis[0, 2]]
+    for k in range(1, len(FACES)):  # as np.argmax over the faces: the first face wins a tie
+        forward = sign[k, 2] * d[axis[k, 2]]
+        better = forward > best
+        face[better], best = k, np.where(better, forward, best)
+    right, up = np.empty((out_h, out_w)), np.empty((out_h, out_w))  # the direction in its face's axes
+    for k in range(len(FACES)):
+        picked = face == k
+        right[picked] = sign[k, 0] * d[axis[k, 0]][picked]
+        up[picked] = sign[k, 1] * d[axis[k, 1]][picked]
+    a, b = right / best, up / best
     col = np.clip((a + 1.0) / 2.0 * face_size - 0.5, 0, face_size - 1)
     row = np.clip((1.0 - b) / 2.0 * face_size - 0.5, 0, face_size - 1) + face * face_size
     return _build(col, row, (6 * face_size, face_size), interpolation, wrap_columns=False)
