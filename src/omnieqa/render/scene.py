@@ -12,6 +12,7 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
+from urllib.parse import unquote
 
 import numpy as np
 
@@ -48,6 +49,11 @@ class Scene:
     def triangles(self) -> int:
         return sum(len(b.faces) for b in self.batches)
 
+    def bounds(self) -> np.ndarray:
+        """(2, 3) float64 lowest and highest world coordinates of the scene's vertices, metres."""
+        return np.stack([np.min([b.vertices.min(axis=0) for b in self.batches], axis=0),
+                         np.max([b.vertices.max(axis=0) for b in self.batches], axis=0)]).astype(np.float64)
+
 
 def check_up(up: str) -> str:
     if up not in UP_TO_WORLD:
@@ -55,32 +61,110 @@ def check_up(up: str) -> str:
     return up
 
 
-def _glb_extensions(path: Path) -> set[str]:
+#: glTF extensions a file may require that trimesh's loader reads into what the rasteriser draws: specular-
+#: glossiness materials and WebP textures it converts, unlit materials (the rasteriser draws every material unlit).
+#: Anything else a file requires (KTX2 or Basis textures, Draco, quantised meshes, texture transforms) would be
+#: dropped or misread, so the file is refused instead of rendered wrong.
+SUPPORTED_REQUIRED = frozenset({"KHR_materials_pbrSpecularGlossiness", "EXT_texture_webp", "KHR_materials_unlit"})
+DRACO = "KHR_draco_mesh_compression"
+_HM3D_GLB = "download the hm3d-val-glb-v0.2 set (plain GLB with JPEG/PNG textures) and point at its .glb files"
+
+
+def gltf_json(path: Path) -> dict | None:
+    """The JSON document of a `.gltf` file or of a GLB's first chunk; None for a file that is neither (trimesh
+    then gets to read it as whatever it is). A `.gltf` that is not JSON is a RenderError."""
+    if path.suffix.lower() == ".gltf":
+        try:
+            meta = json.loads(path.read_bytes())
+        except ValueError as exc:
+            raise RenderError(path, f"is not a glTF JSON file ({exc})") from None
+        return meta if isinstance(meta, dict) else None
     # A GLB starts with a 12-byte header and a JSON chunk; reading it costs nothing next to loading the scene.
     with path.open("rb") as f:
         head = f.read(20)
         if len(head) < 20 or head[:4] != b"glTF":
-            return set()
+            return None
         length, kind = struct.unpack("<II", head[12:20])
         if kind != 0x4E4F534A:  # "JSON"
-            return set()
+            return None
         try:
             meta = json.loads(f.read(length))
         except ValueError:
-            return set()
-    return set(meta.get("extensionsUsed", [])) | set(meta.get("extensionsRequired", []))
+            return None
+    return meta if isinstance(meta, dict) else None
+
+
+def _listed(meta: dict, key: str) -> set[str]:
+    names = meta.get(key, [])
+    return {n for n in names if isinstance(n, str)} if isinstance(names, list) else set()
+
+
+def _uses_draco(meta: dict) -> bool:
+    if DRACO in _listed(meta, "extensionsUsed") | _listed(meta, "extensionsRequired"):
+        return True
+    meshes = meta.get("meshes", [])
+    return any(isinstance(p, dict) and DRACO in (p.get("extensions") or {})
+               for m in (meshes if isinstance(meshes, list) else []) if isinstance(m, dict)
+               for p in (m.get("primitives") or []))
+
+
+def external_files(path: Path, meta: dict) -> list[tuple[str, str]]:
+    """(what, uri) of every buffer and image a glTF document references by URI (not data: URIs, not the GLB's own
+    binary chunk); what is e.g. "buffer 0" or "image 2"."""
+    found = []
+    for kind in ("buffers", "images"):
+        entries = meta.get(kind, [])
+        for k, entry in enumerate(entries if isinstance(entries, list) else []):
+            uri = entry.get("uri") if isinstance(entry, dict) else None
+            if isinstance(uri, str) and not uri.startswith("data:"):
+                found.append((f"{kind[:-1]} {k}", uri))
+    return found
+
+
+def _resolve(folder: Path, uri: str) -> Path | None:
+    """The file trimesh's resolver reads for a URI: the URI as written (it decodes no %-escapes), without leading
+    slashes, or its last part, below the scene's folder (it reads nothing outside); None when none exists."""
+    root = folder.resolve()
+    for name in (uri.strip(), uri.strip().lstrip("/"), Path(uri).name):
+        candidate = (root / name).resolve()
+        if candidate.is_relative_to(root) and candidate.is_file():
+            return candidate
+    return None
 
 
 def check_scene_file(path: str | Path) -> Path:
-    """The scene path, or a RenderError for a missing file or Basis-compressed textures that only habitat reads."""
+    """The scene path, or a RenderError naming what the loader cannot read: a missing scene file, Basis-compressed
+    textures that only habitat reads, Draco-compressed meshes, a required glTF extension outside
+    SUPPORTED_REQUIRED, or a buffer or image file the glTF references that is not there."""
     path = Path(path)
     if not path.is_file():
         raise RenderError(path, "scene file not found")
-    basis = "KHR_texture_basisu" in _glb_extensions(path) if path.suffix.lower() == ".glb" else False
-    if path.name.lower().endswith(".basis.glb") or basis:
-        raise RenderError(path, "has Basis-compressed textures, which only habitat-sim reads; download the "
-                                "hm3d-val-glb-v0.2 set (plain GLB with JPEG/PNG textures) and point at its .glb files")
+    meta = (gltf_json(path) if path.suffix.lower() in (".glb", ".gltf") else None) or {}
+    extensions = _listed(meta, "extensionsUsed") | _listed(meta, "extensionsRequired")
+    if path.name.lower().endswith(".basis.glb") or "KHR_texture_basisu" in extensions:
+        raise RenderError(path, f"has Basis-compressed textures (KHR_texture_basisu), which only habitat-sim reads; "
+                                f"{_HM3D_GLB}")
+    if _uses_draco(meta):
+        raise RenderError(path, f"has Draco-compressed meshes ({DRACO}), which the renderer does not decode; "
+                                "export the scene without Draco compression")
+    unsupported = sorted(_listed(meta, "extensionsRequired") - SUPPORTED_REQUIRED)
+    if unsupported:
+        raise RenderError(path, f"requires the glTF extension{'s' if len(unsupported) > 1 else ''} "
+                                f"{', '.join(unsupported)}, which the renderer does not support")
+    for what, uri in external_files(path, meta):
+        if _resolve(path.parent, uri) is None:
+            decoded = path.parent / unquote(uri)
+            hint = f"; {decoded.name} is there, but the loader decodes no %-escapes" if decoded.is_file() else ""
+            raise RenderError(path.parent / uri, f"not found ({what} of {path.name}){hint}")
     return path
+
+
+def scene_files(path: str | Path) -> list[Path]:
+    """The files a scene is read from, checked by `check_scene_file`: the scene itself, then the buffers and images
+    it references."""
+    path = check_scene_file(path)
+    meta = (gltf_json(path) if path.suffix.lower() in (".glb", ".gltf") else None) or {}
+    return [path, *(_resolve(path.parent, uri) for _, uri in external_files(path, meta))]
 
 
 def _factor(material) -> np.ndarray:
