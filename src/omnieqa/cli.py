@@ -613,6 +613,8 @@ _PERSPECTIVE = typer.Option(None, "--perspective", help="WxH: render pinhole fra
                                                         "instead of equirectangular ones; off by default.")
 _HFOV = typer.Option(90.0, "--hfov", help="Horizontal field of view of --perspective frames, degrees.")
 _GPU = typer.Option(False, "--gpu", help="Require a GPU's EGL instead of Mesa's llvmpipe.")
+_OVERWRITE = typer.Option(False, "--overwrite", help="Render every frame again, also where --out holds frames "
+                                                     "rendered with other settings (refused without it).")
 
 
 def _frame_spec(width: int, perspective: Optional[str], hfov: float):
@@ -629,14 +631,16 @@ def render_scene_cmd(
                                                     "NNNNN.pkl agent states."),
     out: Path = typer.Option(..., "--out", "-o", help="Episode folder to write NNNNN-rgb.png and NNNNN.txt into."),
     width: int = _WIDTH, up: str = _UP, perspective: Optional[str] = _PERSPECTIVE, hfov: float = _HFOV,
-    gpu: bool = _GPU, quiet: bool = _QUIET,
+    gpu: bool = _GPU, overwrite: bool = _OVERWRITE, quiet: bool = _QUIET,
 ):
-    """Render one frame per pose; finished frames are skipped, so a re-run resumes."""
+    """Render one frame per pose; finished frames are skipped, so a re-run resumes (with the settings recorded in
+    --out's render.json), and a frame whose pose changed is rendered again."""
     from .render.openeqa import render_scene
     from .render.scene import check_up
 
     written, skipped = render_scene(scene, poses, out, _frame_spec(width, perspective, hfov), check_up(up), gpu,
-                                    show_progress=not quiet and sys.stderr.isatty())
+                                    show_progress=not quiet and sys.stderr.isatty(), overwrite=overwrite,
+                                    report=lambda m: err.print(f"[yellow]{m}[/]", highlight=False, soft_wrap=True))
     typer.echo(f"{written} frames rendered, {skipped} already there: {out}")
 
 
@@ -651,7 +655,7 @@ def render_openeqa_cmd(
                                                 "[default: all HM3D episodes of the question set]."),
     shard: str = typer.Option("0/1", help="i/n: this machine's share of the episodes."),
     width: int = _WIDTH, up: str = _UP, perspective: Optional[str] = _PERSPECTIVE, hfov: float = _HFOV,
-    gpu: bool = _GPU, quiet: bool = _QUIET,
+    gpu: bool = _GPU, overwrite: bool = _OVERWRITE, quiet: bool = _QUIET,
 ):
     """Render every HM3D episode of OpenEQA's question set from its state files (resumable, shardable)."""
     from .render.openeqa import render_openeqa
@@ -659,7 +663,8 @@ def render_openeqa_cmd(
 
     summary = render_openeqa(states_root, scenes_root, out, _frame_spec(width, perspective, hfov), episode or [],
                              _shard(shard), check_up(up), gpu, show_progress=not quiet and sys.stderr.isatty(),
-                             report=lambda m: err.print(f"[yellow]{m}[/]", highlight=False, soft_wrap=True))
+                             report=lambda m: err.print(f"[yellow]{m}[/]", highlight=False, soft_wrap=True),
+                             overwrite=overwrite)
     typer.echo(f"{summary.episodes} episodes: {summary.written} frames rendered, {summary.skipped} already there, "
                f"{sum(map(len, summary.missing_scenes.values())) + len(summary.missing_states)} episodes missing: "
                f"{out}")
@@ -671,7 +676,9 @@ def render_check_cmd(
     episode: Path = typer.Argument(..., help="An OpenEQA episode extracted with poses (NNNNN-rgb.png, NNNNN.txt)."),
     scenes_root: Path = typer.Option(..., help="Folder holding the hm3d-val-glb-v0.2 scenes."),
     frames: int = typer.Option(5, "--frames", help="How many evenly spaced frames to compare."),
-    up: str = _UP, hfov: float = _HFOV, gpu: bool = _GPU,
+    up: str = _UP, gpu: bool = _GPU,
+    hfov: float = typer.Option(90.0, "--hfov", help="Horizontal field of view to render the episode's frames "
+                                                    "with, degrees (OpenEQA's HM3D frames: 90)."),
 ):
     """Render OpenEQA's own frames at their poses and print PSNR and SSIM against them."""
     import numpy as np

@@ -12,13 +12,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
+import numpy as np
+
 from ..evaluation.openeqa import by_episode, load_questions, shard_episodes
 from ..progress import progress_bar
-from .episode_writer import frame_path, write_frame
+from .episode_writer import check_settings, pending, render_settings, start_folder, write_frame
 from .errors import RenderError
 from .poses import read_pose_folder, read_state
 from .rasterizer import FrameSpec, Rasterizer
-from .scene import check_scene_file, load_scene
+from .scene import Scene, check_scene_file, load_scene, scene_files
+
+#: the share of a camera's rays that must hit the scene; a camera in a room sees walls everywhere
+MIN_HIT_FRACTION = 0.5
 
 
 def scene_name(scene_id: str) -> str:
@@ -54,6 +59,21 @@ class OpenEQASummary:
     missing_states: list[str] = field(default_factory=list)
 
 
+def up_warning(scene: Scene, rasterizer: Rasterizer, poses: Sequence[np.ndarray], up: str) -> str | None:
+    """A warning line when the scene's axes look wrong for the poses: cameras outside the scene's bounds, or most
+    rays of the first camera hitting nothing; None when neither (cameras inside a room see it all round)."""
+    low, high = scene.bounds()
+    positions = np.array([np.asarray(p)[:3, 3] for p in poses])
+    outside = int(np.count_nonzero(np.any((positions < low) | (positions > high), axis=1)))
+    hit = rasterizer.hit_fraction(poses[0])
+    if not outside and hit >= MIN_HIT_FRACTION:
+        return None
+    other = "y" if up == "z" else "z"
+    return (f"warning: {scene.path.name}: {outside} of {len(poses)} cameras lie outside the scene's bounds and "
+            f"{hit:.0%} of the first camera's rays hit the scene; is --up {up} right? (try --up {other}: z for "
+            "HM3D, y for standard glTF)")
+
+
 def _first_state(folder: Path) -> Path | None:
     states = sorted(folder.glob("[0-9]*.pkl"))
     return states[0] if states else None
@@ -62,11 +82,13 @@ def _first_state(folder: Path) -> Path | None:
 def render_openeqa(states_root: str | Path, scenes_root: str | Path, out_root: str | Path, spec: FrameSpec,
                    episodes: Sequence[str] | None = None, shard: tuple[int, int] = (0, 1), up: str = "z",
                    gpu: bool = False, show_progress: bool = True,
-                   report: Callable[[str], None] = print) -> OpenEQASummary:
+                   report: Callable[[str], None] = print, overwrite: bool = False) -> OpenEQASummary:
     """Render the HM3D episodes of the shipped question set (or `episodes`), this shard's share of them.
 
-    Resumable; a missing scene or state folder is reported once (with the episodes and questions it affects) and
-    its episodes are skipped. Raises RenderError when none of the episodes can be rendered.
+    Resumable (`episode_writer`: an episode folder rendered with other settings is refused before anything is
+    rendered, unless `overwrite`); a missing scene or state folder is reported once (with the episodes and
+    questions it affects) and its episodes are skipped. Raises RenderError when none of the episodes can be
+    rendered. `report` gets the one-line notes and warnings (a scene whose --up looks wrong).
     """
     states_root, out_root = Path(states_root), Path(out_root)
     if not states_root.is_dir():
@@ -103,22 +125,33 @@ def render_openeqa(states_root: str | Path, scenes_root: str | Path, out_root: s
                f"({', '.join(summary.missing_states)}), {n_questions} questions")
     if not jobs:
         raise RenderError(scenes_root, "none of the selected episodes has both its state files and its scene here")
-    todo = [(scene, episode, number, pose) for scene, eps in jobs.items() for episode, poses in eps
-            for number, pose in poses]
+    settings = {scene: render_settings(spec, up, scene_files(scene)) for scene in jobs}
+    todo = []
+    for scene, eps in jobs.items():
+        for episode, poses in eps:
+            check_settings(out_root / episode, settings[scene], overwrite)  # every folder before any frame
+            todo += [(scene, episode, number, pose) for number, pose in pending(out_root / episode, poses, overwrite)]
     summary.episodes = sum(len(eps) for eps in jobs.values())
+    summary.skipped = sum(len(poses) for eps in jobs.values() for _, poses in eps) - len(todo)
     rasterizer: Rasterizer | None = None
     current: Path | None = None
+    started: set[str] = set()
     try:
         for scene, episode, number, pose in progress_bar(todo, len(todo), "rendering", show_progress):
-            out = out_root / episode
-            if frame_path(out, number).exists():
-                summary.skipped += 1
-                continue
             if scene != current:  # frames are grouped by scene: each scene is loaded once
                 if rasterizer is not None:
                     rasterizer.release()
-                rasterizer, current = Rasterizer(load_scene(scene, up), gpu), scene
-            summary.written += write_frame(out, number, pose, lambda p: spec.render(rasterizer, p))
+                loaded = load_scene(scene, up)
+                rasterizer, current = Rasterizer(loaded, gpu), scene
+                warning = up_warning(loaded, rasterizer, [p for _, poses in jobs[scene] for _, p in poses], up)
+                if warning:
+                    report(warning)
+            out = out_root / episode
+            if episode not in started:
+                start_folder(out, settings[scene], overwrite)
+                started.add(episode)
+            write_frame(out, number, pose, lambda p: spec.render(rasterizer, p))
+            summary.written += 1
     finally:
         if rasterizer is not None:
             rasterizer.release()
@@ -126,14 +159,25 @@ def render_openeqa(states_root: str | Path, scenes_root: str | Path, out_root: s
 
 
 def render_scene(scene: str | Path, poses: str | Path, out: str | Path, spec: FrameSpec, up: str = "z",
-                 gpu: bool = False, show_progress: bool = True) -> tuple[int, int]:
-    """Render one scene at every pose of a folder into an episode folder; (written, skipped) frames."""
-    pose_list = read_pose_folder(poses)  # every pose is checked before anything is rendered
+                 gpu: bool = False, show_progress: bool = True, overwrite: bool = False,
+                 report: Callable[[str], None] = print) -> tuple[int, int]:
+    """Render one scene at every pose of a folder into an episode folder; (written, skipped) frames.
+
+    Every pose, the scene file and the folder's recorded settings are checked before anything is written;
+    `report` gets a warning line when --up looks wrong for the poses."""
+    pose_list = read_pose_folder(poses)
     out = Path(out)
-    todo = [(n, p) for n, p in pose_list if not frame_path(out, n).exists()]
+    settings = render_settings(spec, up, scene_files(scene))
+    check_settings(out, settings, overwrite)
+    todo = pending(out, pose_list, overwrite)
     if not todo:
         return 0, len(pose_list)
-    with Rasterizer(load_scene(scene, up), gpu) as rasterizer:
+    loaded = load_scene(scene, up)
+    with Rasterizer(loaded, gpu) as rasterizer:
+        warning = up_warning(loaded, rasterizer, [p for _, p in pose_list], up)
+        if warning:
+            report(warning)
+        start_folder(out, settings, overwrite)
         for number, pose in progress_bar(todo, len(todo), "rendering", show_progress):
             write_frame(out, number, pose, lambda p: spec.render(rasterizer, p))
     return len(todo), len(pose_list) - len(todo)

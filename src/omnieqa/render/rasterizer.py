@@ -129,8 +129,8 @@ class Rasterizer:
                 depth_attachment=self.ctx.depth_renderbuffer((width, height)))
         return self._targets[(width, height)]
 
-    def render(self, camera_to_world: np.ndarray, width: int, height: int, hfov_deg: float = 90.0) -> np.ndarray:
-        """(height, width, 3) uint8 RGB pinhole view (horizontal field of view hfov_deg, square pixels)."""
+    def _draw(self, camera_to_world: np.ndarray, width: int, height: int, hfov_deg: float):
+        """Draw the scene into the (width, height) framebuffer, which it returns."""
         if not 0.0 < hfov_deg < 180.0:
             raise ParameterError(f"--hfov must be in (0, 180) degrees, not {hfov_deg}")
         fbo = self._target(width, height)
@@ -141,8 +141,23 @@ class Rasterizer:
         for vao, texture in self._draws:
             texture.use(0)
             vao.render()
+        return fbo
+
+    def render(self, camera_to_world: np.ndarray, width: int, height: int, hfov_deg: float = 90.0) -> np.ndarray:
+        """(height, width, 3) uint8 RGB pinhole view (horizontal field of view hfov_deg, square pixels)."""
+        fbo = self._draw(camera_to_world, width, height, hfov_deg)
         pixels = np.frombuffer(fbo.read(components=3, alignment=1), np.uint8).reshape(height, width, 3)
         return pixels[::-1].copy()  # OpenGL's first row is the bottom one
+
+    def hit_fraction(self, camera_to_world: np.ndarray, face_size: int = 32) -> float:
+        """Share of the rays in every direction from a camera that hit a triangle (its six cube faces drawn at
+        face_size px, a pixel counting as hit when the depth test wrote to it)."""
+        hits = 0
+        for face in FACES:
+            fbo = self._draw(face_pose(camera_to_world, face), face_size, face_size, 90.0)
+            depth = np.frombuffer(fbo.read(attachment=-1, dtype="f4"), np.float32)
+            hits += int(np.count_nonzero(depth < 1.0))  # cleared to the far plane, 1.0
+        return hits / (6 * face_size * face_size)
 
     def render_cube(self, camera_to_world: np.ndarray, face_size: int) -> dict[str, np.ndarray]:
         """The six (face_size, face_size, 3) faces keyed as `projection.FACES`, in the camera's own axes."""

@@ -28,7 +28,8 @@ import numpy as np
 from ..errors import FileError, ParameterError
 from ..projection import contains_whole, equirect_to_perspective, face_fractions, visible_fraction
 from ..projection.geometry import camera_rotation
-from .episode_writer import pose_text, write_atomic
+from ..hashing import atomic_write
+from .episode_writer import pose_text
 from .openeqa import render_scene
 from .rasterizer import FrameSpec
 from .synthetic import HALF, HEIGHT, PALETTE_NAMES, _grid, _pil, _textured, room_meshes, save_glb
@@ -308,7 +309,7 @@ def seam_episode(out_folder: str | Path, n_frames: int = 6, seed: int = 0, width
     scene = write_rooms(out / "scene" / "seam_rooms.glb", frames, poses, Path(samples))
     (out / "scene" / "poses").mkdir(parents=True, exist_ok=True)
     for k, pose in enumerate(poses):
-        write_atomic(out / "scene" / "poses" / f"{k:05d}.txt", pose_text(pose).encode())
+        atomic_write(out / "scene" / "poses" / f"{k:05d}.txt", pose_text(pose).encode())
     render_scene(scene, out / "scene" / "poses", out, spec, up="z", gpu=gpu, show_progress=show_progress)
     questions = [q for objects in frames for q in objects]
     document = {"about": "Seam-room episode (omnieqa.render.seams): each frame is one room holding real object "
@@ -317,7 +318,7 @@ def seam_episode(out_folder: str | Path, n_frames: int = 6, seed: int = 0, width
                          "evidence the cube faces each object overlaps.",
                 "settings": settings, "scene": "scene/seam_rooms.glb",
                 "questions": [q.to_json() for q in questions]}
-    write_atomic(questions_file, json.dumps(document, indent=1).encode())
+    atomic_write(questions_file, json.dumps(document, indent=1).encode())
     return questions
 
 
