@@ -702,13 +702,17 @@ def serve(
     data: Optional[list[Path]] = typer.Option(None, "--data", help="A folder whose episodes may be opened by path, "
                                               "besides the cache; repeatable."),
     token: Optional[str] = typer.Option(None, "--token", envvar="OMNIEQA_TOKEN", help="Bearer token every route "
-                                        "but /healthz requires; required off loopback [default: none]."),
+                                        "but /healthz requires; required off loopback, with at least 16 "
+                                        "characters there [default: none]."),
     max_upload_mb: float = typer.Option(32.0, help="Largest request body in MB."),
     batch_frames: int = typer.Option(8, min=1, help="Frames encoded per published memory snapshot."),
     device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when "
                                                       "available]."),
 ):
     """Serve episodes over HTTP: stream frames in, ask questions any time (API docs at /docs, a page at /)."""
+    from .service.auth import check_token
+
+    check_token(token, host)  # before the banner and the imports of the serving stack
     from .memory import default_cache_dir
     from .service import ServeConfig, serve as run_server
 

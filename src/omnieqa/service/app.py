@@ -2,13 +2,13 @@
 
 Every route except /healthz needs the token when the server has one: `Authorization: Bearer <token>`, or the
 cookie that opening any page with `?token=<token>` once sets (so a browser can show /docs, the page and its
-images). Without a token the server refuses to bind anywhere but a loopback address.
+images). Without a token the server refuses to bind anywhere but a loopback address; `auth.check_token` says which
+tokens are refused (empty or blank ones everywhere, shorter than 16 characters off loopback).
 """
 
 from __future__ import annotations
 
 import hmac
-import ipaddress
 from contextlib import asynccontextmanager
 from importlib import resources
 from typing import Optional
@@ -25,6 +25,7 @@ from ..config import preset_names
 from ..errors import OmniEQAError
 from ..report import THUMB_W, footprint_thumbnail
 from ..views import CandidateView, read_frame
+from .auth import check_token
 from .core import Service, selection_json
 from .store import NotFound, ServiceError, parse_pose
 
@@ -45,15 +46,6 @@ class OpenFolder(BaseModel):
     path: str = Field(..., description="Episode folder, inside the cache or a --data folder (relative: to the "
                                        "cache).")
     id: Optional[str] = Field(None, description="Episode id [default: the folder's name].")
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 class BodyLimit:
@@ -106,7 +98,9 @@ def _image(image: np.ndarray, suffix: str = ".png") -> Response:
 
 
 def create_app(service: Service, token: str | None = None, max_upload_bytes: int = 32 << 20) -> FastAPI:
-    """The FastAPI app over a Service; the encoder runs while the app does."""
+    """The FastAPI app over a Service; the encoder runs while the app does. token None: no authentication (the
+    caller binds it to loopback only); an empty or blank token is refused (ParameterError), never taken as none."""
+    check_token(token)
 
     @asynccontextmanager
     async def lifespan(_app):
@@ -253,14 +247,12 @@ def _frame(service: Service, episode_id: str, index: int):
 
 def serve(config, host: str = "127.0.0.1", port: int = 8080, token: str | None = None,
           max_upload_bytes: int = 32 << 20) -> None:
-    """Load the model (and answerer), then serve until interrupted."""
+    """Load the model (and answerer), then serve until interrupted; the token is checked for `host` first."""
     import uvicorn
 
     from ..answer import load_answerer
 
-    if token is None and not is_loopback(host):
-        raise ServiceError(f"--host {host} is not a loopback address: a token is required there "
-                           "(--token or $OMNIEQA_TOKEN)")
+    check_token(token, host)
     answerer = load_answerer(config.answerer, base_url=config.base_url, device=config.device) \
         if config.answerer else None
     app = create_app(Service(config, answerer=answerer), token, max_upload_bytes)
