@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 
 import cv2
@@ -29,6 +31,29 @@ def frame_bytes(n: int, size: tuple[int, int] = SIZE, suffix: str = ".png") -> l
 
 def upload(client, episode: str, data: bytes, **form):
     return client.post(f"/episodes/{episode}/frames", files={"image": ("frame.png", data, "image/png")}, data=form)
+
+
+# A server process killed mid-write, as kill -9 leaves it: it stages an upload (fsynced under its temporary name),
+# then dies in the rename of a frame's metadata file, so both temporary files stay behind, named after it.
+_KILLED_WRITER = """import os, sys
+from pathlib import Path
+from omnieqa.service import store
+episodes, episode = Path(sys.argv[1]), sys.argv[2]
+store.Upload.stage(episodes, sys.stdin.buffer.read())
+os.replace = lambda a, b: os._exit(9)
+store.write_durably(episodes / episode / "000099.json", b"{}")
+"""
+
+
+def leave_orphans(episodes_dir, episode: str, frame: bytes) -> list:
+    """The temporary files a server writing `frame` into `episode` leaves when it is killed mid-write; asserts the
+    writer died where it should."""
+    before = set(episodes_dir.glob(".*.tmp")) | set((episodes_dir / episode).glob(".*.tmp"))
+    died = subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(episodes_dir), episode], input=frame)
+    assert died.returncode == 9
+    left = (set(episodes_dir.glob(".*.tmp")) | set((episodes_dir / episode).glob(".*.tmp"))) - before
+    assert len(left) == 2, left
+    return sorted(left)
 
 
 def wait_encoded(client, episode: str, n: int, timeout: float = 120.0) -> dict:

@@ -20,11 +20,12 @@ from chat_server import ChatServer, completion  # noqa: E402
 from omnieqa.answer import load_answerer  # noqa: E402
 from omnieqa.cli import app as cli  # noqa: E402
 from omnieqa.episode import load_episode  # noqa: E402
+from omnieqa.hashing import write_temp  # noqa: E402
 from omnieqa.models import load_model  # noqa: E402
 from omnieqa.service import ServeConfig, Service, create_app  # noqa: E402
 from omnieqa.service.store import EpisodeStore  # noqa: E402
 from omnieqa.views import CandidateView, materialize  # noqa: E402
-from service_helpers import frame_bytes, upload, wait_encoded  # noqa: E402
+from service_helpers import frame_bytes, leave_orphans, upload, wait_encoded  # noqa: E402
 
 QUESTION = "Where is the red sofa?"
 POSE = "0 0 1 1.5  0 1 0 0  -1 0 0 -2  0 0 0 1"  # turned 90 degrees, at (1.5, 0, -2) m
@@ -154,6 +155,43 @@ def test_bad_uploads_get_a_4xx_and_change_nothing(serve):
         assert (_listing(folder), client.get("/episodes/ep").json()) == before
         assert upload(client, "fresh", b"GIF89a not really").status_code == 422
         assert client.get("/episodes/fresh").status_code == 404
+
+
+def _tree(folder):
+    return sorted((str(p.relative_to(folder)), p.stat().st_size if p.is_file() else None) for p in folder.rglob("*"))
+
+
+def test_a_refused_upload_to_a_new_episode_writes_nothing(serve):
+    """Every check runs before a new episode is created: a refused first frame leaves the cache as it was."""
+    good = frame_bytes(1)[0]
+    with serve() as client:
+        cache = client.service.cache
+        before = _tree(cache)
+        for timestamp in ("nan", "inf", "-inf", "NaN"):
+            reply = upload(client, "fresh", good, timestamp=timestamp)
+            assert reply.status_code == 422, (timestamp, reply.text)
+            assert "timestamp must be a finite number of seconds" in reply.json()["error"]
+        assert upload(client, "fresh", good, pose="1 0 0 nan " * 4).status_code == 422
+        assert upload(client, "fresh", good[:100]).status_code == 422
+        assert _tree(cache) == before
+        assert client.get("/episodes/fresh").status_code == 404
+        assert client.get("/episodes").json() == []
+        assert upload(client, "fresh", good, timestamp="2.5").status_code == 201  # the same frame, well formed
+
+
+def test_a_starting_service_removes_what_killed_writers_left(tiny_blip2, model, tmp_path):
+    """A server killed mid-write leaves a staged upload and a metadata file under temporary names; the next
+    start removes them, and leaves a live writer's temporary file alone."""
+    config = ServeConfig(model=f"blip2:{tiny_blip2}", cache=tmp_path / "cache")
+    service = Service(config, model=model)
+    frame = frame_bytes(1)[0]
+    service.add_frame("ep", frame)
+    orphans = leave_orphans(service.episodes_dir, "ep", frame)
+    live = write_temp(service.episodes_dir, "upload", frame)  # this process is alive: its file is not an orphan
+    restarted = Service(config, model=model)
+    assert not any(p.exists() for p in orphans) and live.exists()
+    assert len(restarted.stores["ep"].frames) == 1
+    assert sorted(p.name for p in (service.episodes_dir / "ep").iterdir()) == ["000000.png", "episode.json"]
 
 
 def test_two_clients_stream_two_episodes_at_once(serve):

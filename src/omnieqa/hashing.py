@@ -51,19 +51,31 @@ def _writer() -> str:
 _ORPHAN = re.compile(r"^\..+\.w(\d+)@([0-9a-f]{8})\.[^.]*\.tmp$")
 
 
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write to a temporary name and rename into place: a killed writer leaves no torn file, only a temporary
-    one named after it, which `remove_orphans` takes away."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{_writer()}.", suffix=".tmp")
+def write_temp(folder: Path, name: str, data: bytes) -> Path:
+    """`data` in a new temporary file of `folder`, fsynced, named after `name` and this process as its writer
+    (".NAME.wPID@HOST.XXXX.tmp"), which `remove_orphans` takes away once that writer is gone; a failed write
+    leaves nothing. The caller renames it into place (or removes it)."""
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.{_writer()}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
+        raise
+    return Path(tmp)
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write to a temporary name and rename into place: a killed writer leaves no torn file, only a temporary
+    one named after it, which `remove_orphans` takes away."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = write_temp(path.parent, path.name, data)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
         raise
 
 

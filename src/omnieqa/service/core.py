@@ -26,7 +26,8 @@ from ..errors import OmniEQAError
 from ..memory import EpisodeMemory, default_cache_dir
 from ..pipeline import MemoryPool, Pipeline, SelectionResult
 from ..views import CandidateView
-from .store import Conflict, EpisodeStore, NotFound, Snapshot, Upload, check_id, inside, remove_stale_uploads
+from .store import (Conflict, EpisodeStore, NotFound, Snapshot, Upload, check_id, check_timestamp, inside,
+                    remove_orphan_writes)
 
 log = logging.getLogger("omnieqa.service")
 
@@ -75,7 +76,7 @@ class Service:
         self.roots = [self.cache, *(Path(d).resolve() for d in config.data)]
         self.episodes_dir = self.cache / "service" / "episodes"
         self.episodes_dir.mkdir(parents=True, exist_ok=True)
-        remove_stale_uploads(self.episodes_dir)
+        remove_orphan_writes(self.episodes_dir)  # what a killed server was writing
         self.default = self.method_config(config.method)  # an unknown method fails before the model loads
         self.model = model if model is not None else load_model(config.model, device=config.device)
         self.answerer = answerer
@@ -133,11 +134,13 @@ class Service:
         return store
 
     def add_frame(self, episode_id: str, data: bytes, pose=None, timestamp=None) -> dict:
-        """Store a frame (durably) and queue it for encoding; the reply of POST /episodes/{id}/frames."""
+        """Store a frame (durably) and queue it for encoding; the reply of POST /episodes/{id}/frames. Everything
+        is checked before a new episode is created, so a refused upload leaves no trace."""
         existing = self.stores.get(check_id(episode_id))
         if existing is not None:
             existing.check_writable()
-        upload = Upload.stage(self.episodes_dir, data)  # a bad upload creates no episode
+        check_timestamp(timestamp)
+        upload = Upload.stage(self.episodes_dir, data)
         try:
             store = self.store(episode_id, create=True)
             frame = store.add(upload, pose, timestamp)

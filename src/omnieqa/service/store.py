@@ -9,9 +9,11 @@ Layout of one episode, `<cache>/service/episodes/<id>/`:
     encoded.json    {"frames": n}: the frames the last published memory holds, where a restart resumes
 
 A frame is acknowledged only once its file is on disk: written to a temporary name, fsynced, renamed into place
-and the folder fsynced, so a kill -9 after the reply cannot lose it. An upload is decoded completely before it is
-renamed into place, so a file that is not an image, is truncated or has another size than the episode's frames is
-refused with nothing changed.
+and the folder fsynced, so a kill -9 after the reply cannot lose it. An upload is checked completely (its pose and
+timestamp, and its bytes decoded) before anything is renamed into place or an episode is created, so a refused
+upload changes nothing: a file that is not an image, is truncated or has another size than the episode's frames,
+a timestamp that is not finite. Temporary files are named after their writer (`hashing.write_temp`), and a
+starting service removes those whose writer was killed (`remove_orphan_writes`).
 """
 
 from __future__ import annotations
@@ -20,7 +22,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,7 @@ from PIL import Image
 
 from ..episode import Episode, Frame, Pose, classify_frame, load_episode
 from ..errors import ImageError, OmniEQAError
+from ..hashing import atomic_write, remove_orphans, write_temp
 from ..images import read_image
 
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
@@ -92,6 +94,13 @@ def parse_pose(text: str | None) -> Pose | None:
     return Pose.from_matrix(np.array(values).reshape(4, 4))
 
 
+def check_timestamp(timestamp: float | None) -> float | None:
+    """A frame's timestamp in seconds (None: none); BadUpload for nan and infinities (a form's float takes them)."""
+    if timestamp is not None and not math.isfinite(timestamp):
+        raise BadUpload(f"timestamp must be a finite number of seconds, got {timestamp}")
+    return timestamp
+
+
 def _matrix(pose: Pose) -> np.ndarray:
     matrix = np.eye(4)
     matrix[:3, :3], matrix[:3, 3] = pose.rotation, pose.position
@@ -106,18 +115,9 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def _write_temp(folder: Path, data: bytes) -> Path:
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".upload-", suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    return Path(tmp)
-
-
 def write_durably(path: Path, data: bytes) -> None:
     """Write `data` to `path` so that it is either absent or complete on disk after a crash."""
-    os.replace(_write_temp(path.parent, data), path)
+    atomic_write(path, data)
     _fsync_dir(path.parent)
 
 
@@ -132,7 +132,7 @@ class Upload:
     @classmethod
     def stage(cls, folder: Path, data: bytes) -> "Upload":
         """Refuses (BadUpload, nothing left behind) bytes that are not a complete JPEG, PNG or WEBP image."""
-        tmp = _write_temp(folder, data)
+        tmp = write_temp(folder, "upload", data)
         try:
             pixels = read_image(tmp)
             with Image.open(tmp) as im:
@@ -151,10 +151,11 @@ class Upload:
         self.path.unlink(missing_ok=True)
 
 
-def remove_stale_uploads(folder: Path) -> None:
-    """Uploads killed before their rename were never acknowledged: drop them."""
-    for stale in folder.glob(".upload-*.tmp"):
-        stale.unlink(missing_ok=True)
+def remove_orphan_writes(episodes_dir: Path) -> list[Path]:
+    """Remove what writers killed mid-write left (`hashing.remove_orphans`): uploads staged in the episodes folder
+    (never acknowledged) and metadata files in each episode's folder. Returns what it removed."""
+    folders = [episodes_dir, *(p for p in sorted(episodes_dir.iterdir()) if p.is_dir())]
+    return [removed for folder in folders for removed in remove_orphans(folder)]
 
 
 @dataclass
@@ -240,8 +241,7 @@ class EpisodeStore:
         """Store a staged upload durably as the next frame and return it; refuses (BadUpload, nothing written)
         one of another size than the episode's frames."""
         self.check_writable()
-        if timestamp is not None and not math.isfinite(timestamp):
-            raise BadUpload(f"timestamp must be a finite number of seconds, got {timestamp}")
+        check_timestamp(timestamp)
         with self.lock:
             size = self.size
             if size is not None and upload.size != size:
