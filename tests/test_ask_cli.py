@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from typer.testing import CliRunner
 
-from chat_server import ChatServer, completion
+from chat_server import ChatServer, closed_port, completion, count_requests
 from omnieqa.cli import app
 
 runner = CliRunner()
@@ -48,3 +49,43 @@ def test_ask_errors(sample_episode_dir, tmp_path):
     result = runner.invoke(app, ["ask", str(sample_episode_dir), "q?", "--answerer", "openai:x", "--prompt",
                                  str(tmp_path / "p.txt")])
     assert result.exit_code == 2 and "needs a {question} placeholder" in result.output
+
+
+@pytest.fixture
+def no_heavy_work(monkeypatch):
+    """Makes loading a relevance model (the first step of ingest) fail the test: what runs must not reach it."""
+    def load_model(*args, **kwargs):
+        raise AssertionError("the relevance model was loaded before the answerer's server was checked")
+
+    monkeypatch.setattr("omnieqa.pipeline.load_model", load_model)
+
+
+def test_ask_fails_fast_in_one_line_when_nothing_answers(sample_episode_dir, tmp_path, monkeypatch, no_heavy_work):
+    attempts = count_requests(monkeypatch)
+    with closed_port() as port:
+        url = f"http://127.0.0.1:{port}/v1"
+        result = runner.invoke(app, ["ask", str(sample_episode_dir), "Where is the sofa?", "--model", "lite",
+                                     "--answerer", "openai:m", "--base-url", url, "--cache", str(tmp_path / "cache"),
+                                     "-q"])
+    assert result.exit_code == 2, result.output
+    assert result.output == (f"error: {url}/models: cannot connect (Connection refused) (2 attempts); is the server "
+                             "running there? (--base-url, $OPENAI_BASE_URL)\n")
+    assert attempts == [f"{url}/models"] * 2
+    assert not (tmp_path / "cache").exists(), "nothing was ingested"
+
+
+def test_ask_names_openai_api_key_when_the_server_wants_one(sample_episode_dir, tmp_path, monkeypatch,
+                                                           no_heavy_work):
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    args = ["ask", str(sample_episode_dir), "Where is the sofa?", "--model", "lite", "--answerer", "blind:openai:m",
+            "--cache", str(tmp_path / "cache"), "-q"]
+    with ChatServer([(200, completion("never asked"), 0)], api_key="sk-right") as server:
+        missing = runner.invoke(app, [*args, "--base-url", server.url])
+        monkeypatch.setenv("OPENAI_API_KEY", "sk-wrong")
+        wrong = runner.invoke(app, [*args, "--base-url", server.url])
+    assert missing.exit_code == wrong.exit_code == 2
+    assert missing.output == (f"error: {server.url}/models: HTTP 401: Unauthorized; the server wants an API key: "
+                              "set $OPENAI_API_KEY\n")
+    assert wrong.output.endswith("the server refused the API key ($OPENAI_API_KEY)\n")
+    assert len(server.probes) == 2 and server.requests == [], "no question was sent"
+    assert not (tmp_path / "cache").exists(), "nothing was ingested"

@@ -302,12 +302,13 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
     import json as json_lib
 
     from .answer import Prompt, load_answerer
-    from .answer.spec import check_answerer_spec
+    from .answer.spec import check_answerer_spec, check_reachable
 
     check_answerer_spec(answerer)
     template = Prompt.from_file(prompt) if prompt else None
     config, ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine,
                                      interpolation, keep, cache, device, quiet, as_json, no_ingest, out)
+    check_reachable(answerer, base_url)  # seconds, before the models load and the episode is ingested
     vlm = load_answerer(answerer, prompt=template, base_url=base_url, device=device)
     result = pipeline.select(ep, question)
     pixels = pipeline.materialize(ep, result)

@@ -2,7 +2,10 @@
 
 Images travel as base64 PNG data URLs, one `image_url` part each, in selection order; temperature 0, seed 1234,
 at most 128 tokens. 429 and 5xx answers, timeouts and dropped connections are retried with exponential backoff
-(honouring Retry-After); any other 4xx fails at once with the server's own message.
+(honouring Retry-After); any other 4xx fails at once with the server's own message (a 401 also says what to do
+with $OPENAI_API_KEY). A refused connection or an unknown host is retried once only: no server is there, and
+backing off for a minute would not bring one. `check` asks the server's GET /models within a few seconds, so a
+command can find an unreachable server before its heavy work.
 
 Serving Qwen2-VL with vLLM for it (one image per selected view, views not resized beyond max_pixels):
 
@@ -14,6 +17,7 @@ Serving Qwen2-VL with vLLM for it (one image per selected view, views not resize
 from __future__ import annotations
 
 import base64
+import errno
 import json
 import os
 import socket
@@ -28,6 +32,18 @@ import numpy as np
 from .base import MAX_NEW_TOKENS, SEED, Answer, AnswerError, Part, Prompt, PromptedAnswerer
 
 RETRY_STATUS = {429, 500, 502, 503, 504}
+CONNECT_RETRIES = 1     # a refused connection or unknown host: once more (a server restarting), then fail
+PROBE_TIMEOUT = 10.0    # s, for `check`'s GET /models
+_NO_ROUTE = {errno.ECONNREFUSED, errno.EHOSTUNREACH, errno.ENETUNREACH, errno.EADDRNOTAVAIL}
+
+
+class _Failed(Exception):
+    """One attempt that got no usable reply. kind: "status" (an HTTP error answer, `status` set), "timeout",
+    "connect" (refused, unknown host, no route: nothing answers there) or "dropped" (cut mid-reply, not JSON)."""
+
+    def __init__(self, kind: str, text: str, status: int | None = None, retry_after: float | None = None):
+        super().__init__(text)
+        self.kind, self.text, self.status, self.retry_after = kind, text, status, retry_after
 
 
 def image_data_url(image: np.ndarray) -> str:
@@ -79,38 +95,79 @@ class OpenAIAnswerer(PromptedAnswerer):
 
     def post(self, path: str, body: dict) -> dict:
         """POST JSON with retries; the decoded JSON reply."""
+        url = self.base_url + path
         data = json.dumps(body).encode()
-        headers = {"Content-Type": "application/json"}
+        last, unreachable = "", 0
+        for attempt in range(self.max_retries + 1):
+            try:
+                return self._once(url, data, self.timeout)
+            except _Failed as failure:
+                if failure.kind == "status" and failure.status not in RETRY_STATUS:
+                    raise AnswerError(self._refused(url, failure)) from None
+                if failure.kind == "connect":
+                    unreachable += 1
+                if unreachable > CONNECT_RETRIES:
+                    raise AnswerError(_unreachable(url, failure, attempt + 1)) from None
+                last = failure.text
+                if attempt < self.max_retries:
+                    time.sleep(max(self.backoff * 2 ** attempt, failure.retry_after or 0.0))
+        raise AnswerError(f"{url}: gave up after {self.max_retries + 1} attempts; last: {last}")
+
+    def check(self) -> None:
+        """That the server answers and takes the key: GET /models within PROBE_TIMEOUT s (a refused connection
+        or unknown host tried CONNECT_RETRIES + 1 times). AnswerError naming the URL when nothing answers there,
+        or $OPENAI_API_KEY on a 401; any other answer, an error status too (some servers serve no /models),
+        shows a server is there."""
+        url = self.base_url + "/models"
+        for attempt in range(CONNECT_RETRIES + 1):
+            try:
+                self._once(url, None, PROBE_TIMEOUT)
+                return
+            except _Failed as failure:
+                if failure.status == 401:
+                    raise AnswerError(self._refused(url, failure)) from None
+                if failure.kind in ("status", "dropped"):
+                    return
+                if failure.kind == "timeout" or attempt == CONNECT_RETRIES:
+                    raise AnswerError(_unreachable(url, failure, attempt + 1)) from None
+
+    def _once(self, url: str, data: bytes | None, timeout: float) -> dict:
+        """One request (POST of JSON `data`, or GET when None): the decoded JSON reply, or _Failed."""
+        headers = {"Content-Type": "application/json"} if data is not None else {}
         if self.api_key:
             headers["Authorization"] = f"Bearer {self.api_key}"
-        url = self.base_url + path
-        last = ""
-        for attempt in range(self.max_retries + 1):
-            wait = self.backoff * 2 ** attempt
-            try:
-                request = urllib.request.Request(url, data=data, headers=headers, method="POST")
-                with urllib.request.urlopen(request, timeout=self.timeout) as response:
-                    return json.loads(response.read())
-            except urllib.error.HTTPError as exc:
-                message = _server_message(exc)
-                if exc.code not in RETRY_STATUS:
-                    raise AnswerError(f"{url}: HTTP {exc.code}: {message}") from None
-                last = f"HTTP {exc.code}: {message}"
-                retry_after = exc.headers.get("Retry-After") if exc.headers else None
-                if retry_after and retry_after.replace(".", "", 1).isdigit():
-                    wait = max(wait, float(retry_after))
-            except (TimeoutError, socket.timeout):
-                last = f"no answer within {self.timeout:g} s"
-            except urllib.error.URLError as exc:
-                if isinstance(exc.reason, (TimeoutError, socket.timeout)):
-                    last = f"no answer within {self.timeout:g} s"
-                else:
-                    last = f"cannot connect ({exc.reason})"
-            except (ConnectionError, json.JSONDecodeError) as exc:
-                last = f"{type(exc).__name__}: {exc}"
-            if attempt < self.max_retries:
-                time.sleep(wait)
-        raise AnswerError(f"{url}: gave up after {self.max_retries + 1} attempts; last: {last}")
+        request = urllib.request.Request(url, data=data, headers=headers, method="GET" if data is None else "POST")
+        try:
+            with urllib.request.urlopen(request, timeout=timeout) as response:
+                return json.loads(response.read())
+        except urllib.error.HTTPError as exc:
+            retry_after = exc.headers.get("Retry-After") if exc.headers else None
+            wait = float(retry_after) if retry_after and retry_after.replace(".", "", 1).isdigit() else None
+            raise _Failed("status", f"HTTP {exc.code}: {_server_message(exc)}", exc.code, wait) from None
+        except (TimeoutError, socket.timeout):
+            raise _Failed("timeout", f"no answer within {timeout:g} s") from None
+        except urllib.error.URLError as exc:
+            reason = exc.reason
+            if isinstance(reason, (TimeoutError, socket.timeout)):
+                raise _Failed("timeout", f"no answer within {timeout:g} s") from None
+            if isinstance(reason, socket.gaierror) or getattr(reason, "errno", None) in _NO_ROUTE:
+                raise _Failed("connect", f"cannot connect ({getattr(reason, 'strerror', None) or reason})") from None
+            raise _Failed("dropped", f"cannot connect ({reason})") from None
+        except (ConnectionError, json.JSONDecodeError) as exc:
+            raise _Failed("dropped", f"{type(exc).__name__}: {exc}") from None
+
+    def _refused(self, url: str, failure: _Failed) -> str:
+        """The one-line error of an HTTP error status that is not retried; a 401 says what to do with the key."""
+        text = f"{url}: {failure.text}"
+        if failure.status == 401:
+            text += ("; the server wants an API key: set $OPENAI_API_KEY" if not self.api_key else
+                     "; the server refused the API key ($OPENAI_API_KEY)")
+        return text
+
+
+def _unreachable(url: str, failure: _Failed, attempts: int) -> str:
+    tries = "1 attempt" if attempts == 1 else f"{attempts} attempts"
+    return f"{url}: {failure.text} ({tries}); is the server running there? (--base-url, $OPENAI_BASE_URL)"
 
 
 def _server_message(exc: urllib.error.HTTPError) -> str:

@@ -22,6 +22,18 @@ def check_answerer_spec(spec: str) -> tuple[str, str]:
     return backend, rest
 
 
+def check_reachable(spec: str, base_url: str | None = None) -> None:
+    """Before any heavy work: that the server of an openai: answerer (also under blind:) answers and takes the key
+    (`OpenAIAnswerer.check`, a few seconds at most); raises AnswerError. An hf: answerer has no server to ask."""
+    backend, rest = check_answerer_spec(spec)
+    if backend == "blind":
+        check_reachable(rest, base_url)
+    elif backend == "openai":
+        from .openai_api import OpenAIAnswerer
+
+        OpenAIAnswerer(rest, base_url=base_url).check()
+
+
 def load_answerer(spec: str, prompt: Prompt | None = None, base_url: str | None = None, device: str | None = None,
                   **kwargs) -> Answerer:
     """Build the answerer a spec names. base_url: for openai:; device: for hf:."""
