@@ -302,12 +302,13 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
     import json as json_lib
 
     from .answer import Prompt, load_answerer
-    from .answer.spec import check_answerer_spec
+    from .answer.spec import check_answerer_spec, check_reachable
 
     check_answerer_spec(answerer)
     template = Prompt.from_file(prompt) if prompt else None
     config, ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine,
                                      interpolation, keep, cache, device, quiet, as_json, no_ingest, out)
+    check_reachable(answerer, base_url)  # seconds, before the models load and the episode is ingested
     vlm = load_answerer(answerer, prompt=template, base_url=base_url, device=device)
     result = pipeline.select(ep, question)
     pixels = pipeline.materialize(ep, result)
@@ -709,13 +710,17 @@ def serve(
     data: Optional[list[Path]] = typer.Option(None, "--data", help="A folder whose episodes may be opened by path, "
                                               "besides the cache; repeatable."),
     token: Optional[str] = typer.Option(None, "--token", envvar="OMNIEQA_TOKEN", help="Bearer token every route "
-                                        "but /healthz requires; required off loopback [default: none]."),
+                                        "but /healthz requires; required off loopback, with at least 16 "
+                                        "characters there [default: none]."),
     max_upload_mb: float = typer.Option(32.0, help="Largest request body in MB."),
     batch_frames: int = typer.Option(8, min=1, help="Frames encoded per published memory snapshot."),
     device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when "
                                                       "available]."),
 ):
     """Serve episodes over HTTP: stream frames in, ask questions any time (API docs at /docs, a page at /)."""
+    from .service.auth import check_token
+
+    check_token(token, host)  # before the banner and the imports of the serving stack
     from .memory import default_cache_dir
     from .service import ServeConfig, serve as run_server
 
