@@ -96,8 +96,9 @@ def test_faces_agree_with_py360convert(photo, photo_path):
 def test_py360convert_grid_is_reproduced_to_opencv_rounding(path):
     # py360convert samples tangents -1..1 at the first and last pixel centres: a field of view with
     # tan(fov / 2) = n / (n - 1). Through that grid our sampling agrees with it except where OpenCV's remap
-    # rounds (sample positions in 1/32 px steps, fixed-point weights): measured on these panoramas, at most
-    # 0.021% of the pixels (0.049% of one face) differ, by 1-2 grey levels, up to 7 on foliage.
+    # rounds (sample positions in 1/32 px steps, fixed-point weights): measured on these panoramas with OpenCV
+    # 5.1, at most 0.038% of the pixels (0.078% of one face, omnicv's) differ, by 1-2 grey levels, up to 7 on
+    # foliage.
     photo = read_image(path)
     n = photo.shape[1] // 4
     theirs = py360convert.e2c(photo, face_w=n, mode="bilinear", cube_format="dict")
