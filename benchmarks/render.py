@@ -34,6 +34,41 @@ def timed(fn):
     return out, time.perf_counter() - start
 
 
+def frame_seconds(scene_path: Path, frames: int = 5, width: int = 2048, gpu: bool = False,
+                  report=print) -> tuple[dict, np.ndarray]:
+    """Median seconds per frame of rendering the six faces, resampling them to `width` x `width/2` and writing
+    the PNG, after a warm-up frame (seconds under "warm-up"), with the renderer's name and the scene's size; and
+    the last frame. The scene is generated at `scene_path` when missing."""
+    if not scene_path.exists():
+        # 6 walls of 100x100 quads (120k triangles) with 1024 px textures, 300 textured spheres (384k triangles)
+        _, seconds = timed(lambda: box_room(scene_path, subdivisions=100, texture_size=1024, clutter=300))
+        report(f"generated {scene_path} in {seconds:.1f} s")
+    scene, load_s = timed(lambda: load_scene(scene_path))
+    report(f"scene: {scene.triangles} triangles, {len(scene.batches)} textures, loaded in {load_s:.2f} s; "
+           f"{os.cpu_count()} CPUs")
+    rng = np.random.default_rng(0)
+    face = face_size_for(width)
+    with Rasterizer(scene, gpu=gpu) as raster:
+        report(f"renderer: {raster.renderer}; faces {face}x{face} -> {width}x{width // 2}")
+        renderer = raster.renderer
+        out = Path(tempfile.mkdtemp())
+        rows = []
+        for k in range(frames + 1):
+            pose = np.eye(4)
+            pose[:3, :3], _ = cv2.Rodrigues(np.array([0.0, rng.uniform(-np.pi, np.pi), 0.0]))
+            pose[:3, 3] = rng.uniform([-3, 1.2, -3], [3, 1.8, 3])
+            faces, t_render = timed(lambda: raster.render_cube(pose, face))
+            frame, t_resample = timed(lambda: cubemap_to_equirect(faces, width // 2, width))
+            _, t_png = timed(lambda: write_atomic(out / f"{k:05d}-rgb.png", encode_png(frame)))
+            if k == 0:
+                warm_up = t_render + t_resample + t_png
+                continue
+            rows.append((t_render, t_resample, t_png))
+    render_s, resample_s, png_s = (statistics.median(c) for c in zip(*rows))
+    return {"renderer": renderer, "triangles": scene.triangles, "warm-up": warm_up, "render": render_s,
+            "resample": resample_s, "png": png_s}, frame
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=5)
@@ -42,33 +77,11 @@ def main() -> None:
     parser.add_argument("--scene", type=Path, default=Path(tempfile.gettempdir()) / "omnieqa-bench-room.glb")
     args = parser.parse_args()
 
-    if not args.scene.exists():
-        # 6 walls of 100x100 quads (120k triangles) with 1024 px textures, 300 textured spheres (384k triangles)
-        _, seconds = timed(lambda: box_room(args.scene, subdivisions=100, texture_size=1024, clutter=300))
-        print(f"generated {args.scene} in {seconds:.1f} s")
-    scene, load_s = timed(lambda: load_scene(args.scene))
-    print(f"scene: {scene.triangles} triangles, {len(scene.batches)} textures, loaded in {load_s:.2f} s; "
-          f"{os.cpu_count()} CPUs")
-    rng = np.random.default_rng(0)
-    face = face_size_for(args.width)
-    with Rasterizer(scene, gpu=args.gpu) as raster:
-        print(f"renderer: {raster.renderer}; faces {face}x{face} -> {args.width}x{args.width // 2}")
-        out = Path(tempfile.mkdtemp())
-        rows = []
-        for k in range(args.frames + 1):
-            pose = np.eye(4)
-            pose[:3, :3], _ = cv2.Rodrigues(np.array([0.0, rng.uniform(-np.pi, np.pi), 0.0]))
-            pose[:3, 3] = rng.uniform([-3, 1.2, -3], [3, 1.8, 3])
-            faces, t_render = timed(lambda: raster.render_cube(pose, face))
-            frame, t_resample = timed(lambda: cubemap_to_equirect(faces, args.width // 2, args.width))
-            _, t_png = timed(lambda: write_atomic(out / f"{k:05d}-rgb.png", encode_png(frame)))
-            if k == 0:
-                print(f"warm-up frame (shaders, resampling map): {t_render + t_resample + t_png:.2f} s")
-                continue
-            rows.append((t_render, t_resample, t_png))
-    render_s, resample_s, png_s = (statistics.median(c) for c in zip(*rows))
+    seconds, frame = frame_seconds(args.scene, args.frames, args.width, args.gpu)
+    print(f"warm-up frame (shaders, resampling map): {seconds['warm-up']:.2f} s")
+    render_s, resample_s, png_s = seconds["render"], seconds["resample"], seconds["png"]
     total = render_s + resample_s + png_s
-    print(f"per frame (median of {len(rows)}): render {render_s:.3f} s + resample {resample_s:.3f} s + "
+    print(f"per frame (median of {args.frames}): render {render_s:.3f} s + resample {resample_s:.3f} s + "
           f"PNG {png_s:.3f} s = {total:.3f} s")
     print(f"goal <= 1.5 s per frame: {'met' if total <= 1.5 else 'NOT met'}; PNG share {png_s / total:.0%} "
           f"(goal < 25%)")
