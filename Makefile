@@ -10,7 +10,7 @@ TORCH_PIN ?= torch==2.13.0
 DEMO_OUT ?= runs/demo
 PIP := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: demo test install bench clean chromium qemu
+.PHONY: demo test install bench bench-gpu clean chromium qemu
 
 install: $(STAMP)
 
@@ -65,6 +65,14 @@ bench: $(VENV)/.omnieqa-bench
 	$(PY) benchmarks/train_step.py
 	$(PY) benchmarks/evidence.py
 	$(PY) benchmarks/lite_speed.py
+
+# Every GPU measurement in one table (benchmarks/gpu.py), written as JSON to BENCH_GPU_OUT. It installs nothing:
+# a borrowed GPU machine has its own CUDA torch and no package index, so it runs the first Python that has torch
+# (this venv's, else $(PYTHON)) on the checkout's src/. Without CUDA: the correctness part on CPU fallbacks only.
+BENCH_GPU_OUT ?= runs/bench-gpu.json
+BENCH_GPU_PY ?= $(shell $(PY) -c "import torch" 2>/dev/null && echo $(PY) || echo $(PYTHON))
+bench-gpu:
+	PYTHONPATH=$(CURDIR)/src PYTHONUNBUFFERED=1 $(BENCH_GPU_PY) benchmarks/gpu.py --out $(BENCH_GPU_OUT)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis
