@@ -13,30 +13,35 @@ table, also written as JSON with nvidia-smi's line for the card.
      1/32 px, as tests/test_layouts.py bounds it);
    - BLIP-2 scores: fp16 vision, fp32 after (TF32 Q-Former matmuls on a GPU, the default there) against fp32 on
      the CPU: match probability within PROBABILITY_TOL, score within SCORE_TOL, and the same top-5 for every
-     question whose fp32 5th and 6th probabilities lie more than twice PROBABILITY_TOL apart (closer ones may
-     swap within the tolerance);
+     question whose fp32 5th and 6th scores lie more than twice SCORE_TOL apart (closer ones may swap within
+     the tolerance; at least one must be that far apart);
    - ingest: the pipelined engine's memory of an fp32 model on the device (TF32 off, OpenCV projection, so only
      the device's arithmetic differs) against the serial CPU build: the same views, frame hashes, keys, dtypes
      and shapes, every value within MEMORY_TOL of the largest.
-3. The rows, each group in a child process with its own cap (a group that reaches it prints "cut at N s" and
-   the next one starts), all within --budget seconds (8 minutes on one H100):
-   - card: fp16/bf16/TF32 matmul rate and device copy bandwidth, measured: the bounds the other rows print;
+3. The rows, each group in a child process with its own cap (a group that reaches it is killed with its
+   children, its rows print "cut at N s", and the next group starts; one that fails prints "failed: <its last
+   line>" and the script exits 1 after the table), all within --budget seconds (480: the caps, sized for one
+   H100, sum to it):
+   - card: fp16/bf16/TF32 matmul rate and device copy bandwidth, measured: the bounds the other rows print
+     (FLOPs counted by selection_latency.real_size_flops, or 2 x parameters x tokens, at the measured rate;
+     bytes of weights at the copy bandwidth);
    - setup: the real-size blip2-itm-vit-g-coco architecture written with random weights;
    - selection per question on a warm memory of 1020 views (170 synthetic 2048x1024 frames) with `ours`: ITM
-     scoring, DAGS, materialisation, and their sum, against the paper's Table S4 (4 H100); refinement
-     (`ours-refine`) on the same memory against `ours`;
+     scoring (bound: its Q-Former FLOPs in TF32), DAGS, materialisation, and their sum, against the paper's
+     Table S4 (4 H100); refinement (`ours-refine`) on the same memory against `ours`;
    - ingest frames/s of decode -> torch projection on the GPU -> ViT-g encode, pipelined, against the encode
-     alone (issue 13's goal: >= 0.9x), `benchmarks/ingest.py`'s measurement;
+     alone (issue 13's goal: >= 0.9x; bound: ViT-g's FLOPs in fp16), `benchmarks/ingest.py`'s measurement;
    - the answerer: the Qwen2-VL-7B architecture, random bf16 weights, 128 tokens from five 512 px views through
-     `hf:<folder>` (`benchmarks/answer_latency.py`), against the paper's 2.72 s and the bandwidth bound;
+     `hf:<folder>` (`benchmarks/answer_latency.py`), against the paper's 2.72 s; prefill against its bf16
+     bound, each decoded token against the weights' bytes at the copy bandwidth;
    - one LoRA step of the real-size BLIP-2 at the paper's batch 16, peak memory (`benchmarks/train_step.py`);
    - render: `omnieqa render scene` at 2048x1024 on the GPU's EGL, and `benchmarks/render.py`'s split (no
      NVIDIA EGL: said, and the script goes on);
    - lite on CUDA (torch), against lite on the CPU; ONNX Runtime's CUDA provider when it is installed.
 Without CUDA every row is "skipped: no CUDA" and the script exits 0 once the correctness part passes. With
 --smoke the rows run with the tiny models and small inputs on this machine's device, to show the script's rows
-work before a GPU is at hand (their numbers mean nothing). Weights are random, configs written here, frames made
-from examples/: nothing comes from outside the machine.
+work before a GPU is at hand (their numbers mean nothing; --cap-scale lengthens the caps for a CPU). Weights are
+random, configs written here, frames made from examples/: nothing comes from outside the machine.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ import argparse
 import datetime
 import json
 import os
+import shutil
 import signal
 import statistics
 import subprocess
@@ -60,15 +66,15 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))  # the benchmarks import each other
 sys.path.insert(0, str(REPO / "src"))  # runs from a checkout without an install, as on a borrowed GPU machine
+from selection_latency import QUESTIONS  # noqa: E402
 
 PROBABILITY_TOL = 1e-2  # the tiny BLIP-2's fp16-vision probabilities move by up to 2.2e-3 on the CPU
 SCORE_TOL = 5e-2        # and its logit differences by up to 8.8e-3 (TF32 on a GPU adds its own)
 MEMORY_TOL = 1e-4       # relative to the largest value of each stored feature
 PROJECTION_P99, PROJECTION_MAX = 1, 8
 # selection_latency's five questions and five more: each question whose top-5 is separated checks one ranking
-CHECK_QUESTIONS = ("where is the bed", "what color is the sofa", "is there a tv in the room",
-                   "where did i leave the dog", "how many chairs are at the table", "is the door open",
-                   "what is on the wall", "where is the lamp", "is there a window", "what color is the floor")
+CHECK_QUESTIONS = (*QUESTIONS, "is the door open", "what is on the wall", "where is the lamp", "is there a window",
+                   "what color is the floor")
 FAULT_ENV = "OMNIEQA_BENCH_GPU_FAULT"  # names a check whose device result is moved by FAULT_DELTA (tests)
 FAULT_DELTA = 10.0
 # The paper's Table S4: seconds per question on four H100s, batch 32 per GPU, everything recomputed per question.
@@ -210,14 +216,14 @@ def check_scores(device: str, work: Path) -> dict:
     reference = reference_model.score(reference_model.encode(views), CHECK_QUESTIONS)
     model = Blip2Relevance(folder, device=device, dtype=torch.float16)
     got = model.score(model.encode(views), CHECK_QUESTIONS)
-    probability = fault("scores", got.probability)
-    d_probability = float(np.abs(probability - reference.probability).max())
-    d_score = float(np.abs(got.score - reference.score).max())
-    ranked = np.sort(reference.probability, axis=1)[:, ::-1]
-    separated = [q for q in range(len(CHECK_QUESTIONS)) if ranked[q, 4] - ranked[q, 5] > 2 * PROBABILITY_TOL]
-    same = [q for q in separated
-            if set(np.argsort(-probability[q], kind="stable")[:5]) == set(np.argsort(-reference.probability[q],
-                                                                                   kind="stable")[:5])]
+    score = fault("scores", got.score)
+    d_probability = float(np.abs(got.probability - reference.probability).max())
+    d_score = float(np.abs(score - reference.score).max())
+    # the ranking by score is the ranking by probability (a sigmoid of it), in the units SCORE_TOL bounds
+    ranked = np.sort(reference.score, axis=1)[:, ::-1]
+    separated = [q for q in range(len(CHECK_QUESTIONS)) if ranked[q, 4] - ranked[q, 5] > 2 * SCORE_TOL]
+    same = [q for q in separated if set(np.argsort(-score[q], kind="stable")[:5]) ==
+            set(np.argsort(-reference.score[q], kind="stable")[:5])]
     return {"passed": d_probability <= PROBABILITY_TOL and d_score <= SCORE_TOL and bool(separated)
             and len(same) == len(separated),
             "difference": f"probability {d_probability:.2e}, score {d_score:.2e} at most ({model.dtype} vision, "
@@ -368,7 +374,7 @@ def selection_rows(ctx: Context) -> dict:
     from omnieqa.episode import load_episode
     from omnieqa.models import load_model
     from omnieqa.pipeline import MemoryPool, Pipeline
-    from selection_latency import QUESTIONS, real_size_flops, synthetic_episode
+    from selection_latency import real_size_flops, synthetic_episode
 
     frames, width = (6, 512) if ctx.smoke else (170, 2048)
     spec = f"blip2:{ctx.blip2()}"
@@ -402,10 +408,12 @@ def selection_rows(ctx: Context) -> dict:
     if not ctx.smoke:
         _, pair_gflop = real_size_flops()
         pair_bound = "; " + ctx.bound(n * pair_gflop * 1e9, "TF32")
-    s4 = f"paper Table S4 (4 H100)"
+    s4 = "paper Table S4 (4 H100)"
     return {
-        "selection: memory built (engine)": row(report.frames_per_second, "frames/s",
-                                                              note=f"{n} views, {report.frames} frames"),
+        "selection: memory built (engine)": row(
+            report.frames_per_second, "frames/s", f"{s4} redoes per question: decoding {PAPER_S4['decoding']} + "
+            f"cubemap {PAPER_S4['cubemap']} + preprocessing {PAPER_S4['preprocessing']} + embedding "
+            f"{PAPER_S4['embedding']} s", f"once per episode: {n} views, {report.frames} frames"),
         "selection: ITM scoring": row(scoring, "s", f"{s4} relevance estimation {PAPER_S4['relevance']} s"
                                       f"{pair_bound}", f"{n} views, {model.matmul_precision} matmuls"),
         "selection: DAGS": row(dags, "s", f"{s4} {PAPER_S4['dags']} s"),
@@ -453,6 +461,7 @@ def answer_rows(ctx: Context) -> dict:
     if ctx.device.startswith("cuda"):
         torch.cuda.empty_cache()
     answerer, load_s = timed(lambda: load_answerer(f"hf:{folder}", device=ctx.device), ctx.device)
+    shutil.rmtree(folder)  # 16 GB of the 7B's weights, loaded: the disk of a borrowed machine is not large
     m = measure(answerer, 5, 512, 128, runs=1 if ctx.smoke else 3)
     weights = sum(p.numel() * p.element_size() for p in answerer.model.parameters())
     parameters = sum(p.numel() for p in answerer.model.parameters())
@@ -671,6 +680,7 @@ def main(argv=None) -> int:
         return child(args.child, args.work, args.device, args.smoke)
 
     start = time.perf_counter()
+    os.environ["HF_HUB_OFFLINE"] = "1"  # the children load only what this script wrote; no hub is asked
     env = environment()
     cuda = env["cuda_available"]
     device = "cuda" if cuda else "cpu"

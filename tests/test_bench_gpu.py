@@ -23,7 +23,9 @@ pytestmark = pytest.mark.skipif(torch.cuda.is_available(), reason="with CUDA the
 
 def run_script(tmp_path: Path, **env) -> tuple[subprocess.CompletedProcess, dict]:
     out = tmp_path / "bench-gpu.json"
-    run = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), "--work", str(tmp_path / "work")],
+    # caps sized for a GPU machine; a loaded CPU runs the checks several times slower
+    run = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), "--work", str(tmp_path / "work"),
+                          "--cap-scale", "10"],
                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO / "src"), **env})
     return run, json.loads(out.read_text())
 
