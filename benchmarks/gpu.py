@@ -407,7 +407,8 @@ def selection_rows(ctx: Context) -> dict:
     pair_bound = ""
     if not ctx.smoke:
         _, pair_gflop = real_size_flops()
-        pair_bound = "; " + ctx.bound(n * pair_gflop * 1e9, "TF32")
+        pair_bound = ctx.bound(n * pair_gflop * 1e9, "TF32")
+        pair_bound = f"; {pair_bound}" if pair_bound else ""
     s4 = "paper Table S4 (4 H100)"
     return {
         "selection: memory built (engine)": row(
