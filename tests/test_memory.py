@@ -293,3 +293,29 @@ def test_trusted_records_spare_rereading_unchanged_frames(blip2, tmp_path, monke
     build_memory(load_episode(folder), blip2, tmp_path / "cache", ProjectionSettings(face_size=32),
                  show_progress=False)
     assert [p.name for p in reads] == ["2.png"]
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)], ids=["022", "077", "002"])
+def test_written_files_get_the_mode_the_umask_gives_a_new_file(tmp_path, umask, mode):
+    from omnieqa.hashing import atomic_write
+
+    before = os.umask(umask)
+    try:
+        atomic_write(tmp_path / "sub" / "file.bin", b"data")
+        (tmp_path / "plain").write_bytes(b"")  # what open() makes under the same umask
+    finally:
+        os.umask(before)
+    assert (tmp_path / "sub" / "file.bin").stat().st_mode & 0o777 == mode == (tmp_path / "plain").stat().st_mode & 0o777
+
+
+def test_a_write_syncs_the_file_then_its_folder_after_the_rename(tmp_path, monkeypatch):
+    from omnieqa.hashing import atomic_write
+
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+    monkeypatch.setattr(os, "fsync", lambda fd: events.append(("fsync", os.fstat(fd).st_ino)) or real_fsync(fd))
+    monkeypatch.setattr(os, "replace", lambda a, b: events.append(("replace",)) or real_replace(a, b))
+    target = tmp_path / "folder" / "file.bin"
+    atomic_write(target, b"data")
+    folder = target.parent.stat().st_ino
+    assert events == [("fsync", target.stat().st_ino), ("replace",), ("fsync", folder)]

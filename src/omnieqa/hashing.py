@@ -15,10 +15,13 @@ import hashlib
 import json
 import os
 import re
+import secrets
+import shutil
 import socket
-import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 RESOLUTION_NS = 2_000_000_000
 
@@ -51,33 +54,90 @@ def _writer() -> str:
 _ORPHAN = re.compile(r"^\..+\.w(\d+)@([0-9a-f]{8})\.[^.]*\.tmp$")
 
 
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write to a temporary name and rename into place: a killed writer leaves no torn file, only a temporary
-    one named after it, which `remove_orphans` takes away."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{_writer()}.", suffix=".tmp")
+def _claim(path: Path, make) -> Path:
+    """A new temporary name beside `path`, named after its writer (`remove_orphans` reads the name), made by
+    `make(name)` (which raises FileExistsError when the name is taken)."""
+    for _ in range(100):
+        tmp = path.parent / f".{path.name}.{_writer()}.{secrets.token_hex(4)}.tmp"
+        try:
+            make(tmp)
+            return tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary name beside {path}")
+
+
+def _create(tmp: Path) -> None:
+    # Mode 0o666 less the process's umask (the kernel applies it), the permissions any new file gets: mkstemp's
+    # 0600 would hide a cache shared by a cluster's users, or frames a web server serves.
+    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+
+
+def publish(tmp: Path, path: Path) -> None:
+    """Rename the finished temporary `tmp` onto `path` (same folder) durably: its bytes are synced first, and the
+    folder after the rename, so a crash leaves either the old file or the whole new one, never an empty name."""
+    _sync(tmp)
+    os.replace(tmp, path)
+    _sync(path.parent)
+
+
+def _sync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def replacing(path: Path) -> Iterator[Path]:
+    """A new temporary path beside `path` to write, for writers that need a path (an exporter): renamed onto
+    `path` by `publish` when the block ends, removed when it raises. A killed writer leaves only the temporary
+    file, named after it, which `remove_orphans` takes away."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _claim(path, _create)
+    try:
+        yield tmp
+        publish(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
 
 
+@contextmanager
+def scratch_folder(path: Path) -> Iterator[Path]:
+    """A new empty folder beside `path` for a writer's intermediate files, named as `replacing` names temporary
+    files (so `remove_orphans` takes away a killed writer's), removed with its contents when the block ends."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _claim(path, Path.mkdir)
+    try:
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write `data` to `path` through `replacing`: a killed writer leaves no torn file, only a temporary one
+    named after it, which `remove_orphans` takes away. The file gets the mode the umask gives a new file."""
+    with replacing(path) as tmp:
+        tmp.write_bytes(data)
+
+
 def remove_orphans(folder: Path) -> list[Path]:
-    """Remove the temporary files of `atomic_write` in `folder` whose writer was a process of this host that no
-    longer runs (killed mid-write); those of live writers and of other hosts are left, and so is one whose pid a
-    new process has taken (never a live writer's file). Returns what it removed."""
+    """Remove the temporary files and folders of `replacing`, `scratch_folder` and `atomic_write` in `folder`
+    whose writer was a process of this host that no longer runs (killed mid-write); those of live writers and of
+    other hosts are left, and so is one whose pid a new process has taken (never a live writer's file). Returns
+    what it removed."""
     host = _host()
     removed = []
     for tmp in folder.glob(".*.tmp") if folder.is_dir() else ():
         match = _ORPHAN.match(tmp.name)
         if match is None or match.group(2) != host or _alive(int(match.group(1))):
             continue
-        tmp.unlink(missing_ok=True)
+        if tmp.is_dir() and not tmp.is_symlink():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
         removed.append(tmp)
     return removed
 
