@@ -244,6 +244,47 @@ def test_label_cache_is_keyed_by_vocabulary_and_weights(tmp_path):
     assert len(calls) == 4
 
 
+# Children killed where lite writes: an ONNX export between writing its file and renaming it into place (a
+# stand-in head at 32 px, exported and checked by the real export_onnx), and a quantiser inside its scratch folder.
+_KILLED_EXPORT = """import os, sys, torch
+from pathlib import Path
+from omnieqa.models import lite_vision
+
+class Head(torch.nn.Module):
+    def forward(self, pixels):
+        pooled = pixels.mean(dim=(2, 3))
+        return pooled.softmax(dim=-1), pooled
+
+os.replace = lambda a, b: os._exit(9)
+lite_vision.export_onnx(Head(), Path(sys.argv[1]), 32)
+"""
+_KILLED_QUANTISER = """import os, sys
+from pathlib import Path
+from omnieqa import hashing
+
+with hashing.scratch_folder(Path(sys.argv[1])) as tmp:
+    (tmp / "prepared.onnx").write_bytes(b"x")
+    os._exit(9)
+"""
+
+
+def test_what_killed_lite_writers_left_is_swept_when_lite_uses_its_folder(tmp_path):
+    import subprocess
+    import sys
+
+    from omnieqa.hashing import replacing
+
+    folder = tmp_path / "lite"
+    for script, name in ((_KILLED_EXPORT, "export.onnx"), (_KILLED_QUANTISER, "int8.onnx")):
+        assert subprocess.run([sys.executable, "-c", script, str(folder / name)]).returncode == 9
+    left = sorted(p.name for p in folder.iterdir())
+    assert len(left) == 2 and all(n.startswith((".export.onnx.w", ".int8.onnx.w")) for n in left), left
+    with replacing(folder / "live.onnx") as live:  # a live writer's (this process's) temporary file
+        cached_text_embeddings(["bed"], "weights", lambda texts: torch.zeros(len(texts), 4), tmp_path)
+        assert sorted(p.name for p in folder.iterdir()) == sorted([live.name, *(p.name for p in
+                                                                             folder.glob("labels-*.npy"))])
+
+
 def test_fingerprint_follows_weight_bytes_vocabulary_and_calibration(lite, tmp_path, monkeypatch):
     # the fingerprint does not depend on the embeddings' values: skip recomputing them for each variant
     monkeypatch.setattr(lite_module, "cached_text_embeddings", lambda texts, *a: torch.zeros(len(texts), 384))

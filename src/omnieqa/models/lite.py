@@ -53,8 +53,8 @@ import torch
 from ..hashing import atomic_write
 from .base import Features, Scores, batches, l2_normalise, pick_device
 from .calibration import Calibration, calibration_for
-from .lite_vision import (HEAD, INPUT_SIZE, files_digest, load_vision, preprocess, quantisation_key, resolve_backend,
-                          weights_path)
+from .lite_vision import (HEAD, INPUT_SIZE, files_digest, lite_folder, load_vision, preprocess, quantisation_key,
+                          resolve_backend, weights_path)
 from .minilm import MiniLM
 
 TAU = 0.05
@@ -113,7 +113,7 @@ def cached_text_embeddings(texts: Sequence[str], model_digest: str, embed, cache
     """embed(texts), (T, D) float32, stored under cache_dir/lite keyed by the texts and the embedding model's
     weights, so a change of either recomputes it."""
     key = hashlib.blake2b(("\n".join(texts) + "\0" + model_digest).encode(), digest_size=16).hexdigest()
-    path = cache_dir / "lite" / f"labels-{key}.npy"
+    path = lite_folder(cache_dir) / f"labels-{key}.npy"
     if path.is_file():
         try:
             cached = np.load(path)

@@ -12,7 +12,9 @@ views of the packaged reference panoramas (`data/lite_reference/`, never evidenc
 kept in fp32 (quantising the 1000-way classifier alone quadrupled the error in the probabilities). It is named by
 everything it depends on (weights, size, head, recipe, calibration images, ONNX Runtime version) and checked
 against the fp32 export on those views before it is used (a wrong file is never used); `tests/test_lite.py` checks
-every path against eager torch on real views.
+every path against eager torch on real views. Both are written under writer-named temporary names
+(`hashing.replacing`, `hashing.scratch_folder`) and renamed into place; what a killed writer left is removed the
+next time lite uses the folder (`lite_folder`).
 """
 
 from __future__ import annotations
@@ -20,9 +22,7 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import importlib.util
-import os
 import platform
-import tempfile
 import warnings
 from importlib import resources
 from pathlib import Path
@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from ..errors import OmniEQAError
+from ..hashing import publish, remove_orphans, replacing, scratch_folder
 
 # 448 px, not the 224 px Lite0 was trained at: objects in a 90-degree face are small, and on the evidence set's fit
 # half 448 px ranks the evidence best of 320-512 px (docs/lite.md, "How the input size and the pooling were chosen");
@@ -128,27 +129,21 @@ def export_onnx(model: _Head, path: Path, size: int = INPUT_SIZE) -> Path:
     on random and flat inputs."""
     import onnxruntime as ort
 
-    path.parent.mkdir(parents=True, exist_ok=True)
     probe = torch.cat([torch.randn(2, 3, size, size, generator=torch.Generator().manual_seed(0)),
                        torch.zeros(1, 3, size, size)])
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".onnx.tmp")
-    os.close(fd)
-    try:
+    with replacing(path) as tmp:  # the exporter writes to a path: a writer-named one that remove_orphans knows
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the exporter's notes on constant folding; the check below decides
-            torch.onnx.export(model, (probe,), tmp, input_names=["pixels"], output_names=["probs", "pooled"],
+            torch.onnx.export(model, (probe,), str(tmp), input_names=["pixels"], output_names=["probs", "pooled"],
                               dynamic_axes={"pixels": {0: "n"}, "probs": {0: "n"}, "pooled": {0: "n"}},
                               opset_version=17, dynamo=False)
             expected = [t.numpy() for t in model(probe)]
-        session = ort.InferenceSession(tmp, providers=["CPUExecutionProvider"])
+        session = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
         got = session.run(None, {"pixels": probe.numpy()})
         for name, e, g in zip(("probs", "pooled"), expected, got):
             err = float(np.abs(e - g).max())
             if not err <= _EXPORT_ATOL * max(1.0, float(np.abs(e).max())):
                 raise ExportError(f"ONNX export of EfficientNet-Lite0 differs from torch by {err:.2e} in {name}")
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
     return path
 
 
@@ -217,9 +212,8 @@ def quantise_onnx(fp32: Path, path: Path, pixels: np.ndarray) -> Path:
             row = next(self.rows, None)
             return None if row is None else {"pixels": row}
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
-        prepared, out = Path(tmp) / "prepared.onnx", Path(tmp) / "int8.onnx"
+    with scratch_folder(path) as tmp:  # writer-named, so remove_orphans takes away a killed quantiser's
+        prepared, out = tmp / "prepared.onnx", tmp / "int8.onnx"
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the quantiser's notes; quant_pre_process is the step it advises
             q.quant_pre_process(str(fp32), str(prepared))
@@ -234,7 +228,7 @@ def quantise_onnx(fp32: Path, path: Path, pixels: np.ndarray) -> Path:
             raise ExportError(f"int8 EfficientNet-Lite0 differs from the fp32 export on the reference views: pooled "
                               f"cosine down to {cosine.min():.3f} (need {INT8_MIN_COSINE}), top-1 class agrees for "
                               f"{top1:.2f} (need {INT8_MIN_TOP1}); load lite with backend='onnx' (fp32) instead")
-        os.replace(out, path)
+        publish(out, path)
     return path
 
 
@@ -276,19 +270,28 @@ def calibration_pixels(size: int) -> np.ndarray:
                       size)
 
 
+def lite_folder(cache_dir: Path) -> Path:
+    """cache_dir/lite, where lite keeps its exports and label embeddings, rid of what writers of it killed on this
+    host left (`hashing.remove_orphans`: an export's or a quantiser's temporary files)."""
+    folder = Path(cache_dir) / "lite"
+    remove_orphans(folder)
+    return folder
+
+
 def load_vision(device: torch.device, weights_digest: str, cache_dir: Path, backend: str = "auto",
                 size: int = INPUT_SIZE):
     """The image model for `backend` (see `resolve_backend`), for (N, 3, size, size) inputs."""
     kind = resolve_backend(device, backend)
     if kind == "torch":
         return torch_model(device)
-    fp32 = cache_dir / "lite" / f"efficientnet-lite0-{weights_digest}-{size}px-{HEAD}.onnx"
+    folder = lite_folder(cache_dir)
+    fp32 = folder / f"efficientnet-lite0-{weights_digest}-{size}px-{HEAD}.onnx"
     if not fp32.is_file():
         export_onnx(torch_model("cpu"), fp32, size)
     if kind == "onnx":
         return OnnxModel(fp32)
     key = hashlib.blake2b(quantisation_key().encode(), digest_size=8).hexdigest()
-    path = cache_dir / "lite" / f"efficientnet-lite0-{weights_digest}-{size}px-{HEAD}-int8-{key}.onnx"
+    path = folder / f"efficientnet-lite0-{weights_digest}-{size}px-{HEAD}-int8-{key}.onnx"
     if not path.is_file():
         quantise_onnx(fp32, path, calibration_pixels(size))
     return OnnxModel(path)
