@@ -295,6 +295,37 @@ def test_trusted_records_spare_rereading_unchanged_frames(blip2, tmp_path, monke
     assert [p.name for p in reads] == ["2.png"]
 
 
+_SELECT = ["select", "Where is the bed?", "--face-size", "32", "--json", "--scores", "-q"]
+
+
+def test_a_frame_file_with_a_corrupt_header_is_re_encoded(tiny_blip2, episode_dir, tmp_path):
+    """Its first 16 bytes flipped (the header length and the start of the header): `select` re-encodes that
+    frame alone and answers what a build that never saw the corruption answers."""
+    from typer.testing import CliRunner
+
+    from omnieqa.cli import app
+
+    def select(cache):
+        args = [_SELECT[0], str(episode_dir), *_SELECT[1:], "--model", f"blip2:{tiny_blip2}", "--cache", str(cache)]
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == 0, result.output
+        return {k: v for k, v in json.loads(result.stdout).items() if k != "seconds"}
+
+    clean = select(tmp_path / "clean")
+    select(tmp_path / "cache")
+    files = sorted((tmp_path / "cache").glob("*/frames/*.safetensors"))
+    victim = files[2]
+    data = bytearray(victim.read_bytes())
+    data[:16] = bytes(b ^ 0xFF for b in data[:16])
+    victim.write_bytes(bytes(data))
+    others = {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in files if p != victim}
+    assert select(tmp_path / "cache") == clean
+    assert {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in others} == others, "the other frames are kept"
+    store = FrameStore(victim.parent.parent)
+    frame_hash = victim.stem
+    assert store.looks_complete(frame_hash, victim.parent.parent.name), "the corrupt frame was written again"
+
+
 @pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)], ids=["022", "077", "002"])
 def test_written_files_get_the_mode_the_umask_gives_a_new_file(tmp_path, umask, mode):
     from omnieqa.hashing import atomic_write

@@ -34,8 +34,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load as load_safetensors
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import save as save_safetensors
 
 from .checks import check_at_least, check_choice, check_face_size
@@ -127,37 +126,30 @@ class FrameStore:
 
     def read(self, frame_hash: str, settings_key: str, keys: Sequence[str]) -> Features | None:
         """The frame's features, or None when the file is missing, unreadable, foreign or fails its checksum."""
-        path = self.path(frame_hash)
         try:
-            data = path.read_bytes()
-            tensors = load_safetensors(data)
-            metadata = _safetensors_metadata(data)
-        except (FileNotFoundError, SafetensorError, ValueError, OSError, RuntimeError):
+            with safe_open(self.path(frame_hash), framework="pt") as f:
+                metadata = f.metadata() or {}
+                if not _belongs(metadata, settings_key, frame_hash) or set(f.keys()) != set(keys):
+                    return None
+                tensors = {k: f.get_tensor(k) for k in f.keys()}
+        except (OSError, SafetensorError):
             return None
-        if (metadata.get("format") != FORMAT or metadata.get("settings_key") != settings_key
-                or metadata.get("frame_hash") != frame_hash or set(tensors) != set(keys)
-                or metadata.get("checksum") != _tensor_checksum(tensors)):
-            return None
-        return tensors
+        return tensors if metadata.get("checksum") == _tensor_checksum(tensors) else None
 
     def looks_complete(self, frame_hash: str, settings_key: str) -> bool:
-        """Cheap check at build time (header only): the file exists, parses and belongs to this key."""
-        path = self.path(frame_hash)
+        """Cheap check at build time (the header only): the file exists, belongs to this key, and its header
+        parses and covers the file exactly (both checked by safetensors' own reader)."""
         try:
-            with path.open("rb") as f:
-                n = int.from_bytes(f.read(8), "little")
-                header = json.loads(f.read(n))
-            end = max(v["data_offsets"][1] for k, v in header.items() if k != "__metadata__")
-            meta = header.get("__metadata__", {})
-            return (path.stat().st_size == 8 + n + end and meta.get("settings_key") == settings_key
-                    and meta.get("frame_hash") == frame_hash)
-        except (OSError, ValueError, KeyError, TypeError):
+            with safe_open(self.path(frame_hash), framework="pt") as f:
+                return _belongs(f.metadata() or {}, settings_key, frame_hash)
+        except (OSError, SafetensorError):
             return False
 
 
-def _safetensors_metadata(data: bytes) -> dict:
-    n = int.from_bytes(data[:8], "little")
-    return json.loads(data[8:8 + n]).get("__metadata__", {})
+def _belongs(metadata: dict, settings_key: str, frame_hash: str) -> bool:
+    """Whether a frame file's metadata names this format, settings key and frame."""
+    return (metadata.get("format") == FORMAT and metadata.get("settings_key") == settings_key
+            and metadata.get("frame_hash") == frame_hash)
 
 
 @dataclass
