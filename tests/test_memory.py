@@ -123,6 +123,7 @@ def test_killed_build_resumes_and_equals_uninterrupted(blip2, episode_dir, tmp_p
     frames_dir = next((tmp_path / "cache").glob("*/frames"))
     assert len(list(frames_dir.glob("*.safetensors"))) == 2
     assert not list(frames_dir.glob(".*tmp")), "no partial files are left"
+    assert sorted(p.name for p in frames_dir.parent.iterdir()) == ["frames"], "no settings or manifest yet"
     resumed_model = CountingModel(blip2)
     resumed = build_memory(episode, resumed_model, tmp_path / "cache", SMALL, show_progress=False)
     assert resumed_model.encoded == 18
@@ -293,6 +294,16 @@ def test_trusted_records_spare_rereading_unchanged_frames(blip2, tmp_path, monke
     build_memory(load_episode(folder), blip2, tmp_path / "cache", ProjectionSettings(face_size=32),
                  show_progress=False)
     assert [p.name for p in reads] == ["2.png"]
+
+
+def test_a_build_that_fails_before_a_frame_is_done_leaves_no_memory_and_no_output_folder(blip2, episode_dir,
+                                                                                        tmp_path):
+    from omnieqa.ingest import ingest
+
+    with pytest.raises(KeyboardInterrupt):
+        ingest(load_episode(episode_dir), tmp_path / "out", 48, model=CountingModel(blip2, fail_after=0),
+               cache_dir=tmp_path / "cache", show_progress=False)
+    assert not (tmp_path / "out").exists() and not (tmp_path / "cache").exists()
 
 
 _SELECT = ["select", "Where is the bed?", "--face-size", "32", "--json", "--scores", "-q"]

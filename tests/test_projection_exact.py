@@ -240,6 +240,36 @@ def test_perspective_views_equal_faces(labelled_panorama, interpolation):
         assert np.array_equal(view, faces[face]), face
 
 
+@pytest.mark.parametrize("interpolation", ["nearest", "bilinear", "bicubic"])
+def test_views_stacked_past_opencvs_row_limit_equal_smaller_stacks(interpolation):
+    """cv2.remap refuses an output of 32767 rows or more; 4100 views of 8 px (one stacked map of 32800 rows, the
+    block boundary inside view 4095) are rendered in blocks and equal the same views rendered 1000 at a time."""
+    from omnieqa.projection import equirect_to_views
+
+    image = np.random.default_rng(0).integers(0, 256, (16, 32, 3), dtype=np.uint8)
+    angles = [(float(i % 360 - 180), float(i * 7 % 170 - 85), 60.0 + i % 60) for i in range(4100)]
+    whole = equirect_to_views(image, angles, 8, interpolation)
+    parts = [v for start in range(0, len(angles), 1000)
+             for v in equirect_to_views(image, angles[start:start + 1000], 8, interpolation)]
+    assert len(whole) == len(parts) == 4100
+    assert all(np.array_equal(a, b) for a, b in zip(whole, parts))
+
+
+def test_ring_126_views_of_a_frame_are_its_perspective_views():
+    """ring:126 (128 views) at 256 px stacks 32768 rows, one past what one remap takes."""
+    import cv2
+
+    from omnieqa.layouts import parse_layout
+    from omnieqa.views import project_views
+
+    image = cv2.resize(read_image(sample_photo()), (512, 256), interpolation=cv2.INTER_AREA)
+    layout = parse_layout("ring:126")
+    views = project_views(image, layout.names, 256)
+    assert len(views) == 128
+    for k in (0, 63, 126, 127):  # the last one straddles the blocks
+        assert np.array_equal(views[k], equirect_to_perspective(image, *layout.views[k].angles, 256)), k
+
+
 def test_maps_are_cached_and_read_only():
     first = cubemap_map(512, 1024, 256, "bilinear")
     assert cubemap_map(512, 1024, 256, "bilinear") is first

@@ -87,8 +87,7 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
     if no_rotation:
         episode = drop_rotation_frames(episode).episode
     face_size = face_size or auto_face_size(episode)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(out)  # created by its first file: a failed ingest leaves no empty folder
     start = time.perf_counter()
     memory = None
     settings = ProjectionSettings(candidates, face_size, interpolation)

@@ -370,8 +370,9 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     Frames are decoded, projected and encoded `batch_frames` at a time and written as they are done, so peak RAM
     does not grow with the episode and a killed build resumes where it stopped. With `must_exist`, nothing is
     encoded: a memory missing any frame raises MemoryNotFoundError naming the memories that do exist. With
-    `encode=False` the memory is opened and its manifest written but nothing encoded: an engine
-    (`omnieqa.engines`) encodes its `missing()` frames elsewhere.
+    `encode=False` the memory is opened but nothing is encoded or written: an engine (`omnieqa.engines`) encodes
+    its `missing()` frames elsewhere, and a build after it writes the settings and the manifest. Those two are
+    written only once every frame is there, so a failed build leaves no memory but the frames it finished.
     """
     check_choice(keep, KEEPS, "keep")
     settings = settings.resolved(episode)
@@ -396,10 +397,6 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
         raise MemoryNotFoundError(f"no complete memory of {episode.root} for {wanted} in {root.parent}{have}. "
                                   f"Run `omnieqa ingest {episode.root} --model {model.spec}` with these settings, "
                                   "or allow building")
-    atomic_write(root / "settings.json", json.dumps(
-        {"format": FORMAT, "model": model.spec, "fingerprint": description_key(_model_description(model)),
-         "description": model.describe(), "projection": asdict(settings),
-         "keep": keep, "stored_keys": list(_stored_keys(model, keep))}, indent=2).encode())
     if encode and todo:
         store.remove_orphans()  # a build killed mid-write, now resumed
     unique = list({h: f for f, h in todo}.items())  # identical frames are encoded once
@@ -410,9 +407,14 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
         for frame, features in zip(chunk, _encode_frames(model, episode, chunk, settings, _stored_keys(model, keep))):
             store.write(hash_of[id(frame)], features, key)
     views = candidate_views(episode, settings.candidates)
-    manifest = {"format": FORMAT, "settings_key": key, "episode": episode.name, "root": str(episode.root),
-                "frames": [{**record, "index": f.index, "path": str(f.path), "resolved": r}
-                           for f, r, record in zip(episode.frames, resolved, records)],
-                "views": [v.id for v in views]}
-    atomic_write(manifest_path, json.dumps(manifest, indent=1).encode())
+    if encode:  # only once every frame is encoded: a failed build leaves its finished frames, nothing else
+        atomic_write(root / "settings.json", json.dumps(
+            {"format": FORMAT, "model": model.spec, "fingerprint": description_key(_model_description(model)),
+             "description": model.describe(), "projection": asdict(settings),
+             "keep": keep, "stored_keys": list(_stored_keys(model, keep))}, indent=2).encode())
+        manifest = {"format": FORMAT, "settings_key": key, "episode": episode.name, "root": str(episode.root),
+                    "frames": [{**record, "index": f.index, "path": str(f.path), "resolved": r}
+                               for f, r, record in zip(episode.frames, resolved, records)],
+                    "views": [v.id for v in views]}
+        atomic_write(manifest_path, json.dumps(manifest, indent=1).encode())
     return EpisodeMemory(episode, model, settings, keep, key, root, views, hashes)

@@ -21,6 +21,9 @@ from ..errors import ParameterError
 from .geometry import FACE_ANGLES, FACES, camera_rotation, direction_to_equirect, equirect_directions, view_directions
 
 INTERPOLATIONS = {"nearest": cv2.INTER_NEAREST, "bilinear": cv2.INTER_LINEAR, "bicubic": cv2.INTER_CUBIC}
+# cv2.remap refuses an output of SHRT_MAX (32767) rows or more: all the views of a frame are one stacked map (128
+# views of 256 px, or six faces of 5462 px, pass it), rendered in blocks of rows below the limit.
+MAX_REMAP_ROWS = 32766
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,12 +42,26 @@ class SamplingMap:
         return self.x.shape
 
     def remap(self, image: np.ndarray) -> np.ndarray:
-        """Sample a uint8 (src_h, src_w, C) image: one `cv2.remap` over all channels."""
+        """Sample a uint8 (src_h, src_w, C) image into (out_h, out_w, C): one `cv2.remap` over all channels per
+        block of at most `MAX_REMAP_ROWS` output rows (each output pixel depends on its map entry alone, so the
+        blocks give what one call would)."""
         if image.shape[:2] != self.src_shape:
             raise ValueError(f"image is {image.shape[1]}x{image.shape[0]} but this map samples a "
                              f"{self.src_shape[1]}x{self.src_shape[0]} source")
+        rows = self.shape[0]
+        if rows <= MAX_REMAP_ROWS:
+            return self._remap_rows(image, 0, rows)
+        out = np.empty((rows, self.shape[1], *image.shape[2:]), dtype=image.dtype)
+        for start in range(0, rows, MAX_REMAP_ROWS):
+            stop = min(rows, start + MAX_REMAP_ROWS)
+            out[start:stop] = self._remap_rows(image, start, stop)
+        return out
+
+    def _remap_rows(self, image: np.ndarray, start: int, stop: int) -> np.ndarray:
+        m1, m2 = self.fixed
         border = cv2.BORDER_WRAP if self.wrap_columns else cv2.BORDER_REPLICATE
-        out = cv2.remap(image, self.fixed[0], self.fixed[1], INTERPOLATIONS[self.interpolation], borderMode=border)
+        out = cv2.remap(image, m1[start:stop], None if m2 is None else m2[start:stop],
+                        INTERPOLATIONS[self.interpolation], borderMode=border)
         return out[..., None] if image.ndim == 3 and out.ndim == 2 else out  # OpenCV drops a single channel
 
 
