@@ -73,3 +73,24 @@ def tiny_qwen(request, tmp_path_factory) -> Path:
     from omnieqa.testing import make_tiny_qwen_vl
 
     return make_tiny_qwen_vl(tmp_path_factory.mktemp(f"tiny_qwen{request.param}"), request.param)
+
+
+@pytest.fixture(scope="session")
+def seed_lite():
+    """seed(cache, labels=True): put lite's ONNX exports (and, with labels, its class-name embeddings) into
+    `cache`/lite as hard links to the session cache's, which are made once, so a CLI test that gives --cache (which
+    holds everything lite writes) does not export them again: minutes on a loaded 2-core machine."""
+    from omnieqa.models import load_model
+
+    load_model("lite", device="cpu").vision  # the session cache's exports and label embeddings
+    made = Path(os.environ["OMNIEQA_CACHE"]) / "lite"
+
+    def seed(cache: Path, labels: bool = True) -> Path:
+        folder = Path(cache) / "lite"
+        folder.mkdir(parents=True, exist_ok=True)
+        for path in made.iterdir():
+            if path.suffix == ".onnx" or (labels and path.suffix == ".npy"):
+                os.link(path, folder / path.name)
+        return Path(cache)
+
+    return seed

@@ -441,10 +441,10 @@ def test_content_words_and_classes():
     assert len(classes) == 1000 and classes[0] == "tench" and classes[-1] == "toilet tissue"
 
 
-def test_ingest_builds_memory_then_reuses_it(sample_episode_dir, tmp_path):
+def test_ingest_builds_memory_then_reuses_it(sample_episode_dir, tmp_path, seed_lite):
     runner = CliRunner()
     args = ["ingest", str(sample_episode_dir), "--out", str(tmp_path / "out"), "--model", "lite",
-            "--cache", str(tmp_path / "cache"), "--face-size", "128", "-q"]
+            "--cache", str(seed_lite(tmp_path / "cache")), "--face-size", "128", "-q"]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
     summary = json.loads((tmp_path / "out" / "ingest.json").read_text())
@@ -464,9 +464,10 @@ def test_ingest_bad_spec_exits_2(sample_episode_dir, tmp_path):
 EVIDENCE = {**VISIBLE, "Where can I sleep?": VISIBLE["Where is the bed?"]}
 
 
-def test_select_with_no_flags_finds_the_evidence_and_reuses_features(sample_episode_dir, tmp_path, monkeypatch):
+def test_select_with_no_flags_finds_the_evidence_and_reuses_features(sample_episode_dir, tmp_path, monkeypatch,
+                                                                    seed_lite):
     runner = CliRunner()
-    cache = str(tmp_path / "cache")
+    cache = str(seed_lite(tmp_path / "cache"))
     for question, evidence in EVIDENCE.items():
         result = runner.invoke(app, ["select", str(sample_episode_dir), question, "--model", "lite", "--json",
                                      "--cache", cache])
@@ -497,3 +498,27 @@ def test_question_labels_are_kept_per_question(lite, monkeypatch):
     assert torch.equal(again[0], first[1]) and torch.equal(again[2], first[0])
     lite._question_labels.clear()
     assert torch.allclose(lite.question_labels(["Where is the stove?"])[0], again[1])
+
+
+def test_cache_holds_everything_select_writes_when_home_is_unwritable(sample_episode_dir, tiny_blip2, tmp_path,
+                                                                      seed_lite):
+    """HOME unwritable and $OMNIEQA_CACHE unset: `select --cache DIR` writes lite's label embeddings (its exports
+    are seeded there, made once per test session) and BLIP-2's checkpoint hash records under DIR, and nothing in
+    the folder it runs in."""
+    import subprocess
+    import sys
+
+    episode, work, cache = tmp_path / "ep", tmp_path / "work", seed_lite(tmp_path / "cache", labels=False)
+    episode.mkdir()
+    work.mkdir()
+    shutil.copy(sample_episode_dir / "01_bedroom.jpg", episode)
+    env = {k: v for k, v in os.environ.items() if k not in ("OMNIEQA_CACHE", "XDG_CACHE_HOME")}
+    env["HOME"] = "/dev/null/home"  # every folder below it fails with NotADirectoryError
+    for model in ("lite", f"blip2:{tiny_blip2}"):
+        done = subprocess.run([sys.executable, "-m", "omnieqa.cli", "select", str(episode), "Where is the bed?",
+                               "--model", model, "--face-size", "32", "--cache", str(cache), "--json", "-q"],
+                              cwd=work, env=env, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        assert json.loads(done.stdout)["selected"]
+    assert list((cache / "lite").glob("labels-*.npy")) and (cache / "file-hashes.json").is_file()
+    assert len([p for p in cache.glob("*/settings.json")]) == 2 and list(work.iterdir()) == []

@@ -250,9 +250,9 @@ def test_pipeline_refines_with_stored_views(lite_pipeline, sample_episode_dir, m
     assert fresh.refined.probability.tolist() == refined.probability.tolist()
 
 
-def test_select_json_carries_angles_and_origins(sample_episode_dir, tmp_path):
+def test_select_json_carries_angles_and_origins(sample_episode_dir, tmp_path, seed_lite):
     args = ["select", str(sample_episode_dir), "Where is the bed?", "--model", "lite", "--face-size", "64",
-            "--cache", str(tmp_path), "--json", "-q"]
+            "--cache", str(seed_lite(tmp_path)), "--json", "-q"]
     ring = CliRunner().invoke(app, [*args, "--candidates", "ring:8", "--scores"])
     assert ring.exit_code == 0, ring.output
     data = json.loads(ring.stdout)

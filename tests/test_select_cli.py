@@ -143,14 +143,14 @@ def test_multi_frame_needs_no_model(sample_episode_dir, tmp_path):
     assert data["selected"][0]["score"] is None
 
 
-def test_perspective_episode_selects_whole_frames(tmp_path):
+def test_perspective_episode_selects_whole_frames(tmp_path, seed_lite):
     from omnieqa.images import read_image, write_image
     from conftest import SAMPLE_EPISODE
 
     for i, src in enumerate(sorted(SAMPLE_EPISODE.glob("*.jpg"))):  # 4:3 crops: perspective frames
         write_image(tmp_path / "ep" / f"{i}.png", read_image(src)[100:400, 300:700])
     result = runner.invoke(app, ["select", str(tmp_path / "ep"), "Where is the bed?", "--model", "lite", "-k", "2",
-                                 "--gamma", "0.0", "--json", "--cache", str(tmp_path / "cache")])
+                                 "--gamma", "0.0", "--json", "--cache", str(seed_lite(tmp_path / "cache"))])
     assert result.exit_code == 0, result.output
     data = json.loads(result.stdout)
     assert all(row["face"] is None and re.fullmatch(r"\d{6}", row["view"]) for row in data["selected"])

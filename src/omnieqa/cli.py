@@ -63,12 +63,16 @@ def _quiet_libraries() -> None:
 
 def user_errors(command):
     """Print a user's error (an OmniEQAError) on one line and exit with code 2 instead of a traceback; anything
-    else is a bug and keeps its traceback."""
+    else is a bug and keeps its traceback. A command's --cache folder (its `cache` argument) holds everything it
+    writes (`hashing.cache_scope`)."""
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
+        from .hashing import cache_scope
+
         try:
-            return command(*args, **kwargs)
+            with cache_scope(kwargs.get("cache")):
+                return command(*args, **kwargs)
         except OmniEQAError as exc:
             err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
             raise typer.Exit(code=2) from None
@@ -112,8 +116,8 @@ def ingest(
     save_faces: bool = typer.Option(False, "--save-faces", help="Also write every candidate view as a PNG."),
     model: Optional[str] = typer.Option(None, "--model", "-m", help="Relevance model spec (blip2:<id or folder>"
                                         "[+<adapter>], clip:..., siglip:..., lite): build the episode's memory."),
-    cache: Optional[Path] = typer.Option(None, "--cache", help="Memory cache folder [default: $OMNIEQA_CACHE or "
-                                         "~/.cache/omnieqa]."),
+    cache: Optional[Path] = typer.Option(None, "--cache", help="Cache folder: memories and all else omnieqa keeps "
+                                         "[default: $OMNIEQA_CACHE or ~/.cache/omnieqa]."),
     keep: str = typer.Option("all", help="all, or embeddings: a disk budget that recomputes vision states on "
                                          "demand."),
     device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when available]."),
@@ -219,7 +223,8 @@ _OUT = typer.Option(None, "--out", "-o", help="Write selection.json, the views a
 _JSON = typer.Option(False, "--json", help="Print exactly one JSON object to stdout.")
 _SCORES = typer.Option(False, "--scores", help="With --json: include every candidate's scores.")
 _NO_INGEST = typer.Option(False, "--no-ingest", help="Use only an existing memory; fail if there is none.")
-_CACHE = typer.Option(None, "--cache", help="Memory cache folder [default: $OMNIEQA_CACHE or ~/.cache/omnieqa].")
+_CACHE = typer.Option(None, "--cache", help="Cache folder: memories and all else omnieqa keeps [default: "
+                                          "$OMNIEQA_CACHE or ~/.cache/omnieqa].")
 _DEVICE = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when available].")
 _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 
