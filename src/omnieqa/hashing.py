@@ -94,8 +94,9 @@ def _create(tmp: Path) -> None:
 
 
 def publish(tmp: Path, path: Path) -> None:
-    """Rename the finished temporary `tmp` onto `path` (same folder) durably: its bytes are synced first, and the
-    folder after the rename, so a crash leaves either the old file or the whole new one, never an empty name."""
+    """Rename the finished temporary `tmp` onto `path` (on the same file system) durably: its bytes are synced
+    first, and `path`'s folder after the rename, so a crash leaves either the old file or the whole new one, never
+    an empty name."""
     _sync(tmp)
     os.replace(tmp, path)
     _sync(path.parent)
