@@ -41,7 +41,7 @@ from omnieqa.service import store
 episodes, episode = Path(sys.argv[1]), sys.argv[2]
 store.Upload.stage(episodes, sys.stdin.buffer.read())
 os.replace = lambda a, b: os._exit(9)
-store.write_durably(episodes / episode / "000099.json", b"{}")
+store.atomic_write(episodes / episode / "000099.json", b"{}")
 """
 
 

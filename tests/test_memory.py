@@ -123,6 +123,7 @@ def test_killed_build_resumes_and_equals_uninterrupted(blip2, episode_dir, tmp_p
     frames_dir = next((tmp_path / "cache").glob("*/frames"))
     assert len(list(frames_dir.glob("*.safetensors"))) == 2
     assert not list(frames_dir.glob(".*tmp")), "no partial files are left"
+    assert sorted(p.name for p in frames_dir.parent.iterdir()) == ["frames"], "no settings or manifest yet"
     resumed_model = CountingModel(blip2)
     resumed = build_memory(episode, resumed_model, tmp_path / "cache", SMALL, show_progress=False)
     assert resumed_model.encoded == 18
@@ -293,3 +294,70 @@ def test_trusted_records_spare_rereading_unchanged_frames(blip2, tmp_path, monke
     build_memory(load_episode(folder), blip2, tmp_path / "cache", ProjectionSettings(face_size=32),
                  show_progress=False)
     assert [p.name for p in reads] == ["2.png"]
+
+
+def test_a_build_that_fails_before_a_frame_is_done_leaves_no_memory_and_no_output_folder(blip2, episode_dir,
+                                                                                        tmp_path):
+    from omnieqa.ingest import ingest
+
+    with pytest.raises(KeyboardInterrupt):
+        ingest(load_episode(episode_dir), tmp_path / "out", 48, model=CountingModel(blip2, fail_after=0),
+               cache_dir=tmp_path / "cache", show_progress=False)
+    assert not (tmp_path / "out").exists() and not (tmp_path / "cache").exists()
+
+
+_SELECT = ["select", "Where is the bed?", "--face-size", "32", "--json", "--scores", "-q"]
+
+
+def test_a_frame_file_with_a_corrupt_header_is_re_encoded(tiny_blip2, episode_dir, tmp_path):
+    """Its first 16 bytes flipped (the header length and the start of the header): `select` re-encodes that
+    frame alone and answers what a build that never saw the corruption answers."""
+    from typer.testing import CliRunner
+
+    from omnieqa.cli import app
+
+    def select(cache):
+        args = [_SELECT[0], str(episode_dir), *_SELECT[1:], "--model", f"blip2:{tiny_blip2}", "--cache", str(cache)]
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == 0, result.output
+        return {k: v for k, v in json.loads(result.stdout).items() if k != "seconds"}
+
+    clean = select(tmp_path / "clean")
+    select(tmp_path / "cache")
+    files = sorted((tmp_path / "cache").glob("*/frames/*.safetensors"))
+    victim = files[2]
+    data = bytearray(victim.read_bytes())
+    data[:16] = bytes(b ^ 0xFF for b in data[:16])
+    victim.write_bytes(bytes(data))
+    others = {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in files if p != victim}
+    assert select(tmp_path / "cache") == clean
+    assert {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in others} == others, "the other frames are kept"
+    store = FrameStore(victim.parent.parent)
+    frame_hash = victim.stem
+    assert store.looks_complete(frame_hash, victim.parent.parent.name), "the corrupt frame was written again"
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)], ids=["022", "077", "002"])
+def test_written_files_get_the_mode_the_umask_gives_a_new_file(tmp_path, umask, mode):
+    from omnieqa.hashing import atomic_write
+
+    before = os.umask(umask)
+    try:
+        atomic_write(tmp_path / "sub" / "file.bin", b"data")
+        (tmp_path / "plain").write_bytes(b"")  # what open() makes under the same umask
+    finally:
+        os.umask(before)
+    assert (tmp_path / "sub" / "file.bin").stat().st_mode & 0o777 == mode == (tmp_path / "plain").stat().st_mode & 0o777
+
+
+def test_a_write_syncs_the_file_then_its_folder_after_the_rename(tmp_path, monkeypatch):
+    from omnieqa.hashing import atomic_write
+
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+    monkeypatch.setattr(os, "fsync", lambda fd: events.append(("fsync", os.fstat(fd).st_ino)) or real_fsync(fd))
+    monkeypatch.setattr(os, "replace", lambda a, b: events.append(("replace",)) or real_replace(a, b))
+    target = tmp_path / "folder" / "file.bin"
+    atomic_write(target, b"data")
+    folder = target.parent.stat().st_ino
+    assert events == [("fsync", target.stat().st_ino), ("replace",), ("fsync", folder)]

@@ -34,8 +34,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load as load_safetensors
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import save as save_safetensors
 
 from .checks import check_at_least, check_choice, check_face_size
@@ -127,37 +126,30 @@ class FrameStore:
 
     def read(self, frame_hash: str, settings_key: str, keys: Sequence[str]) -> Features | None:
         """The frame's features, or None when the file is missing, unreadable, foreign or fails its checksum."""
-        path = self.path(frame_hash)
         try:
-            data = path.read_bytes()
-            tensors = load_safetensors(data)
-            metadata = _safetensors_metadata(data)
-        except (FileNotFoundError, SafetensorError, ValueError, OSError, RuntimeError):
+            with safe_open(self.path(frame_hash), framework="pt") as f:
+                metadata = f.metadata() or {}
+                if not _belongs(metadata, settings_key, frame_hash) or set(f.keys()) != set(keys):
+                    return None
+                tensors = {k: f.get_tensor(k) for k in f.keys()}
+        except (OSError, SafetensorError):
             return None
-        if (metadata.get("format") != FORMAT or metadata.get("settings_key") != settings_key
-                or metadata.get("frame_hash") != frame_hash or set(tensors) != set(keys)
-                or metadata.get("checksum") != _tensor_checksum(tensors)):
-            return None
-        return tensors
+        return tensors if metadata.get("checksum") == _tensor_checksum(tensors) else None
 
     def looks_complete(self, frame_hash: str, settings_key: str) -> bool:
-        """Cheap check at build time (header only): the file exists, parses and belongs to this key."""
-        path = self.path(frame_hash)
+        """Cheap check at build time (the header only): the file exists, belongs to this key, and its header
+        parses and covers the file exactly (both checked by safetensors' own reader)."""
         try:
-            with path.open("rb") as f:
-                n = int.from_bytes(f.read(8), "little")
-                header = json.loads(f.read(n))
-            end = max(v["data_offsets"][1] for k, v in header.items() if k != "__metadata__")
-            meta = header.get("__metadata__", {})
-            return (path.stat().st_size == 8 + n + end and meta.get("settings_key") == settings_key
-                    and meta.get("frame_hash") == frame_hash)
-        except (OSError, ValueError, KeyError, TypeError):
+            with safe_open(self.path(frame_hash), framework="pt") as f:
+                return _belongs(f.metadata() or {}, settings_key, frame_hash)
+        except (OSError, SafetensorError):
             return False
 
 
-def _safetensors_metadata(data: bytes) -> dict:
-    n = int.from_bytes(data[:8], "little")
-    return json.loads(data[8:8 + n]).get("__metadata__", {})
+def _belongs(metadata: dict, settings_key: str, frame_hash: str) -> bool:
+    """Whether a frame file's metadata names this format, settings key and frame."""
+    return (metadata.get("format") == FORMAT and metadata.get("settings_key") == settings_key
+            and metadata.get("frame_hash") == frame_hash)
 
 
 @dataclass
@@ -378,8 +370,9 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     Frames are decoded, projected and encoded `batch_frames` at a time and written as they are done, so peak RAM
     does not grow with the episode and a killed build resumes where it stopped. With `must_exist`, nothing is
     encoded: a memory missing any frame raises MemoryNotFoundError naming the memories that do exist. With
-    `encode=False` the memory is opened and its manifest written but nothing encoded: an engine
-    (`omnieqa.engines`) encodes its `missing()` frames elsewhere.
+    `encode=False` the memory is opened but nothing is encoded or written: an engine (`omnieqa.engines`) encodes
+    its `missing()` frames elsewhere, and a build after it writes the settings and the manifest. Those two are
+    written only once every frame is there, so a failed build leaves no memory but the frames it finished.
     """
     check_choice(keep, KEEPS, "keep")
     settings = settings.resolved(episode)
@@ -404,10 +397,6 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
         raise MemoryNotFoundError(f"no complete memory of {episode.root} for {wanted} in {root.parent}{have}. "
                                   f"Run `omnieqa ingest {episode.root} --model {model.spec}` with these settings, "
                                   "or allow building")
-    atomic_write(root / "settings.json", json.dumps(
-        {"format": FORMAT, "model": model.spec, "fingerprint": description_key(_model_description(model)),
-         "description": model.describe(), "projection": asdict(settings),
-         "keep": keep, "stored_keys": list(_stored_keys(model, keep))}, indent=2).encode())
     if encode and todo:
         store.remove_orphans()  # a build killed mid-write, now resumed
     unique = list({h: f for f, h in todo}.items())  # identical frames are encoded once
@@ -418,9 +407,14 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
         for frame, features in zip(chunk, _encode_frames(model, episode, chunk, settings, _stored_keys(model, keep))):
             store.write(hash_of[id(frame)], features, key)
     views = candidate_views(episode, settings.candidates)
-    manifest = {"format": FORMAT, "settings_key": key, "episode": episode.name, "root": str(episode.root),
-                "frames": [{**record, "index": f.index, "path": str(f.path), "resolved": r}
-                           for f, r, record in zip(episode.frames, resolved, records)],
-                "views": [v.id for v in views]}
-    atomic_write(manifest_path, json.dumps(manifest, indent=1).encode())
+    if encode:  # only once every frame is encoded: a failed build leaves its finished frames, nothing else
+        atomic_write(root / "settings.json", json.dumps(
+            {"format": FORMAT, "model": model.spec, "fingerprint": description_key(_model_description(model)),
+             "description": model.describe(), "projection": asdict(settings),
+             "keep": keep, "stored_keys": list(_stored_keys(model, keep))}, indent=2).encode())
+        manifest = {"format": FORMAT, "settings_key": key, "episode": episode.name, "root": str(episode.root),
+                    "frames": [{**record, "index": f.index, "path": str(f.path), "resolved": r}
+                               for f, r, record in zip(episode.frames, resolved, records)],
+                    "views": [v.id for v in views]}
+        atomic_write(manifest_path, json.dumps(manifest, indent=1).encode())
     return EpisodeMemory(episode, model, settings, keep, key, root, views, hashes)

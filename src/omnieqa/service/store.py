@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import threading
 from dataclasses import dataclass
@@ -31,7 +30,7 @@ from PIL import Image
 
 from ..episode import Episode, Frame, Pose, classify_frame, load_episode
 from ..errors import ImageError, OmniEQAError
-from ..hashing import atomic_write, remove_orphans, write_temp
+from ..hashing import atomic_write, fsync_path, publish, remove_orphans, write_temp
 from ..images import read_image
 
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
@@ -107,20 +106,6 @@ def _matrix(pose: Pose) -> np.ndarray:
     return matrix
 
 
-def _fsync_dir(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_durably(path: Path, data: bytes) -> None:
-    """Write `data` to `path` so that it is either absent or complete on disk after a crash."""
-    atomic_write(path, data)
-    _fsync_dir(path.parent)
-
-
 @dataclass
 class Upload:
     """An uploaded frame, decoded completely and written (fsynced) under a temporary name in the episodes folder."""
@@ -187,8 +172,8 @@ class EpisodeStore:
         if source is not None:
             load_episode(source)  # a folder that is no episode is refused before anything is written
         root.mkdir(parents=True, exist_ok=True)
-        write_durably(root / "episode.json", json.dumps({"id": root.name, "source": source and str(source)}).encode())
-        _fsync_dir(root.parent)
+        atomic_write(root / "episode.json", json.dumps({"id": root.name, "source": source and str(source)}).encode())
+        fsync_path(root.parent)
         return cls(root, source)
 
     @classmethod
@@ -251,9 +236,8 @@ class EpisodeStore:
             path = self.root / f"{index:06d}.{upload.suffix}"
             if pose is not None or timestamp is not None:
                 meta = {"pose": None if pose is None else _matrix(pose).tolist(), "timestamp": timestamp}
-                write_durably(path.with_suffix(".json"), json.dumps(meta).encode())
-            os.replace(upload.path, path)
-            _fsync_dir(self.root)
+                atomic_write(path.with_suffix(".json"), json.dumps(meta).encode())
+            publish(upload.path, path)
             frame = Frame(index, path, pose, timestamp)
             self.frames.append(frame)
             return frame
@@ -265,7 +249,7 @@ class EpisodeStore:
 
     def publish(self, snapshot: Snapshot) -> None:
         """Make a snapshot the one questions use, and record where a restart resumes."""
-        write_durably(self.root / "encoded.json", json.dumps({"frames": len(snapshot.episode)}).encode())
+        atomic_write(self.root / "encoded.json", json.dumps({"frames": len(snapshot.episode)}).encode())
         self.error = None
         self.snapshot = snapshot
 
