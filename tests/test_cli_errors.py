@@ -325,3 +325,101 @@ def test_missing_package_names_the_module_of_a_failed_import():
     assert str(error) == ("loading X needs the 'omnieqa_no_such_module' package, which is not installed: "
                           "pip install omnieqa_no_such_module")
     assert MissingPackageError.from_import_error(ImportError("cannot import name 'x'"), "y") is None
+
+
+def test_typers_own_errors_are_one_line(tiny_episode):
+    """A bad value, a missing argument or option, an unknown option or command: Typer drew a box of several lines;
+    now one "error:" line on stderr naming the problem and where the help is, and exit 2."""
+    episode = str(tiny_episode)
+    cases = [
+        (["select", episode, "q?", "-k", "abc"], ["Invalid value for '-k'", "(see omnieqa select --help)"]),
+        (["ask", episode, "q?", "-a", "blind:x", "--gamma", "high"], ["Invalid value for '--gamma'"]),
+        (["project"], ["Missing argument 'image'", "omnieqa project --help"]),
+        (["eval", "run"], ["Missing option '--frames-root'", "omnieqa eval run --help"]),
+        (["select", episode, "q?", "--frob", "x"], ["No such option: --frob"]),
+        (["selct"], ["No such command 'selct'", "Did you mean 'select'?", "(see omnieqa --help)"]),
+        (["render", "scene", "x", "--poses"], ["Option '--poses' requires an argument"]),
+        (["serve", "--port", "http"], ["Invalid value for '--port'"]),
+        (["ingest"], ["give at least one EPISODE folder"]),  # the command's own typer.BadParameter
+    ]
+    for args, fragments in cases:
+        result = runner.invoke(app, args, prog_name="omnieqa")
+        one_line_error(result, *fragments)
+        assert result.stdout == "" and result.stderr.count("\n") == 1, (args, result.output)
+    for group in (["eval"], ["train"], ["render"]):  # a group named alone still shows its commands
+        assert "Commands" in runner.invoke(app, group).output
+
+
+def _cli_process(*args: str, prelude: str = "") -> list[str]:
+    """argv running `omnieqa ARGS` in a fresh Python after `prelude` (code patching the package)."""
+    import sys
+
+    return [sys.executable, "-c", f"import sys\n{prelude}\nfrom omnieqa.cli import main\n"
+            "sys.argv = ['omnieqa', *sys.argv[1:]]\nmain()", *args]
+
+
+def test_a_typer_error_in_a_real_process_is_one_stderr_line(tiny_episode):
+    import subprocess
+
+    done = subprocess.run(_cli_process("select", str(tiny_episode), "q?", "-k", "abc"), capture_output=True,
+                          text=True)
+    assert done.returncode == 2 and done.stdout == "", done
+    assert len(done.stderr.splitlines()) == 1, done.stderr
+    assert done.stderr.startswith("error: Invalid value for '-k': ") and done.stderr.endswith(
+        " (see omnieqa select --help)\n"), done.stderr
+
+
+# Patches `module.name` with a function that says "ready" on stdout and then blocks reading stdin, so the test sends
+# SIGINT exactly while the command is inside that function.
+_WAIT_FOR_SIGINT = """
+import {module} as target
+def wait_for_sigint(*args, **kwargs):
+    print("ready", flush=True)
+    sys.stdin.readline()
+    raise AssertionError("stdin closed before the interrupt")
+target.{name} = wait_for_sigint
+"""
+
+
+@pytest.mark.parametrize("command, patched, said", [
+    # ingest keeps every episode it finished: a rerun resumes
+    (["ingest", "{episode}", "--out", "{tmp}/out", "-q"], ("omnieqa.ingest", "assemble_sheet"),
+     "interrupted; rerun to resume"),
+    # project has nothing to resume
+    (["project", "{episode}/00000.png", "--out", "{tmp}/out"], ("omnieqa.views", "frame_faces"), "interrupted"),
+], ids=["ingest", "project"])
+def test_ctrl_c_exits_130_saying_whether_a_rerun_resumes(command, patched, said, tiny_episode, tmp_path):
+    import signal
+    import subprocess
+
+    args = [a.format(episode=tiny_episode, tmp=tmp_path) for a in command]
+    prelude = _WAIT_FOR_SIGINT.format(module=patched[0], name=patched[1])
+    with subprocess.Popen(_cli_process(*args, prelude=prelude), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True) as process:
+        assert process.stdout.readline() == "ready\n", process.communicate()
+        process.send_signal(signal.SIGINT)
+        out, err = process.communicate()
+    assert process.returncode == 130, (out, err)
+    assert err.splitlines() == [said] and out == ""
+
+
+def test_ctrl_c_while_select_builds_a_memory_says_rerun_to_resume(tiny_episode, tiny_siglip, tmp_path, monkeypatch):
+    """The memory keeps the frames it encoded, so a rerun resumes; interrupted after it (while selecting),
+    there is nothing to resume."""
+    import omnieqa.memory
+    import omnieqa.pipeline
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    select = ["select", str(tiny_episode), "where is the bed?", "--model", f"siglip:{tiny_siglip}", "--cache",
+              str(tmp_path / "c"), "--device", "cpu", "-q"]
+    with monkeypatch.context() as patch:
+        patch.setattr(omnieqa.memory, "_encode_frames", interrupt)
+        result = runner.invoke(app, select)
+    assert result.exit_code == 130 and result.stderr == "interrupted; rerun to resume\n", result.output
+    with monkeypatch.context() as patch:
+        patch.setattr(omnieqa.pipeline, "run_selector", interrupt)
+        result = runner.invoke(app, select)
+    assert result.exit_code == 130 and result.stderr == "interrupted\n", result.output
+    assert runner.invoke(app, select).exit_code == 0

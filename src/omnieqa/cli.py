@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import re
 import sys
@@ -13,7 +14,7 @@ import typer.core
 from rich.console import Console
 from rich.markup import escape
 
-from .errors import OmniEQAError, ParameterError
+from .errors import OmniEQAError, ParameterError, resumable, resumes
 from .presets import preset_names
 
 _STATED_DEFAULT = re.compile(r"\[default: [^\]]+\]")
@@ -39,18 +40,54 @@ def _show_defaults(command) -> None:
         param.help = escape(text) if getattr(command, "rich_markup_mode", None) == "rich" else text
 
 
-class _DefaultsShown(typer.core.TyperGroup):
-    """The app's command group; built by typer for every run, it applies `_show_defaults` to every command,
-    so options added later show their defaults without extra work."""
+# the exceptions typer raises for what it validates itself: click's, or (typer >= 0.24) those of its vendored copy
+_click_errors = sys.modules[typer.BadParameter.__module__]
+err = Console(stderr=True)
+
+
+def _print_error(message: str) -> None:
+    """One line on stderr: "error: MESSAGE" (the message's own line breaks and markup-like brackets kept out)."""
+    err.print(f"[bold red]error:[/] {escape(' '.join(message.split()))}", highlight=False, soft_wrap=True)
+
+
+@contextlib.contextmanager
+def _one_line_errors():
+    """Typer's own errors (a bad value, a missing argument, an unknown option or command) as one line and exit 2,
+    like the project's; Ctrl-C exits 130 saying whether a rerun resumes (see `errors.resumable`)."""
+    try:
+        yield
+    except _click_errors.ClickException as exc:
+        if isinstance(exc, getattr(_click_errors, "NoArgsIsHelpError", ())):
+            raise  # a group named alone: typer prints its help
+        ctx = getattr(exc, "ctx", None)
+        hint = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+        _print_error(exc.format_message().rstrip(".") + hint)
+        raise typer.Exit(code=2) from None
+    except KeyboardInterrupt as exc:
+        err.print("interrupted; rerun to resume" if resumes(exc) else "interrupted", highlight=False)
+        raise typer.Exit(code=130) from None
+
+
+class _App(typer.core.TyperGroup):
+    """The app's command group, built by typer for every run: it applies `_show_defaults` to every command (so
+    options added later show their defaults without extra work) and reports errors with `_one_line_errors` while
+    parsing its own options and running a command (which parses the command's)."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         _show_defaults(self)
 
+    def make_context(self, *args, **kwargs):
+        with _one_line_errors():
+            return super().make_context(*args, **kwargs)
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_DefaultsShown,
+    def invoke(self, ctx):
+        with _one_line_errors():
+            return super().invoke(ctx)
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_App,
                   help="Question-conditioned viewpoint selection from 360-degree episodes.")
-err = Console(stderr=True)
 
 
 @app.callback()
@@ -70,7 +107,7 @@ def user_errors(command):
         try:
             return command(*args, **kwargs)
         except OmniEQAError as exc:
-            err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            _print_error(str(exc))
             raise typer.Exit(code=2) from None
 
     return wrapper
@@ -96,6 +133,7 @@ def _ray_options(engine: str, ray_address: Optional[str], actors: int) -> None:
 
 @app.command()
 @user_errors
+@resumable()
 def ingest(
     episodes: Optional[list[Path]] = typer.Argument(None, help="Episode folders: frames in time order, or OpenEQA "
                                                                "episodes."),
@@ -388,6 +426,7 @@ def _existing_files(paths: list[Path]) -> None:
 
 @eval_app.command("run")
 @user_errors
+@resumable()
 def eval_run(
     frames_root: Path = typer.Option(..., help="Folder holding the episodes as OpenEQA lays them out "
                                                "(hm3d-v0/<episode>/NNNNN-rgb.png ...)."),
@@ -443,6 +482,7 @@ def eval_run(
 
 @eval_app.command("judge")
 @user_errors
+@resumable()
 def eval_judge(
     predictions: list[Path] = typer.Argument(..., help="Prediction JSONL files (shards are merged)."),
     judge: str = typer.Option(..., help="openai:<model>, e.g. openai:gpt-4-turbo-2024-04-09."),
@@ -508,6 +548,7 @@ _IMAGES = typer.Option(None, help="COCO image folder [default: DATA/<split>2014]
 
 @train_app.command("filter")
 @user_errors
+@resumable()
 def train_filter(
     data: Path = _DATA, split: str = _SPLIT, images: Optional[Path] = _IMAGES,
     judge: str = typer.Option(..., help="openai:<model> that labels questions SPECIFIC or GENERIC."),
@@ -549,6 +590,7 @@ def train_filter(
 
 @train_app.command("run")
 @user_errors
+@resumable()
 def train_run(
     data: Path = _DATA, split: str = _SPLIT, images: Optional[Path] = _IMAGES,
     pairs: Optional[Path] = typer.Option(None, help="Filtered pairs (train_pairs.jsonl of `train filter`)."),
@@ -623,6 +665,7 @@ def _frame_spec(width: int, perspective: Optional[str], hfov: float):
 
 @render_app.command("scene")
 @user_errors
+@resumable()
 def render_scene_cmd(
     scene: Path = typer.Argument(..., help="Scene file (.glb from hm3d-val-glb-v0.2, or any glTF trimesh reads)."),
     poses: Path = typer.Option(..., "--poses", help="Folder of NNNNN.txt 4x4 camera-to-world poses or OpenEQA "
@@ -642,6 +685,7 @@ def render_scene_cmd(
 
 @render_app.command("openeqa")
 @user_errors
+@resumable()
 def render_openeqa_cmd(
     states_root: Path = typer.Option(..., help="Folder holding OpenEQA's states (hm3d-v0/<episode>/NNNNN.pkl)."),
     scenes_root: Path = typer.Option(..., help="Folder holding the hm3d-val-glb-v0.2 scenes (searched for "

@@ -4,6 +4,7 @@ catches those keeps working."""
 
 from __future__ import annotations
 
+import contextlib
 import re
 from pathlib import Path
 
@@ -44,6 +45,25 @@ class ImageError(FileError):
 
 class EpisodeError(FileError):
     """An episode folder or one of its files that cannot be used."""
+
+
+class resumable(contextlib.ContextDecorator):
+    """Marks work that a rerun resumes (it keeps what it finished): a KeyboardInterrupt raised inside is tagged,
+    so that the CLI says "interrupted; rerun to resume" instead of "interrupted". Use as `with resumable():` or
+    as a decorator."""
+
+    def __enter__(self) -> "resumable":
+        return self
+
+    def __exit__(self, kind, exc, traceback) -> bool:
+        if isinstance(exc, KeyboardInterrupt):
+            exc.resumes = True
+        return False  # the interrupt goes on
+
+
+def resumes(interrupt: KeyboardInterrupt) -> bool:
+    """Whether `interrupt` stopped work marked `resumable`."""
+    return getattr(interrupt, "resumes", False)
 
 
 class ParameterError(OmniEQAError, ValueError):

@@ -40,7 +40,7 @@ from safetensors.torch import save as save_safetensors
 
 from .checks import check_at_least, check_choice, check_face_size
 from .episode import Episode, Frame
-from .errors import EpisodeError, OmniEQAError
+from .errors import EpisodeError, OmniEQAError, resumable
 from .hashing import atomic_write, default_cache_dir, hash_recorded, remove_orphans
 from .models.base import Features, RelevanceModel, Scores, concat_features, description_key
 from .progress import progress_bar
@@ -370,6 +370,7 @@ def _describe(settings: dict) -> str:
             f"{model.get('dtype')} on {model.get('device')})")
 
 
+@resumable()  # what it wrote stays: a rerun encodes only the rest
 def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path | None = None,
                  settings: ProjectionSettings = ProjectionSettings(), keep: Keep = "all", batch_frames: int = 8,
                  show_progress: bool = True, must_exist: bool = False, encode: bool = True) -> EpisodeMemory:
