@@ -350,12 +350,13 @@ def test_typers_own_errors_are_one_line(tiny_episode):
         assert "Commands" in runner.invoke(app, group).output
 
 
-def _cli_process(*args: str, prelude: str = "") -> list[str]:
-    """argv running `omnieqa ARGS` in a fresh Python after `prelude` (code patching the package)."""
+def _cli_process(*args: str, prelude: str = "", finally_: str = "pass") -> list[str]:
+    """argv running `omnieqa ARGS` in a fresh Python after `prelude` (code patching the package), then `finally_`
+    (code that runs however the command ends)."""
     import sys
 
     return [sys.executable, "-c", f"import sys\n{prelude}\nfrom omnieqa.cli import main\n"
-            "sys.argv = ['omnieqa', *sys.argv[1:]]\nmain()", *args]
+            f"sys.argv = ['omnieqa', *sys.argv[1:]]\ntry:\n    main()\nfinally:\n    {finally_}", *args]
 
 
 def test_a_typer_error_in_a_real_process_is_one_stderr_line(tiny_episode):
@@ -423,3 +424,37 @@ def test_ctrl_c_while_select_builds_a_memory_says_rerun_to_resume(tiny_episode, 
         result = runner.invoke(app, select)
     assert result.exit_code == 130 and result.stderr == "interrupted\n", result.output
     assert runner.invoke(app, select).exit_code == 0
+
+
+# Prints which heavy packages the command imported (the last line of stderr, or the one before `then`'s).
+_REPORT_IMPORTS = 'print("imported:", *sorted({"torch", "transformers"} & set(sys.modules)), file=sys.stderr)'
+
+
+def _run_reporting_imports(*args: str, then: str = "") -> tuple[list[str], list[str], str]:
+    """(heavy packages imported, stderr lines, stdout) of `omnieqa ARGS` in a fresh process, which must succeed;
+    `then` is code run after the report."""
+    import subprocess
+
+    done = subprocess.run(_cli_process(*args, finally_=f"{_REPORT_IMPORTS}; {then}"), capture_output=True,
+                          text=True)
+    assert done.returncode == 0, done.stderr
+    lines = done.stderr.splitlines()
+    report = next(line for line in reversed(lines) if line.startswith("imported:"))
+    return report.split()[1:], lines, done.stdout
+
+
+def test_commands_import_only_what_they_use(tiny_episode, tmp_path):
+    """Every command imported transformers (to switch its progress bars off) before doing anything: the help
+    and `project` import neither torch nor transformers, `select --model lite` on an existing memory no
+    transformers; the bars stay off for a transformers imported later."""
+    for args in (["--help"], ["select", "--help"], ["eval", "run", "--help"]):
+        assert _run_reporting_imports(*args)[0] == [], args
+    bars = "print('bars on:', __import__('transformers').utils.logging.is_progress_bar_enabled(), file=sys.stderr)"
+    imported, lines, _ = _run_reporting_imports("project", str(tiny_episode / "00000.png"), "--out",
+                                                str(tmp_path / "faces"), then=bars)
+    assert imported == [] and lines[-1] == "bars on: False"
+    select = ["select", str(tiny_episode), "where is the bed?", "--model", "lite", "--json", "-q"]
+    built = runner.invoke(app, select)  # the memory, in the session's cache ($OMNIEQA_CACHE)
+    assert built.exit_code == 0, built.output
+    imported, _, out = _run_reporting_imports(*select)
+    assert imported == ["torch"] and json.loads(out)["selected"] == json.loads(built.stdout)["selected"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 import re
 import sys
 from pathlib import Path
@@ -92,10 +93,13 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_App,
 
 @app.callback()
 def _quiet_libraries() -> None:
-    # transformers draws its own bar for every checkpoint it loads; ours already say what is happening.
-    from transformers.utils import logging as hf_logging
-
-    hf_logging.disable_progress_bar()
+    # transformers and huggingface_hub draw a bar for every checkpoint they load or fetch; ours already say what
+    # is happening. Their switch is read when they are imported, which most commands never do (importing
+    # transformers here cost a third of a warm `select`); a user's own setting wins.
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    hf_logging = sys.modules.get("transformers.utils.logging")
+    if hf_logging is not None:  # imported before this run (the app called in-process): its switch was read
+        hf_logging.disable_progress_bar()
 
 
 def user_errors(command):
