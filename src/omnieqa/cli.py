@@ -96,7 +96,9 @@ def _quiet_libraries() -> None:
     # transformers and huggingface_hub draw a bar for every checkpoint they load or fetch; ours already say what
     # is happening. Their switch is read when they are imported, which most commands never do (importing
     # transformers here cost a third of a warm `select`); a user's own setting wins.
-    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    if "HF_HUB_DISABLE_PROGRESS_BARS" in os.environ:
+        return
+    os.environ["HF_HUB_DISABLE_PROGRESS_BARS"] = "1"
     hf_logging = sys.modules.get("transformers.utils.logging")
     if hf_logging is not None:  # imported before this run (the app called in-process): its switch was read
         hf_logging.disable_progress_bar()
