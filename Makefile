@@ -65,6 +65,7 @@ bench: $(VENV)/.omnieqa-bench
 	$(PY) benchmarks/train_step.py
 	$(PY) benchmarks/evidence.py
 	$(PY) benchmarks/lite_speed.py
+	$(PY) benchmarks/startup.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis

@@ -11,16 +11,14 @@
    again (the minor page faults per forward are printed), while ONNX Runtime keeps its own arena. How warm the allocator is also depends
    on what the process ran before (a 448 px forward raises glibc's adaptive thresholds), which is why the
    references run in processes of their own.
-2. Start-up: `omnieqa select EPISODE Q --model lite --no-ingest` on an existing memory (a fresh process each
-   time) against `python -c "import torch, transformers"`. Goal: at most 1.5.
-3. One thread, per view: eager torch at 224 px (fresh processes, as in 1, with and without freed memory kept)
+2. One thread, per view: eager torch at 224 px (fresh processes, as in 1, with and without freed memory kept)
    against lite's image model (int8 ONNX Runtime at lite's input size), the fp32 export it was quantised from,
    and lite's whole ingest (section 1's build, one thread): on a loaded machine two-thread torch loses time to
    its threads waiting for each other, which flatters section 1's ratio; one thread shows the kernels' own
    difference. Forwards in batches of 8.
 Medians of --repeats runs, wall clock and CPU time (user + sys) both: on a shared machine the CPU-time ratio is
-the steadier one. In sections 1 and 2 each repeat times the reference and lite back to back, and the ratio printed
-is the median of the repeats' own ratios.
+the steadier one. In section 1 each repeat times the references and lite back to back, and the ratio printed
+is the median of the repeats' own ratios. The start-up of a `select` is measured by `benchmarks/startup.py`.
 """
 
 from __future__ import annotations
@@ -52,14 +50,6 @@ def timed(fn) -> tuple[float, float]:
     r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     fn()
     r1, t1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-    return t1 - t0, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-
-
-def timed_process(cmd: list[str], env: dict) -> tuple[float, float]:
-    """(wall s, CPU s) of a child process."""
-    r0, t0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.perf_counter()
-    subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    r1, t1 = resource.getrusage(resource.RUSAGE_CHILDREN), time.perf_counter()
     return t1 - t0, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
@@ -191,19 +181,6 @@ def main(argv=None) -> int:
         wall, cpu = median_ratio(ingest, [ref[key] for ref in refs])
         print(f"   ratio to {RATIO_NAMES[key]:<30} {wall:7.2f}  {cpu:8.2f}" + ("   (goal <= 0.5)" if key == "8" else ""))
 
-    omnieqa = str(Path(sys.executable).with_name("omnieqa"))
-    build_memory(episode, model, cache, ProjectionSettings(), show_progress=False)
-    select = [omnieqa, "select", str(episode.root), "Where is the sofa?", "--model", "lite", "--no-ingest",
-              "--cache", str(cache), "-q"]
-    imports = [sys.executable, "-c", "import torch, transformers"]
-    timed_process(imports, env)
-    pairs = [(timed_process(imports, env), timed_process(select, env)) for _ in range(args.repeats)]
-    ref, sel = median_pair([p[0] for p in pairs]), median_pair([p[1] for p in pairs])
-    print("\n2. start-up                              wall s     CPU s")
-    print(f"   python -c 'import torch, transformers' {ref[0]:7.2f}  {ref[1]:8.2f}")
-    print(f"   omnieqa select --model lite --no-ingest {sel[0]:6.2f}  {sel[1]:8.2f}")
-    print(f"   ratio                                  {sel[0] / ref[0]:7.2f}  {sel[1] / ref[1]:8.2f}   (goal <= 1.5)")
-
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     int8 = OnnxModel(model.vision.path, threads=1)
@@ -226,7 +203,7 @@ def main(argv=None) -> int:
         rows.append(("the same, freed memory kept", median_pair([ref["8 kept"] for ref in one_refs])))
     rows += [(f"lite's int8 forward at {model.input_size} px", forwards[0]),
              (f"fp32 ONNX forward at {model.input_size} px", forwards[1]), ("lite's whole ingest", whole)]
-    print("\n3. one thread, per view (batches of 8)   wall ms    CPU ms   ratio to eager (wall, CPU)")
+    print("\n2. one thread, per view (batches of 8)   wall ms    CPU ms   ratio to eager (wall, CPU)")
     for name, (wall, cpu) in rows:
         print(f"   {name:<37} {wall * 1e3:8.1f}  {cpu * 1e3:8.1f}   {wall / eager1[0]:5.2f} {cpu / eager1[1]:5.2f}"
               + ("   (goal <= 0.5)" if name == rows[-1][0] else ""))
