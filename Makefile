@@ -65,6 +65,7 @@ bench: $(VENV)/.omnieqa-bench
 	$(PY) benchmarks/train_step.py
 	$(PY) benchmarks/evidence.py
 	$(PY) benchmarks/lite_speed.py
+	$(PY) benchmarks/startup.py
 
 # Every GPU measurement in one table (benchmarks/gpu.py), written as JSON to BENCH_GPU_OUT. It installs nothing:
 # a borrowed GPU machine has its own CUDA torch and no package index, so it runs the first Python that has torch

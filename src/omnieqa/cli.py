@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
 import re
 import sys
 from pathlib import Path
@@ -13,7 +15,7 @@ import typer.core
 from rich.console import Console
 from rich.markup import escape
 
-from .errors import OmniEQAError, ParameterError
+from .errors import OmniEQAError, ParameterError, resumable, resumes
 from .presets import preset_names
 
 _STATED_DEFAULT = re.compile(r"\[default: [^\]]+\]")
@@ -39,26 +41,67 @@ def _show_defaults(command) -> None:
         param.help = escape(text) if getattr(command, "rich_markup_mode", None) == "rich" else text
 
 
-class _DefaultsShown(typer.core.TyperGroup):
-    """The app's command group; built by typer for every run, it applies `_show_defaults` to every command,
-    so options added later show their defaults without extra work."""
+# the exceptions typer raises for what it validates itself: click's, or (typer >= 0.24) those of its vendored copy
+_click_errors = sys.modules[typer.BadParameter.__module__]
+err = Console(stderr=True)
+
+
+def _print_error(message: str) -> None:
+    """One line on stderr: "error: MESSAGE" (the message's own line breaks and markup-like brackets kept out)."""
+    err.print(f"[bold red]error:[/] {escape(' '.join(message.split()))}", highlight=False, soft_wrap=True)
+
+
+@contextlib.contextmanager
+def _one_line_errors():
+    """Typer's own errors (a bad value, a missing argument, an unknown option or command) as one line and exit 2,
+    like the project's; Ctrl-C exits 130 saying whether a rerun resumes (see `errors.resumable`)."""
+    try:
+        yield
+    except _click_errors.ClickException as exc:
+        if isinstance(exc, getattr(_click_errors, "NoArgsIsHelpError", ())):
+            raise  # a group named alone: typer prints its help
+        ctx = getattr(exc, "ctx", None)
+        hint = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+        _print_error(exc.format_message().rstrip(".") + hint)
+        raise typer.Exit(code=2) from None
+    except KeyboardInterrupt as exc:
+        err.print("interrupted; rerun to resume" if resumes(exc) else "interrupted", highlight=False)
+        raise typer.Exit(code=130) from None
+
+
+class _App(typer.core.TyperGroup):
+    """The app's command group, built by typer for every run: it applies `_show_defaults` to every command (so
+    options added later show their defaults without extra work) and reports errors with `_one_line_errors` while
+    parsing its own options and running a command (which parses the command's)."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         _show_defaults(self)
 
+    def make_context(self, *args, **kwargs):
+        with _one_line_errors():
+            return super().make_context(*args, **kwargs)
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_DefaultsShown,
+    def invoke(self, ctx):
+        with _one_line_errors():
+            return super().invoke(ctx)
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_App,
                   help="Question-conditioned viewpoint selection from 360-degree episodes.")
-err = Console(stderr=True)
 
 
 @app.callback()
 def _quiet_libraries() -> None:
-    # transformers draws its own bar for every checkpoint it loads; ours already say what is happening.
-    from transformers.utils import logging as hf_logging
-
-    hf_logging.disable_progress_bar()
+    # transformers and huggingface_hub draw a bar for every checkpoint they load or fetch; ours already say what
+    # is happening. Their switch is read when they are imported, which most commands never do (importing
+    # transformers here cost a third of a warm `select`); a user's own setting wins.
+    if "HF_HUB_DISABLE_PROGRESS_BARS" in os.environ:
+        return
+    os.environ["HF_HUB_DISABLE_PROGRESS_BARS"] = "1"
+    hf_logging = sys.modules.get("transformers.utils.logging")
+    if hf_logging is not None:  # imported before this run (the app called in-process): its switch was read
+        hf_logging.disable_progress_bar()
 
 
 def user_errors(command):
@@ -74,7 +117,7 @@ def user_errors(command):
             with cache_scope(kwargs.get("cache")):
                 return command(*args, **kwargs)
         except OmniEQAError as exc:
-            err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            _print_error(str(exc))
             raise typer.Exit(code=2) from None
 
     return wrapper
@@ -100,6 +143,7 @@ def _ray_options(engine: str, ray_address: Optional[str], actors: int) -> None:
 
 @app.command()
 @user_errors
+@resumable()
 def ingest(
     episodes: Optional[list[Path]] = typer.Argument(None, help="Episode folders: frames in time order, or OpenEQA "
                                                                "episodes."),
@@ -394,6 +438,7 @@ def _existing_files(paths: list[Path]) -> None:
 
 @eval_app.command("run")
 @user_errors
+@resumable()
 def eval_run(
     frames_root: Path = typer.Option(..., help="Folder holding the episodes as OpenEQA lays them out "
                                                "(hm3d-v0/<episode>/NNNNN-rgb.png ...)."),
@@ -449,6 +494,7 @@ def eval_run(
 
 @eval_app.command("judge")
 @user_errors
+@resumable()
 def eval_judge(
     predictions: list[Path] = typer.Argument(..., help="Prediction JSONL files (shards are merged)."),
     judge: str = typer.Option(..., help="openai:<model>, e.g. openai:gpt-4-turbo-2024-04-09."),
@@ -514,6 +560,7 @@ _IMAGES = typer.Option(None, help="COCO image folder [default: DATA/<split>2014]
 
 @train_app.command("filter")
 @user_errors
+@resumable()
 def train_filter(
     data: Path = _DATA, split: str = _SPLIT, images: Optional[Path] = _IMAGES,
     judge: str = typer.Option(..., help="openai:<model> that labels questions SPECIFIC or GENERIC."),
@@ -555,6 +602,7 @@ def train_filter(
 
 @train_app.command("run")
 @user_errors
+@resumable()
 def train_run(
     data: Path = _DATA, split: str = _SPLIT, images: Optional[Path] = _IMAGES,
     pairs: Optional[Path] = typer.Option(None, help="Filtered pairs (train_pairs.jsonl of `train filter`)."),
@@ -631,6 +679,7 @@ def _frame_spec(width: int, perspective: Optional[str], hfov: float):
 
 @render_app.command("scene")
 @user_errors
+@resumable()
 def render_scene_cmd(
     scene: Path = typer.Argument(..., help="Scene file (.glb from hm3d-val-glb-v0.2, or any glTF trimesh reads)."),
     poses: Path = typer.Option(..., "--poses", help="Folder of NNNNN.txt 4x4 camera-to-world poses or OpenEQA "
@@ -652,6 +701,7 @@ def render_scene_cmd(
 
 @render_app.command("openeqa")
 @user_errors
+@resumable()
 def render_openeqa_cmd(
     states_root: Path = typer.Option(..., help="Folder holding OpenEQA's states (hm3d-v0/<episode>/NNNNN.pkl)."),
     scenes_root: Path = typer.Option(..., help="Folder holding the hm3d-val-glb-v0.2 scenes (searched for "
