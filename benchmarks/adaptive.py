@@ -75,13 +75,13 @@ def whole_object(results, questions) -> tuple[float, float]:
 
 
 def pipelines(spec: str, model, cache: Path) -> dict:
-    from omnieqa.evaluation.runs import parse_method
+    from omnieqa.config import load_method
     from omnieqa.pipeline import MemoryPool, Pipeline
 
     pool = MemoryPool(4)
     out = {}
     for name, method in METHODS.items():
-        config = parse_method(method).override(model=spec, name=name)
+        config = load_method(method).override(model=spec, name=name)
         out[name] = Pipeline(config, model=model, cache_dir=cache, show_progress=False, memories=pool)
     return out
 

@@ -179,9 +179,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-unseen", dest="unseen", action="store_false", help="skip the unseen set's table")
     args = parser.parse_args(argv)
 
-    from omnieqa.config import load_preset
+    from omnieqa.config import load_method, load_preset
     from omnieqa.episode import load_episode
-    from omnieqa.evaluation.runs import parse_method
     from omnieqa.models import load_model
     from omnieqa.pipeline import MemoryPool, Pipeline
 
@@ -206,7 +205,7 @@ def main(argv=None) -> int:
         if method == "uniform":
             config = load_preset("multi-frame").override(name="uniform", candidates="cube")
         else:
-            config = parse_method(method)
+            config = load_method(method)
             config = config.override(model=spec) if config.model else config
         pipeline = Pipeline(config, model=models[spec] if config.model else None, cache_dir=cache,
                             show_progress=False, memories=pools[spec])
@@ -248,7 +247,7 @@ def main(argv=None) -> int:
         objects = [questions[i] for i in splits["objects"]]
         for spec in args.models:
             for method in [] if spec == "uniform" else args.methods:
-                if parse_method(method).candidates != "cube":
+                if load_method(method).candidates != "cube":
                     continue
                 _, _, results = run(spec, method, walk)
                 places = [[walk_place(v) for v in views] for views in selected_ids(results)]
@@ -265,7 +264,7 @@ def main(argv=None) -> int:
         print(f"{'model':<10} {'method':<22} {'all r@1':>9} {'all r@5':>9} {'objects r@1':>12} {'objects r@5':>12}")
         for spec in args.models:
             for method in ["uniform"] if spec == "uniform" else args.methods:
-                if method != "uniform" and parse_method(method).candidates != "cube":
+                if method != "uniform" and load_method(method).candidates != "cube":
                     continue  # four whole frames: nothing to choose 5 of
                 _, _, results = run(spec, method, other, unseen)
                 selected = selected_ids(results)

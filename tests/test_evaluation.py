@@ -17,9 +17,10 @@ from typer.testing import CliRunner
 
 from chat_server import ChatServer, completion
 from omnieqa.cli import app
+from omnieqa.config import load_method
 from omnieqa.evaluation.judge import LLMMatchJudge, judge_predictions, llm_match, openeqa_truncate, parse_mark
 from omnieqa.evaluation.openeqa import by_episode, category_counts, load_questions
-from omnieqa.evaluation.runs import PredictionLog, parse_method, read_predictions, record_key
+from omnieqa.evaluation.runs import PredictionLog, read_predictions, record_key
 from omnieqa.evaluation.tables import write_report
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -329,12 +330,12 @@ def test_extra_answers_prompt_and_log_tolerates_torn_lines(tmp_path):
 
 
 def test_method_variants_parse():
-    config = parse_method("ours:tau=0.9,gamma=0.05,k=3")
+    config = load_method("ours:tau=0.9,gamma=0.05,k=3")
     assert (config.name, config.selector.tau, config.selector.gamma, config.k) == \
         ("ours:tau=0.9,gamma=0.05,k=3", 0.9, 0.05, 3)
-    assert parse_method("mmr:lam=0.3").selector.lam == 0.3
-    assert parse_method("ours").selector.uniform == "temporal"
-    assert parse_method("ours:uniform=index").selector.uniform == "index"
+    assert load_method("mmr:lam=0.3").selector.lam == 0.3
+    assert load_method("ours").selector.uniform == "temporal"
+    assert load_method("ours:uniform=index").selector.uniform == "index"
 
 
 def test_methods_of_one_model_share_one_memory(sample_episode_dir, tiny_blip2, tmp_path, monkeypatch):
@@ -492,8 +493,8 @@ def test_layouts_and_refinement_are_methods_of_a_run(openeqa, tiny_blip2, qwen_p
         if refined:
             assert all(v.split("/")[0] == f.split("/")[0] for v, f in zip(r["selection"]["views"],
                                                                        r["selection"]["refined_from"]))
-    assert parse_method("ours:candidates=ring:8,refine=true").refine is not None
-    assert parse_method("ours-refine:refine=false").refine is None
+    assert load_method("ours:candidates=ring:8,refine=true").refine is not None
+    assert load_method("ours-refine:refine=false").refine is None
     report = runner.invoke(app, ["eval", "report", str(out), "--out", str(tmp_path / "report")])
     assert report.exit_code == 0, report.output
     table3 = (tmp_path / "report" / "table3.md").read_text()

@@ -338,7 +338,7 @@ def test_mmr_does_not_show_a_walk_place_twice(lite, tmp_path):
     near-duplicates, cosine 0.96-0.99), MMR on lite's redundancy map never picks two views of one place. On the
     cosine itself some get through: unrelated views have cosines of 0.17-0.75, so a near-duplicate's penalty is
     not far enough above theirs."""
-    from omnieqa.evaluation.runs import parse_method
+    from omnieqa.config import load_method
     from omnieqa.pipeline import Pipeline
 
     evidence = _benchmark("evidence")
@@ -346,7 +346,7 @@ def test_mmr_does_not_show_a_walk_place_twice(lite, tmp_path):
     walk = load_episode(evidence.walk_folder(frames, tmp_path / "walk"))
     repeats = {}
     for method in ("mmr", "mmr:similarity=cosine"):
-        pipeline = Pipeline(parse_method(method).override(model="lite"), model=lite, cache_dir=tmp_path / "cache",
+        pipeline = Pipeline(load_method(method).override(model="lite"), model=lite, cache_dir=tmp_path / "cache",
                             show_progress=False)
         results = pipeline.select_many(walk, [q.question for q in questions])
         places = [[evidence.walk_place(v) for v in views] for views in evidence.selected_ids(results)]

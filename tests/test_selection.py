@@ -329,7 +329,7 @@ def test_degenerate_scores_pick_horizontal_views_spread_in_time(name):
     views = _views(20)
     n = len(views)
     same = np.tile([1.0, 0.0], (n, 1))  # every view looks the same: MMR and DAGS have only ties to go on
-    config = SelectorConfig(name=name, gamma=0.5, tau=1.01)
+    config = SelectorConfig(name=name, gamma=0.5, tau=1.0)  # identical views: tau turns them away, relaxed takes them
     for emb in (same, np.eye(n)):
         sel = run_selector(config, views, 5, relevance=np.full(n, 0.7), embeddings=emb)
         picked = [views[i] for i in sel.indices]

@@ -1,16 +1,21 @@
 """Method configuration: candidates + relevance model + selector, and the named presets built from JSON files.
 
 The presets in `omnieqa/presets/*.json` are the paper's method and baselines (DESIGN.md's table). Any field can be
-overridden, e.g. `load_preset("ours").override(model="lite", k=3, gamma=0.02)`.
+overridden, e.g. `load_preset("ours").override(model="lite", k=3, gamma=0.02)`, and `load_method` reads the
+method specs every command's `--method` takes: a preset name, or a variant such as "ours:tau=0.9,uniform=index".
+Every threshold and weight is checked here, where a configuration is built, so the CLI, the presets, the variants
+and the service all refuse an out-of-range value with one line naming the setting and its range.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from importlib import resources
-from typing import Literal
+from typing import Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic.fields import FieldInfo
 
 from .errors import OmniEQAError
 from .layouts import check_candidates
@@ -25,12 +30,18 @@ class SelectorConfig(BaseModel):
     """Which selector and its parameters. `threshold_on`: what gamma (DAGS) and the relevance of MMR and Top-K
     use. Every model's probability has BLIP-2's meaning (lite's and CLIP's are calibrated to it), so one gamma,
     tau and lam serve every model; "probability" falls back to the raw score only for a model with none (a CLIP
-    checkpoint with no fitted calibration), where gamma must be set on that model's score scale. `uniform`: see `omnieqa.selection`."""
+    checkpoint with no fitted calibration), where gamma then applies to that model's cosine. `uniform`: see
+    `omnieqa.selection`.
+
+    Ranges: gamma is a probability in [0, 1] when `threshold_on` is "probability" (for a model with no probability
+    it then thresholds the cosine, whose range holds [0, 1]); with "score" it is any finite number, as raw scores
+    have each model's own scale (BLIP-2's logit difference is unbounded). tau is a cosine similarity, in [-1, 1].
+    lam weighs relevance against similarity, in [0, 1]."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     name: Literal["dags", "top_k", "mmr", "uniform"]
-    gamma: float = 0.1
-    tau: float = 0.97
+    gamma: float = Field(0.1, description="DAGS's relevance threshold (see the ranges above)")
+    tau: float = Field(0.97, ge=-1.0, le=1.0, description="DAGS's similarity threshold, a cosine")
     lam: float = Field(0.5, ge=0.0, le=1.0)
     threshold_on: Literal["probability", "score"] = "probability"
     similarity: Literal["redundancy", "cosine"] = Field(
@@ -41,6 +52,18 @@ class SelectorConfig(BaseModel):
         "temporal", description="uniform sampling (the uniform selector, DAGS's fallback) and ties in relevance: "
         "'temporal' spreads K moments in time, a horizontal face from each; 'index' spreads over the candidate "
         "indices (floor and ceiling faces included) and breaks ties by index")
+
+    @model_validator(mode="after")
+    def _gamma_range(self) -> "SelectorConfig":
+        # a probability threshold above 1 (or below 0) passes no view (or all): DAGS would quietly run its
+        # uniform fallback (or ignore relevance), so it is refused rather than run
+        if self.threshold_on == "probability" and not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"gamma {self.gamma:g}: must be in [0, 1], a match probability (threshold_on=score "
+                             "thresholds the raw score, on the model's own scale)")
+        if not math.isfinite(self.gamma):
+            raise ValueError(f"gamma {self.gamma:g}: must be a finite number (with threshold_on=score, on the "
+                             "model's raw score)")
+        return self
 
 
 class RefineConfig(BaseModel):
@@ -59,7 +82,7 @@ class RefineConfig(BaseModel):
                                            "through, degrees; a view is first set into it (by default every view "
                                            "is searched at 60 degrees, where lite's probability finds the "
                                            "evidence best, and then framed)")
-    min_gain: float = Field(0.0, ge=0.0, description="a move must raise the match probability by more than this")
+    min_gain: float = Field(0.0, ge=0.0, allow_inf_nan=False, description="a move must raise the match probability by more than this")
     frame_fov: float | None = Field(120.0, description="after the search, widen each view to this fov, degrees "
                                     "(None: keep the searched fov)")
     merge_deg: float | None = Field(40.0, gt=0.0, lt=180.0, description="after the search, two views of one frame "
@@ -70,7 +93,7 @@ class RefineConfig(BaseModel):
     @field_validator("steps")
     @classmethod
     def _positive(cls, steps):
-        if any(s <= 0 for s in steps):
+        if not all(s > 0 and math.isfinite(s) for s in steps):
             raise ValueError(f"refinement steps must be positive degrees, got {list(steps)}")
         return steps
 
@@ -114,7 +137,13 @@ class MethodConfig(BaseModel):
 
     def override(self, **changes) -> "MethodConfig":
         """A copy with top-level fields (name, model, k, ...) or selector fields (gamma, tau, lam, threshold_on,
-        similarity, uniform) replaced; None values are ignored; refine=True/False turns the default refinement on or off."""
+        similarity, uniform) replaced; None values are ignored; refine=True/False turns the default refinement on or off.
+        An unknown setting or a value out of its range raises PresetError naming it (and the range)."""
+        name = changes.get("name") or self.name
+        unknown = [key for key in changes if key not in SETTINGS]
+        if unknown:
+            raise PresetError(f"method {name!r}: unknown setting {unknown[0]!r}; the settings are "
+                              f"{', '.join(SETTINGS)}")
         refine = changes.pop("refine", None)
         changes = {key: value for key, value in changes.items() if value is not None}
         selector_fields = set(SelectorConfig.model_fields) - {"name"}
@@ -131,12 +160,50 @@ class MethodConfig(BaseModel):
         try:
             return MethodConfig.model_validate(data)
         except ValidationError as exc:
-            raise PresetError(f"invalid override of method {self.name!r}: {_first_error(exc)}") from None
+            raise PresetError(f"method {name!r}: {_first_error(exc, MethodConfig)}") from None
 
 
-def _first_error(exc: ValidationError) -> str:
+# what `override` and a variant ("ours:tau=0.9") may set: the method's fields and its selector's
+SETTINGS = tuple(dict.fromkeys([*(f for f in MethodConfig.model_fields if f != "description"),
+                                *(f for f in SelectorConfig.model_fields if f != "name")]))
+
+
+def _field(model: type[BaseModel], loc: tuple) -> FieldInfo | None:
+    """The field a validation error's `loc` points at, through nested configs (selector, refine)."""
+    info = None
+    for part in loc:
+        if model is None or part not in model.model_fields:
+            return None
+        info = model.model_fields[part]
+        kinds = (info.annotation, *get_args(info.annotation))
+        model = next((t for t in kinds if isinstance(t, type) and issubclass(t, BaseModel)), None)
+    return info
+
+
+def _allowed(info: FieldInfo) -> str:
+    """The range a field's bounds allow: "[0, 1]", "(0, 180)", ">= 1"."""
+    bounds = {name: getattr(m, name) for m in info.metadata for name in ("ge", "gt", "le", "lt") if hasattr(m, name)}
+    low = next((f"{'[' if n == 'ge' else '('}{bounds[n]:g}" for n in ("ge", "gt") if n in bounds), None)
+    high = next((f"{bounds[n]:g}{']' if n == 'le' else ')'}" for n in ("le", "lt") if n in bounds), None)
+    if low and high:
+        return f"in {low}, {high}"
+    if low:
+        return f"{'>=' if low[0] == '[' else '>'} {low[1:]}"
+    return f"{'<=' if high[-1] == ']' else '<'} {high[:-1]}" if high else "finite"
+
+
+def _first_error(exc: ValidationError, model: type[BaseModel]) -> str:
+    """One line for a config's first validation error: a value out of its field's range names the field, the value
+    and the range ("gamma 2: must be in [0, 1]"); a validator's own message is kept as it is."""
     err = exc.errors()[0]
-    return f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}"
+    where = ".".join(str(p) for p in err["loc"])
+    if err["type"] == "value_error":
+        return str(err["ctx"]["error"])
+    info = _field(model, err["loc"])
+    if info is not None and err["type"] in ("greater_than_equal", "greater_than", "less_than_equal", "less_than",
+                                            "finite_number"):
+        return f"{err['loc'][-1]} {err['input']!r}: must be {_allowed(info)}"
+    return f"{where}: {err['msg']}"
 
 
 def load_preset(name: str) -> MethodConfig:
@@ -147,5 +214,23 @@ def load_preset(name: str) -> MethodConfig:
     try:
         return MethodConfig.model_validate(json.loads(path.read_text()))
     except (ValueError, ValidationError) as exc:
-        detail = _first_error(exc) if isinstance(exc, ValidationError) else str(exc)
+        detail = _first_error(exc, MethodConfig) if isinstance(exc, ValidationError) else str(exc)
         raise PresetError(f"preset file {path}: {detail}") from None
+
+
+def load_method(spec: str) -> MethodConfig:
+    """The method a `--method` spec names, for every command that takes one: a preset ("ours") or a variant of
+    one, "ours:tau=0.9,gamma=0.05" (name=value pairs of `SETTINGS`; a value is read as JSON when it parses, else
+    as text: "uniform=index", "refine=true"). The config is named as written, so variants stay apart in results."""
+    base, _, params = spec.partition(":")
+    config = load_preset(base.strip())
+    changes: dict = {}
+    for item in filter(None, params.split(",")):
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise PresetError(f"method {spec!r}: expected name=value after ':', got {item!r}")
+        try:
+            changes[key.strip()] = json.loads(value)
+        except ValueError:
+            changes[key.strip()] = value.strip()
+    return config.override(name=spec, **changes)

@@ -7,7 +7,7 @@ _WHERE = {
     "category_counts": ".openeqa", "load_questions": ".openeqa", "load_setting": ".openeqa",
     "Judgement": ".judge", "LLMMatchJudge": ".judge", "judge_predictions": ".judge", "judge_prompt": ".judge",
     "llm_match": ".judge", "openeqa_truncate": ".judge", "parse_mark": ".judge",
-    "PredictionLog": ".runs", "RunSummary": ".runs", "ScoreStore": ".runs", "parse_method": ".runs",
+    "PredictionLog": ".runs", "RunSummary": ".runs", "ScoreStore": ".runs",
     "read_predictions": ".runs", "record_key": ".runs", "run_evaluation": ".runs",
     "Results": ".tables", "Table": ".tables", "table2": ".tables", "table3": ".tables", "table4": ".tables",
     "table_s3": ".tables", "table_s4": ".tables", "write_report": ".tables",

@@ -23,7 +23,7 @@ from typing import Sequence
 import numpy as np
 
 from ..answer import Answerer
-from ..config import MethodConfig, PresetError, load_preset
+from ..config import MethodConfig, load_method
 from ..checks import check_at_least, check_choice, check_device, check_folder, check_output_file
 from ..errors import EpisodeError, ParameterError
 from ..jsonl import append_jsonl, read_jsonl
@@ -35,22 +35,6 @@ from ..projection.maps import check_interpolation
 from .openeqa import SETTINGS, Question, by_episode, load_setting, shard_episodes
 
 Key = tuple[str, str, int, str]  # question_id, method, k, setting
-
-
-def parse_method(text: str) -> MethodConfig:
-    """"ours" or a variant "ours:tau=0.9,gamma=0.05" (any MethodConfig or selector field); named as written."""
-    base, _, params = text.partition(":")
-    config = load_preset(base)
-    changes: dict = {}
-    for item in filter(None, params.split(",")):
-        name, eq, value = item.partition("=")
-        if not eq:
-            raise PresetError(f"method {text!r}: expected name=value after ':', got {item!r}")
-        try:
-            changes[name.strip()] = json.loads(value)
-        except ValueError:
-            changes[name.strip()] = value.strip()
-    return config.override(name=text, **changes)
 
 
 class PredictionLog:
@@ -153,7 +137,7 @@ def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequenc
     check_choice(keep, KEEPS, "keep")
     if interpolation is not None:
         check_interpolation(interpolation)
-    configs = [parse_method(m).override(interpolation=interpolation) for m in methods]
+    configs = [load_method(m).override(interpolation=interpolation) for m in methods]
     check_device(device)
     check_folder(cache_dir or default_cache_dir(), "the memory cache")
     check_output_file(out, "the predictions file")
@@ -226,7 +210,7 @@ class EpisodeWorker:
     def __init__(self, methods: Sequence[str], settings: Sequence[str], frames_root: str | Path,
                  cache_dir: str | Path | None = None, device: str | None = None, keep: str = "all",
                  interpolation: str | None = None):
-        self.configs = [parse_method(m).override(interpolation=interpolation) for m in methods]
+        self.configs = [load_method(m).override(interpolation=interpolation) for m in methods]
         self.frames_root, self.device = frames_root, device
         models: dict[str, object] = {}
         pool = MemoryPool(size=2 * len(settings))  # one episode's memories in every setting, shared by the methods

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import MethodConfig, load_preset
+from ..config import MethodConfig, load_method
 from ..errors import OmniEQAError
 from ..memory import EpisodeMemory, default_cache_dir
 from ..pipeline import MemoryPool, Pipeline, SelectionResult
@@ -189,8 +189,9 @@ class Service:
     # --- questions --------------------------------------------------------------------------------------------
     def method_config(self, method: str, k: int | None = None, gamma: float | None = None,
                       tau: float | None = None) -> MethodConfig:
-        """A preset as `omnieqa select --method M --model <served model> --face-size <served>` builds it."""
-        preset = load_preset(method)
+        """A method spec (a preset or a variant) as `omnieqa select --method M --model <served model> --face-size
+        <served>` builds it."""
+        preset = load_method(method)
         return preset.override(model=self.config.model if preset.model else None, k=k, gamma=gamma, tau=tau,
                                face_size=self.config.face_size)
 
