@@ -152,15 +152,26 @@ def ingest(
     results, report = ingest_many(folders, out, relevance, runner, episodes_root, face_size, no_rotation,
                                   interpolation, cache, keep, show_progress=not quiet and sys.stderr.isatty(),
                                   candidates=candidates, save_faces=save_faces)
+    for line in _ingest_lines(results, report, engine):
+        typer.echo(line)
+
+
+def _ingest_lines(results, report, engine: str) -> list[str]:
+    """What `ingest` prints: the model's encoding time (of all episodes, once), then per episode its counts and
+    the time of its own outputs (projection and contact sheet, the encoding not counted again) and files."""
+    from .errors import counted
+
+    lines = []
     if report is not None:
-        typer.echo(f"encoded {report.frames} frames in {report.seconds:.2f} s ({report.frames_per_second:.1f} "
-                   f"frames/s, {engine} engine)")
+        lines.append(f"model encoding: {counted(report.frames, 'frame')} in {report.seconds:.2f} s "
+                     f"({report.frames_per_second:.1f} frames/s, {engine} engine)")
     for result in results:
-        typer.echo(f"{result.episode}: {result.frames} frames -> {result.views} views of {result.face_size}px "
-                   f"in {result.seconds:.2f} s")
+        lines.append(f"{result.episode}: {counted(result.frames, 'frame')} -> {counted(result.views, 'view')} of "
+                     f"{result.face_size}px; projection and contact sheet in {result.seconds:.2f} s")
         if result.memory:
-            typer.echo(f"memory: {result.memory} ({result.memory_bytes / 1e6:.1f} MB)")
-        typer.echo(f"contact sheet: {result.contact_sheet}")
+            lines.append(f"memory: {result.memory} ({result.memory_bytes / 1e6:.1f} MB)")
+        lines.append(f"contact sheet: {result.contact_sheet}")
+    return lines
 
 
 @app.command()
@@ -190,19 +201,19 @@ def project(
 
 _EPISODE = typer.Argument(..., help="Episode folder: frames in time order, or an OpenEQA episode.")
 _QUESTION = typer.Argument(..., help="The question about the episode.")
-_METHOD = typer.Option("ours", "--method", help=f"Preset: {', '.join(preset_names())}.")
-_MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's. lite (offline, "
-                                                  "CPU, int8) finds large furniture and fixtures, misses small "
-                                                  "objects, colours and text: evidence recall@5 0.79, top-1 0.55 "
-                                                  "with ours, 0.77 and 0.55 with mmr on the labelled rooms; on four "
-                                                  "unseen rooms recall@5 0.52 (ours), 0.59 (mmr), top-1 0.28 "
-                                                  "(benchmarks/evidence.py) "
-                                                  "[default: the preset's].")
+_METHOD = typer.Option("ours", "--method", help=f"Preset ({', '.join(preset_names())}) or a variant of one: "
+                                                "ours:tau=0.9,uniform=index (any method or selector setting).")
+_MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's: blip2:<id or "
+                                                  "folder>[+<adapter>], clip:..., siglip:..., or lite: offline, on "
+                                                  "the CPU, int8 (ImageNet labels of EfficientNet-Lite0 matched to "
+                                                  "the question by MiniLM): finds large furniture and fixtures, "
+                                                  "misses small objects, colours and text (its recall: README, "
+                                                  "'The offline lite model') [default: the preset's].")
 _K = typer.Option(None, "-k", help="How many views [default: the preset's, 5].")
-_GAMMA = typer.Option(None, help="DAGS threshold on the match probability (the raw score only for a model with "
-                                 "no probability: a CLIP checkpoint with no fitted calibration) [default: the "
-                                 "preset's].")
-_TAU = typer.Option(None, help="DAGS similarity threshold [default: the preset's].")
+_GAMMA = typer.Option(None, help="DAGS threshold on the match probability, in [0, 1] (on the cosine for a model "
+                                 "with no probability: a CLIP checkpoint with no fitted calibration; a method with "
+                                 "threshold_on=score takes any value on its raw score) [default: the preset's].")
+_TAU = typer.Option(None, help="DAGS similarity threshold, a cosine in [-1, 1] [default: the preset's].")
 _FACE_SIZE = typer.Option(None, help="Cube face size in px [default: frame width / 4].")
 _CANDIDATES = typer.Option(None, help="Candidate layout, overriding the preset's: cube, ring:N (N horizontal "
                                       "90-degree views and top and bottom), views:y45p0f90,... , a layout .json "
@@ -226,17 +237,16 @@ _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 
 def _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine, interpolation, keep, cache,
               device, quiet, as_json, no_ingest, out):
-    """The shared set-up of `select` and `ask`, every setting checked before any model loads:
-    (config, episode, pipeline)."""
+    """The shared set-up of `select` and `ask`, every setting checked before any model loads: (episode, pipeline)."""
     import warnings
 
     from .checks import check_folder
-    from .config import load_preset
+    from .config import load_method
     from .episode import load_episode
     from .models import parse_spec
     from .pipeline import Pipeline
 
-    config = load_preset(method).override(model=model, k=k, gamma=gamma, tau=tau, face_size=face_size,
+    config = load_method(method).override(model=model, k=k, gamma=gamma, tau=tau, face_size=face_size,
                                           candidates=candidates, refine=refine, interpolation=interpolation)
     if config.model is not None:
         parse_spec(config.model)
@@ -250,14 +260,13 @@ def _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refi
     pipeline.settings(ep)  # checks the face size against the frames
     for warning in caught:
         err.print(f"[yellow]warning:[/] {warning.message}", highlight=False)
-    return config, ep, pipeline
+    return ep, pipeline
 
 
-def _report(out, config, ep, result, pixels, extra=None):
+def _report(out, ep, result, pixels, extra=None):
     from .report import write_selection_report
 
-    gamma_line = config.selector.gamma if config.selector.name == "dags" else None
-    return write_selection_report(out, ep, result, pixels, config.model, gamma_line, extra)
+    return write_selection_report(out, ep, result, pixels, extra)
 
 
 @app.command()
@@ -271,11 +280,11 @@ def select(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _M
     """Choose the K views of an episode that best answer a question, and show why."""
     import json as json_lib
 
-    config, ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine,
-                                     interpolation, keep, cache, device, quiet, as_json, no_ingest, out)
+    ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine,
+                             interpolation, keep, cache, device, quiet, as_json, no_ingest, out)
     result = pipeline.select(ep, question)
     pixels = pipeline.materialize(ep, result) if out else None
-    report = _report(out, config, ep, result, pixels) if out else None
+    report = _report(out, ep, result, pixels) if out else None
     if as_json:
         typer.echo(json_lib.dumps(result.to_json(candidates=scores)))
         return
@@ -306,8 +315,8 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
 
     check_answerer_spec(answerer)
     template = Prompt.from_file(prompt) if prompt else None
-    config, ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine,
-                                     interpolation, keep, cache, device, quiet, as_json, no_ingest, out)
+    ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine,
+                             interpolation, keep, cache, device, quiet, as_json, no_ingest, out)
     vlm = load_answerer(answerer, prompt=template, base_url=base_url, device=device)
     result = pipeline.select(ep, question)
     pixels = pipeline.materialize(ep, result)
@@ -315,7 +324,7 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
     result.seconds["answer"] = reply.seconds
     extra = {"answer": reply.text, "answerer": vlm.spec, "prompt_tokens": reply.prompt_tokens,
              "completion_tokens": reply.completion_tokens}
-    report = _report(out, config, ep, result, pixels, extra) if out else None
+    report = _report(out, ep, result, pixels, extra) if out else None
     if as_json:
         typer.echo(json_lib.dumps({**result.to_json(candidates=scores), **extra}))
         return

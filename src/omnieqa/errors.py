@@ -8,6 +8,11 @@ import re
 from pathlib import Path
 
 
+def counted(n: int, noun: str) -> str:
+    """"1 frame", "5 frames": a count and its noun, in the plural unless it is one."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 class OmniEQAError(Exception):
     """Base class of every error caused by input, configuration or data (not by a bug)."""
 

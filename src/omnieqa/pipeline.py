@@ -17,13 +17,14 @@ from typing import Sequence
 import numpy as np
 
 from .checks import check_choice, check_device, check_folder
-from .config import MethodConfig, PresetError, SelectorConfig, load_preset
+from .config import MethodConfig, PresetError, SelectorConfig, load_method
 from .episode import Episode
-from .errors import OmniEQAError
+from .errors import OmniEQAError, counted
 from .memory import KEEPS, EpisodeMemory, ProjectionSettings, build_memory, default_cache_dir
 from .models import Scores, load_model
+from .models.base import description_key
 from .refine import Reserve, refine_views
-from .selection import Selection, dags, mmr, top_k, uniform
+from .selection import Selection, dags, earlier_similarity, mmr, top_k, uniform
 from .views import CandidateView, auto_face_size, candidate_views, materialize, view_layout
 
 
@@ -65,6 +66,8 @@ class SelectionResult:
     relevance_on: str | None = None        # "probability" or "score": which of the two `relevance` is
     seconds: dict[str, float] = field(default_factory=dict)
     refined: RefinedViews | None = None    # the selected views after refinement, when the method refines
+    config: dict | None = None             # how it was made: `Pipeline.resolved_config`
+    similarity: tuple[np.ndarray, np.ndarray] | None = None  # `selection.earlier_similarity` of the choice
 
     @property
     def chosen(self) -> list[CandidateView]:
@@ -88,12 +91,40 @@ class SelectionResult:
                              None if r.probability is None else r.probability[j]), "refined_from": c.id}
                 for j, (v, c) in enumerate(zip(r.views, r.origins))]
 
+    def explanation(self) -> dict | None:
+        """Why each chosen candidate (before any refinement) was chosen, from the selector's own record: its
+        relevance, whether it passed gamma (DAGS only, else None), its largest cosine to the candidates chosen
+        before it and which of them that was, and how many candidates tau turned away as too like it; and every
+        candidate tau turned away. None without relevance (a method with no model) or without `config`."""
+        if self.relevance is None or self.config is None:
+            return None
+        selector = self.config["method"]["selector"]
+        gamma = selector["gamma"] if selector["name"] == "dags" else None
+        chosen = list(self.selection.indices)
+        blocked = [c for _, c in self.selection.rejected]
+        rows = []
+        for j, i in enumerate(chosen):
+            first = self.similarity is None or j == 0
+            rows.append({"view": self.views[i].id, "relevance": float(self.relevance[i]),
+                         "passed_gamma": None if gamma is None else bool(self.relevance[i] >= gamma),
+                         "max_cosine_to_earlier": None if first else float(self.similarity[0][j]),
+                         "most_similar_earlier": None if first else self.views[chosen[self.similarity[1][j]]].id,
+                         "rejected_by_tau": blocked.count(i)})
+        return {"relevance_on": self.relevance_on, "gamma": gamma,
+                "tau": selector["tau"] if selector["name"] == "dags" else None, "chosen": rows,
+                "rejected_by_tau": [{"view": self.views[r].id, "like": self.views[c].id}
+                                    for r, c in self.selection.rejected]}
+
     def to_json(self, candidates: bool = False) -> dict:
         """The JSON object of `omnieqa select --json`; all candidates with `candidates`. Every view carries where
         it looks (yaw_deg, pitch_deg, fov_deg; None for whole frames); refined views name the view they were
-        refined from."""
+        refined from; `config` says how it was made (`Pipeline.resolved_config`), `explanation` why each view
+        was chosen (`explanation`)."""
         out = {"question": self.question, "method": self.method, "k": self.k, "fallback": self.selection.fallback,
                "selected": self._selected_rows()}
+        if self.config is not None:
+            out["config"] = self.config
+            out["explanation"] = self.explanation()
         if self.refined is not None:
             out["refinement"] = {"moves": self.refined.moves, "probed": self.refined.probed}
         if candidates:
@@ -146,7 +177,7 @@ class Pipeline:
     def __init__(self, config: MethodConfig | str, model=None, device: str | None = None,
                  cache_dir: str | Path | None = None, keep: str = "all", show_progress: bool = True,
                  require_memory: bool = False, memories: "MemoryPool | None" = None):
-        self.config = load_preset(config) if isinstance(config, str) else config
+        self.config = load_method(config) if isinstance(config, str) else config
         # checked here, before the model loads on first use
         check_choice(keep, KEEPS, "keep")
         check_device(device)
@@ -194,6 +225,22 @@ class Pipeline:
     def candidates(self, episode: Episode) -> list[CandidateView]:
         return candidate_views(episode, self.candidate_kind(episode))
 
+    def resolved_config(self, episode: Episode, memory: EpisodeMemory | None = None) -> dict:
+        """How this pipeline selects on `episode`, every default resolved, JSON-able: "method", the config
+        (`MethodConfig.model_dump`) with the candidates and face size the episode gets (whole frames, and no face
+        size, for a perspective episode; a quarter of the frame width unless set); "model", the relevance model
+        as the memory keys it (its spec, its one description, that description's key, the memory's key), None
+        without one; "keep", what the memory keeps (None without a memory)."""
+        settings = self.settings(episode)
+        method = self.config.model_copy(update={"candidates": settings.candidates, "face_size": settings.face_size})
+        model = None
+        if memory is not None:
+            description = memory.model.describe()
+            model = {"spec": memory.model.spec, "description": description,
+                     "description_key": description_key(description), "memory_key": memory.key}
+        return {"method": method.model_dump(mode="json"), "model": model,
+                "keep": self.keep if memory is not None else None}
+
     def select(self, episode: Episode, question: str, k: int | None = None) -> SelectionResult:
         """Select views for one question."""
         return self.select_many(episode, [question], k)[0]
@@ -212,8 +259,8 @@ class Pipeline:
         memory = self.memory(episode)
         views = memory.views if memory else self.candidates(episode)
         if max(ks) > len(views):
-            raise SelectionError(f"k={max(ks)} but episode {episode.name} has only {len(views)} candidate views; "
-                                 f"use -k {len(views)} or less")
+            raise SelectionError(f"k={max(ks)} but episode {episode.name} has only "
+                                 f"{counted(len(views), 'candidate view')}; use -k {len(views)} or less")
         opened = time.perf_counter()
         scores = self._scores(memory, cleaned, score_cache) if memory else None
         embeddings = memory.embeddings() if memory else None
@@ -223,6 +270,7 @@ class Pipeline:
         relevance_on = None if scores is None else \
             ("probability" if threshold_on == "probability" and scores.probability is not None else "score")
         index = {v: i for i, v in enumerate(views)} if self.config.refine is not None and memory else None
+        config = self.resolved_config(episode, memory)
         results = []
         for q, question in enumerate(cleaned):
             relevance = scores[q].relevance(threshold_on)[0] if scores else None
@@ -236,7 +284,9 @@ class Pipeline:
                     question, self.config.name, kk, selection, views,
                     score=None if scores is None else scores.score[q],
                     probability=None if scores is None or scores.probability is None else scores.probability[q],
-                    relevance=relevance, relevance_on=relevance_on, seconds=seconds)
+                    relevance=relevance, relevance_on=relevance_on, seconds=seconds,
+                    config={**config, "method": {**config["method"], "k": kk}},
+                    similarity=None if embeddings is None else earlier_similarity(embeddings, selection.indices))
                 if self.config.refine is not None and memory is not None:
                     t1 = time.perf_counter()
                     result.refined = self._refine(memory, result, embeddings, index)

@@ -1,12 +1,15 @@
 """The selection report: what was chosen for a question, where each view looks, and why.
 
 `write_selection_report(out, ...)` writes into `out` (replacing an earlier report's files there):
-- `selection.json` (the `--json` object, with all candidates);
+- `selection.json` (the `--json` object, with all candidates, the resolved configuration it was made with and
+  the explanation of each choice: `SelectionResult.to_json`);
 - `view_01_000123_front.png` ...: the selected views at answer resolution, in selection order;
 - `where_01_000123_front.png` ...: each selected view's footprint on a thumbnail of its 360-degree frame;
 - `scores.png`: the distribution of relevance over all candidates, gamma and the chosen ones marked;
 - `timeline.png`: relevance of every candidate over the episode (by frame), the chosen ones numbered;
-- `report.html`: all of it on one page that references only these files, so it opens offline.
+- `report.html`: all of it on one page that references only these files, so it opens offline: the settings
+  (gamma and tau among them), each view with its scores, whether it passed gamma, its largest cosine to the views
+  chosen before it and how many candidates tau turned away as too like it, and what the scores mean.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import cv2
 import numpy as np
 
 from .episode import Episode
+from .errors import counted
 from .images import write_image
 from .layouts import parse_view_name
 from .projection import in_view
@@ -61,8 +65,10 @@ def _figure(width_in: float = 8.0, height_in: float = 3.2):
     return fig, fig.add_subplot()
 
 
-def score_distribution_plot(path: Path, relevance: np.ndarray, chosen: Sequence[int], label: str,
-                            gamma: float | None) -> Path:
+def score_distribution_figure(relevance: np.ndarray, chosen: Sequence[int], label: str, gamma: float | None):
+    """The histogram of (N,) relevance with gamma's line and a numbered marker above each chosen candidate (in
+    selection order), as a matplotlib Figure. The legend sits above the axes: inside them it covered the markers
+    of the most relevant views, which are the chosen ones."""
     fig, ax = _figure()
     ax.hist(relevance, bins=min(60, max(10, relevance.size // 8)), color="#8aa4c8", edgecolor="white")
     if gamma is not None:
@@ -74,8 +80,14 @@ def score_distribution_plot(path: Path, relevance: np.ndarray, chosen: Sequence[
     ax.plot([], [], marker="v", color="#e67e22", linestyle="none", label="selected (rank)")
     ax.set_xlabel(label)
     ax.set_ylabel("candidate views")
-    ax.legend(loc="upper right", fontsize=8)
-    fig.savefig(path)
+    fig.legend(loc="outside upper center", fontsize=8, ncol=2, frameon=False)
+    return fig
+
+
+def score_distribution_plot(path: Path, relevance: np.ndarray, chosen: Sequence[int], label: str,
+                            gamma: float | None) -> Path:
+    """`score_distribution_figure` saved as a PNG at `path`."""
+    score_distribution_figure(relevance, chosen, label, gamma).savefig(path)
     return path
 
 
@@ -103,12 +115,73 @@ def timeline_plot(path: Path, views: Sequence[CandidateView], relevance: np.ndar
     return path
 
 
+# what a model's raw score is (`Scores.score`), by the kind its description names
+RAW_SCORES = {
+    "blip2": "BLIP-2's image-text matching logit difference, match minus mismatch (unbounded; 0 is even odds)",
+    "lite": "how much more the view shows the question's ImageNet labels than a typical view does (a geometric "
+            "lift; 1 is typical)",
+    "clip": "the cosine of the view's and the question's CLIP embeddings, in [-1, 1]",
+    "siglip": "the cosine of the view's and the question's SigLIP embeddings, in [-1, 1]",
+    "caption": "the MiniLM cosine of the view's caption and the question, in [-1, 1]",
+}
+PROBABILITY = ("the match probability, in [0, 1]: how likely the view shows what the question asks about, on "
+               "BLIP-2's scale (lite's and CLIP's scores are calibrated to it)")
+
+
+def _header_rows(episode: Episode, result, config: dict, explanation: dict | None) -> dict:
+    """The summary table's rows: the episode and everything the selection was made with."""
+    method, model = config["method"], config["model"]
+    selector = method["selector"]
+    rows = {"episode": f"{episode.name} ({counted(len(episode), 'frame')}, "
+                       f"{counted(len(result.views), 'candidate view')})",
+            "method": result.method,
+            "relevance model": f"{model['spec']} (description key {model['description_key']})" if model else "none",
+            "candidates": method["candidates"], "face size": "whole frames" if method["face_size"] is None
+            else f"{method['face_size']} px", "interpolation": method["interpolation"], "k": result.k,
+            "selector": selector["name"]}
+    if selector["name"] == "dags":
+        on = result.relevance_on or selector["threshold_on"]
+        rows["gamma"] = f"{selector['gamma']:g} (on the {'match probability' if on == 'probability' else 'raw score'})"
+    if selector["name"] == "dags" or method["refine"] is not None:
+        rows["tau"] = f"{selector['tau']:g} (cosine similarity)"
+    if selector["name"] == "mmr":
+        rows["lambda"] = f"{selector['lam']:g} ({selector['similarity']})"
+    if explanation is not None and selector["name"] == "dags":
+        rows["rejected by tau"] = counted(len(explanation["rejected_by_tau"]), "candidate")
+    if method["refine"] is not None:
+        rows["refinement"] = ", ".join(f"{key} {value}" for key, value in method["refine"].items())
+    if config["keep"] is not None:
+        rows["memory keeps"] = config["keep"]
+    rows["fallback"] = result.selection.fallback or "none"
+    return rows
+
+
+def _why(row: dict | None, gamma: float | None) -> list[str]:
+    """The lines of a card that say why its (chosen) view was chosen: `row` is its `explanation` row. Each number
+    is in a span named by its class, so a reader (or a test) can find it."""
+    if row is None:
+        return []
+    lines = []
+    if row["passed_gamma"] is not None:
+        verdict = "passed gamma" if row["passed_gamma"] else "below gamma (a fallback took it)"
+        lines.append(f'<span class="gamma-verdict">{verdict}</span>: relevance <span class="relevance">'
+                     f'{row["relevance"]:.4f}</span> {"&ge;" if row["passed_gamma"] else "&lt;"} {gamma:g}')
+    if row["max_cosine_to_earlier"] is None:
+        lines.append("the first view chosen")
+    else:
+        lines.append(f'max cosine to earlier views <span class="max-cosine">{row["max_cosine_to_earlier"]:.4f}'
+                     f'</span> ({html.escape(row["most_similar_earlier"])})')
+    if gamma is not None:
+        lines.append(f'tau turned away <span class="rejected-by-tau">{row["rejected_by_tau"]}</span> '
+                     f'{"candidate" if row["rejected_by_tau"] == 1 else "candidates"} as too like it')
+    return lines
+
+
 def write_selection_report(out: str | Path, episode: Episode, result, pixels: Sequence[np.ndarray],
-                           model_spec: str | None, gamma: float | None = None,
                            extra: dict | None = None) -> Path:
     """Write the report described in the module docstring; returns the path of report.html.
 
-    result: a `pipeline.SelectionResult`; pixels: its selected views in selection order.
+    result: a `pipeline.SelectionResult` with its `config`; pixels: its selected views in selection order.
     extra: more rows for the summary table (e.g. the answer).
     """
     out = Path(out)
@@ -119,53 +192,61 @@ def write_selection_report(out: str | Path, episode: Episode, result, pixels: Se
     if extra:
         payload.update(extra)
     (out / "selection.json").write_text(json.dumps(payload, indent=2) + "\n")
+    explanation = payload.get("explanation")
+    gamma = None if explanation is None else explanation["gamma"]
     by_index = {f.index: f for f in episode.frames}
     cards = []
-    for rank, (view, image) in enumerate(zip(result.selected, pixels), 1):
+    for rank, (view, image, row) in enumerate(zip(result.selected, pixels, payload["selected"]), 1):
         stem = f"{rank:02d}_{view.id.replace('/', '_')}"
         write_image(out / f"view_{stem}.png", image)
         frame = by_index[view.frame]
         write_image(out / f"where_{stem}.png", footprint_thumbnail(read_frame(frame, THUMB_W // 4), view.face))
-        i = result.selection.indices[rank - 1]
-        numbers = []
-        if result.score is not None:
-            numbers.append(f"score {result.score[i]:.4f}")
-        if result.probability is not None:
-            numbers.append(f"probability {result.probability[i]:.4f}")
-        cards.append(f"""<div class="card"><div class="rank">{rank}</div>
+        numbers = [f'<span class="{key}">{key} {row[key]:.4f}</span>' for key in ("score", "probability")
+                   if row[key] is not None]
+        lines = [" &middot; ".join(numbers)] if numbers else []
+        if "refined_from" in row:
+            lines.append(f"refined from {html.escape(row['refined_from'])}")
+        lines += _why(explanation["chosen"][rank - 1] if explanation else None, gamma)
+        cards.append(f"""<div class="card" data-view="{view.id}"><div class="rank">{rank}</div>
 <img class="view" src="view_{stem}.png" alt="{view.id}">
-<div class="meta"><b>{view.id}</b> &middot; {html.escape(frame.path.name)}<br>{' &middot; '.join(numbers)}</div>
+<div class="meta"><b>{view.id}</b> &middot; {html.escape(frame.path.name)}<br>{'<br>'.join(lines)}</div>
 <img class="where" src="where_{stem}.png" alt="where {view.id} looks in its frame"></div>""")
-    plots = ""
+    plots = legend = ""
     if result.relevance is not None:
         label = "match probability" if result.relevance_on == "probability" else "relevance score"
         score_distribution_plot(out / "scores.png", result.relevance, result.selection.indices, label, gamma)
         timeline_plot(out / "timeline.png", result.views, result.relevance, result.selection.indices, label, gamma)
         plots = """<h2>Relevance of every candidate</h2><img class="plot" src="scores.png" alt="score distribution">
 <img class="plot" src="timeline.png" alt="scores over the episode">"""
-    rows = {"episode": f"{episode.name} ({len(episode)} frames, {len(result.views)} candidate views)",
-            "method": result.method, "relevance model": model_spec or "none", "k": result.k,
-            "fallback": result.selection.fallback or "none",
+        model = result.config["model"]
+        raw = RAW_SCORES.get(model["description"].get("kind")) if model else None
+        used = "match probability" if result.relevance_on == "probability" else "raw score"
+        legend = (f'<p class="legend"><b>score</b>: the model\'s raw score, {html.escape(raw or "on its own scale")}.'
+                  + (f" <b>probability</b>: {html.escape(PROBABILITY)}." if result.probability is not None else "")
+                  + f" The selector uses the {used}.</p>")
+    rows = {**_header_rows(episode, result, result.config, explanation),
             **{key: value for key, value in (extra or {}).items() if isinstance(value, (str, int, float))}}
     table = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>" for k, v in rows.items())
     seconds = " &middot; ".join(f"{k} {v:.3f} s" for k, v in result.seconds.items())
     page = f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>omnieqa: {html.escape(result.question)}</title>
+<html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
+<title>omnieqa: {html.escape(result.question)}</title>
 <style>
 body {{ font-family: system-ui, sans-serif; margin: 24px; background: #fafafa; color: #222; }}
 h1 {{ font-size: 1.4em; }} table {{ border-collapse: collapse; margin-bottom: 16px; }}
 th {{ text-align: left; padding: 2px 12px 2px 0; color: #555; font-weight: 600; }}
-.cards {{ display: flex; flex-wrap: wrap; gap: 16px; }}
-.card {{ background: white; border: 1px solid #ddd; border-radius: 6px; padding: 8px; width: 420px; position: relative; }}
+.cards {{ display: grid; grid-template-columns: repeat(auto-fill, minmax(min(100%, 320px), 1fr)); gap: 16px; }}
+.card {{ background: white; border: 1px solid #ddd; border-radius: 6px; padding: 8px; position: relative; }}
 .rank {{ position: absolute; top: 12px; left: 12px; background: #e67e22; color: white; border-radius: 50%;
         width: 28px; height: 28px; text-align: center; line-height: 28px; font-weight: bold; }}
-.view {{ width: 420px; height: auto; display: block; }} .where {{ width: 420px; margin-top: 6px; }}
+.view, .where {{ width: 100%; height: auto; display: block; }} .where {{ margin-top: 6px; }}
 .meta {{ font-size: 0.9em; margin-top: 4px; }} .plot {{ max-width: 100%; display: block; margin: 8px 0; }}
-.seconds {{ color: #777; font-size: 0.85em; }}
+.seconds, .legend {{ color: #777; font-size: 0.85em; }}
 </style></head><body>
 <h1>{html.escape(result.question)}</h1>
 <table>{table}</table>
 <h2>Selected views, in selection order</h2>
+{legend}
 <div class="cards">{''.join(cards)}</div>
 {plots}
 <p class="seconds">{seconds}</p>

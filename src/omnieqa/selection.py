@@ -1,6 +1,7 @@
 """Selectors: which K of N candidate views to answer from. Pure functions over NumPy arrays.
 
-Every selector returns a `Selection`: candidate indices in selection order and the fallback that fired (DAGS only).
+Every selector returns a `Selection`: candidate indices in selection order, the fallback that fired and the
+candidates tau turned away (DAGS only).
 
 A selector may be told where its candidates sit: `frames` (N,), the time position of each candidate's frame, and
 `horizontal` (N,) bool, whether it looks sideways (a front, right, back or left face, or a whole perspective
@@ -13,6 +14,8 @@ the candidate indices and ties break towards the lower index (the earlier view):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
+
 import numpy as np
 
 from .errors import ParameterError
@@ -22,10 +25,13 @@ FALLBACKS = ("uniform-temporal", "uniform-index", "relaxed", "low", "fill")
 
 @dataclass(frozen=True)
 class Selection:
-    """indices: chosen candidates in selection order; fallback: the last DAGS fallback used, or None."""
+    """indices: chosen candidates in selection order; fallback: the last DAGS fallback used, or None; rejected:
+    (candidate, chosen) for each candidate DAGS's diversity test turned away, in the order they were tested, with
+    the chosen candidate it was most similar to then (the relaxed fallback may take some of them after all)."""
 
     indices: tuple[int, ...]
     fallback: str | None = None
+    rejected: tuple[tuple[int, int], ...] = ()
 
 
 def _check_scores(scores) -> np.ndarray:
@@ -54,6 +60,16 @@ def _check_embeddings(embeddings, n: int) -> np.ndarray:
     if np.any(squared == 0):
         raise ValueError(f"embedding {int(np.flatnonzero(squared == 0)[0])} is zero; it has no direction")
     return emb if np.all(np.abs(squared - 1.0) < 2e-6) else emb / np.sqrt(squared)[:, None]
+
+
+def earlier_similarity(embeddings, indices: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """For candidates `indices` in selection order: (K,) each one's largest cosine similarity to those before it
+    (NaN for the first) and (K,) the position in `indices` of the one it is most similar to (-1 for the first),
+    from (N, D) `embeddings` (normalised here if they are not)."""
+    emb = _check_embeddings(np.asarray(embeddings)[list(indices)], len(indices))
+    cos = emb @ emb.T
+    earlier = np.array([int(np.argmax(cos[j, :j])) if j else -1 for j in range(len(indices))], dtype=int)
+    return np.array([cos[j, e] if j else np.nan for j, e in enumerate(earlier)]), earlier
 
 
 def _check_layout(frames, horizontal, n: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -154,6 +170,8 @@ def dags(scores, embeddings, k: int, gamma: float = 0.1, tau: float = 0.97, fram
     scores = _check_scores(scores)
     emb = _check_embeddings(embeddings, scores.size)
     k = min(_check_k(k), scores.size)
+    if np.isnan(gamma) or np.isnan(tau):  # every comparison with NaN is false: no view would pass, silently
+        raise ParameterError(f"gamma and tau must be numbers, got gamma {gamma}, tau {tau}")
     layout = _check_layout(frames, horizontal, scores.size)
     high = np.flatnonzero(scores >= gamma)
     if high.size == 0:
@@ -162,6 +180,7 @@ def dags(scores, embeddings, k: int, gamma: float = 0.1, tau: float = 0.97, fram
     rank = _tie_rank(scores.size, k, layout)
     chosen: list[int] = []
     rejected: list[int] = []
+    turned_away: list[tuple[int, int]] = []  # (candidate, the chosen one it resembled): what tau did, for reports
     # max_sim[i]: the largest cosine similarity of candidate i to any member of S, kept up to date as S grows,
     # so each diversity test is one lookup instead of a product with all of S.
     max_sim = np.full(scores.size, -np.inf)
@@ -170,13 +189,17 @@ def dags(scores, embeddings, k: int, gamma: float = 0.1, tau: float = 0.97, fram
         chosen.append(i)
         np.maximum(max_sim, emb @ emb[i], out=max_sim)
 
+    def turn_away(i: int) -> None:
+        turned_away.append((i, chosen[int(np.argmax(emb[chosen] @ emb[i]))]))
+
     for i in _by_score(scores, rank, high):
         if not chosen or max_sim[i] < tau:
             add(i)
         else:
             rejected.append(i)
+            turn_away(i)
         if len(chosen) >= k:
-            return Selection(tuple(chosen))
+            return Selection(tuple(chosen), None, tuple(turned_away))
     fallback = None
     if rejected:
         for i in rejected[:k - len(chosen)]:
@@ -189,11 +212,13 @@ def dags(scores, embeddings, k: int, gamma: float = 0.1, tau: float = 0.97, fram
             if max_sim[i] < tau:
                 add(i)
                 fallback = "low"
+            else:
+                turn_away(i)
     if len(chosen) < k:
         taken = set(chosen)
         chosen += [i for i in _by_score(scores, rank) if i not in taken][:k - len(chosen)]
         fallback = "fill"
-    return Selection(tuple(chosen), fallback)
+    return Selection(tuple(chosen), fallback, tuple(turned_away))
 
 
 def mmr(scores, embeddings, k: int, lam: float = 0.5, frames=None, horizontal=None, redundancy=None) -> Selection:
