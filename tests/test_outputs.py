@@ -253,3 +253,19 @@ def test_counts_and_times_say_what_they_are(tmp_path):
         "ep: 5 frames -> 30 views of 256px; projection and contact sheet in 0.67 s"]
     help_text = runner.invoke(app, ["select", "--help"], env={"COLUMNS": "200"}).output
     assert "lite: offline" in help_text and "recall" in help_text and "0.79" not in help_text
+
+
+def test_the_service_builds_methods_as_select_does(tiny_blip2, tmp_path):
+    """`serve --method` and each request's method, gamma and tau go through the same parser and checks (a
+    refused value answers 422 with the message, as every OmniEQAError does)."""
+    from omnieqa.service import ServeConfig, Service
+
+    spec = f"blip2:{tiny_blip2}"
+    service = Service(ServeConfig(model=spec, method="mmr:similarity=cosine", cache=tmp_path / "cache"),
+                      model=load_model(spec, device="cpu"))
+    assert service.default == load_method("mmr:similarity=cosine").override(model=spec)
+    assert service.method_config("ours:uniform=index", k=2).selector.uniform == "index"
+    with pytest.raises(PresetError, match=r"gamma 2: must be in \[0, 1\]"):
+        service.method_config("ours", gamma=2.0)
+    with pytest.raises(PresetError, match=r"tau 5.0: must be in \[-1, 1\]"):
+        service.method_config("ours", tau=5.0)

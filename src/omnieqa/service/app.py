@@ -34,10 +34,11 @@ PUBLIC = ("/healthz",)
 
 class Question(BaseModel):
     question: str = Field(..., description="The question about the episode.")
-    method: Optional[str] = Field(None, description="Preset (ours, rag-blip-cube, mmr, ...) [default: the server's].")
+    method: Optional[str] = Field(None, description="Preset (ours, rag-blip-cube, mmr, ...) or a variant "
+                                  "(mmr:similarity=cosine), as `select --method` [default: the server's].")
     k: Optional[int] = Field(None, ge=1, description="How many views [default: the preset's].")
-    gamma: Optional[float] = Field(None, description="DAGS score threshold.")
-    tau: Optional[float] = Field(None, description="DAGS similarity threshold.")
+    gamma: Optional[float] = Field(None, description="DAGS threshold on the match probability, in [0, 1].")
+    tau: Optional[float] = Field(None, description="DAGS similarity threshold, a cosine in [-1, 1].")
     scores: bool = Field(False, description="Include every candidate's scores.")
 
 
