@@ -57,7 +57,7 @@ def test_help_shows_every_default_of_every_option():
     assert "[default: cuda when available]" in select and "[default: off]" in select
     from omnieqa.presets import preset_names
 
-    assert f"Preset: {', '.join(preset_names())}. [default: ours]" in select  # a new preset is listed by itself
+    assert f"Preset ({', '.join(preset_names())}) or a variant" in select  # a new preset is listed by itself
     assert "ours-refine" in preset_names()
 
 

@@ -249,7 +249,7 @@ def test_counts_and_times_say_what_they_are(tmp_path):
     episode = SimpleNamespace(episode="ep", frames=5, views=30, face_size=256, seconds=0.67, memory=None,
                               contact_sheet="sheet.png")
     assert _ingest_lines([episode], report, "local")[:2] == [
-        "model encoding: 5 frames in 29.85 s (0.2 frames/s, local engine)",
+        "encoded 5 frames with the model in 29.85 s (0.2 frames/s, local engine)",
         "ep: 5 frames -> 30 views of 256px; projection and contact sheet in 0.67 s"]
     help_text = runner.invoke(app, ["select", "--help"], env={"COLUMNS": "200"}).output
     assert "lite: offline" in help_text and "recall" in help_text and "0.79" not in help_text

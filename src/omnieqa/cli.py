@@ -163,7 +163,7 @@ def _ingest_lines(results, report, engine: str) -> list[str]:
 
     lines = []
     if report is not None:
-        lines.append(f"model encoding: {counted(report.frames, 'frame')} in {report.seconds:.2f} s "
+        lines.append(f"encoded {counted(report.frames, 'frame')} with the model in {report.seconds:.2f} s "
                      f"({report.frames_per_second:.1f} frames/s, {engine} engine)")
     for result in results:
         lines.append(f"{result.episode}: {counted(result.frames, 'frame')} -> {counted(result.views, 'view')} of "

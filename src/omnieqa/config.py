@@ -192,14 +192,15 @@ def _allowed(info: FieldInfo) -> str:
     return f"{'<=' if high[-1] == ']' else '<'} {high[:-1]}" if high else "finite"
 
 
-def _first_error(exc: ValidationError, model: type[BaseModel]) -> str:
-    """One line for a config's first validation error: a value out of its field's range names the field, the value
-    and the range ("gamma 2: must be in [0, 1]"); a validator's own message is kept as it is."""
+def _first_error(exc: ValidationError, model: type[BaseModel] | None = None) -> str:
+    """One line for a model's first validation error: a value out of its field's range (in `model`, the validated
+    class) names the field, the value and the range ("gamma 2: must be in [0, 1]"); a validator's own message is
+    kept as it is."""
     err = exc.errors()[0]
     where = ".".join(str(p) for p in err["loc"])
     if err["type"] == "value_error":
         return str(err["ctx"]["error"])
-    info = _field(model, err["loc"])
+    info = None if model is None else _field(model, err["loc"])
     if info is not None and err["type"] in ("greater_than_equal", "greater_than", "less_than_equal", "less_than",
                                             "finite_number"):
         return f"{err['loc'][-1]} {err['input']!r}: must be {_allowed(info)}"
