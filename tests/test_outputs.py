@@ -24,7 +24,8 @@ from omnieqa.models.base import description_key
 from omnieqa.pipeline import Pipeline, SelectionResult
 from omnieqa.report import score_distribution_figure, write_selection_report
 from omnieqa.selection import dags, earlier_similarity
-from omnieqa.views import candidate_views, view_layout
+from omnieqa.layouts import ViewSpec
+from omnieqa.views import CandidateView, candidate_views, view_layout
 
 runner = CliRunner()
 QUESTION = "Where is the red sofa?"
@@ -174,23 +175,33 @@ def _literal_walk(relevance, emb, k, gamma, tau):
     return chosen, rejected
 
 
+def _synthetic_result(episode, config_spec: str, cache):
+    """A DAGS result over the episode's 30 cube faces with relevance and embeddings made so that tau acts: the
+    views come in near-duplicate pairs of alike relevance. (result, relevance (N,), embeddings (N, 16))."""
+    views = candidate_views(episode)
+    n = len(views)
+    rng = np.random.default_rng(4)
+    relevance = rng.uniform(0, 0.99, n // 2).repeat(2) + rng.uniform(0, 0.01, n)
+    emb = rng.normal(size=(n // 2, 16)).repeat(2, axis=0) + 0.05 * rng.normal(size=(n, 16))
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    config = Pipeline(load_method(config_spec), cache_dir=cache).resolved_config(episode)
+    selector = config["method"]["selector"]
+    selection = dags(relevance, emb, config["method"]["k"], selector["gamma"], selector["tau"], *view_layout(views))
+    result = SelectionResult(QUESTION, config["method"]["name"], config["method"]["k"], selection, views,
+                             score=np.log(relevance), probability=relevance, relevance=relevance,
+                             relevance_on="probability", config=config,
+                             similarity=earlier_similarity(emb, selection.indices))
+    return result, relevance, emb
+
+
 def test_report_explains_each_choice(sample_episode_dir, tmp_path):
     """The numbers on each card equal those computed from the candidates: the relevance and whether it passed
     gamma, the largest cosine to the views chosen before it, and how many candidates tau turned away as too like
     it (a literal walk of Algorithm 1); the header shows gamma, tau and the total turned away."""
     episode = load_episode(sample_episode_dir)
-    views = candidate_views(episode)
-    n, k, gamma, tau = len(views), 5, 0.3, 0.9
-    rng = np.random.default_rng(4)
-    relevance = rng.uniform(0, 0.99, n // 2).repeat(2) + rng.uniform(0, 0.01, n)  # a pair's views: alike, both
-    emb = rng.normal(size=(n // 2, 16)).repeat(2, axis=0) + 0.05 * rng.normal(size=(n, 16))  # near-duplicate pairs
-    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
-    selection = dags(relevance, emb, k, gamma, tau, *view_layout(views))
-    config = Pipeline(load_method(f"ours:gamma={gamma},tau={tau},model=lite"), cache_dir=tmp_path / "cache"
-                      ).resolved_config(episode)
-    result = SelectionResult(QUESTION, config["method"]["name"], k, selection, views, score=np.log(relevance),
-                             probability=relevance, relevance=relevance, relevance_on="probability",
-                             config=config, similarity=earlier_similarity(emb, selection.indices))
+    k, gamma, tau = 5, 0.3, 0.9
+    result, relevance, emb = _synthetic_result(episode, f"ours:gamma={gamma},tau={tau},model=lite", tmp_path / "c")
+    views, selection = result.views, result.selection
     page = write_selection_report(tmp_path, episode, result, [np.zeros((8, 8, 3), np.uint8)] * k).read_text()
     chosen, rejected = _literal_walk(relevance, emb, k, gamma, tau)
     assert selection.fallback is None and list(selection.indices) == chosen and rejected, "tau must act here"
@@ -209,6 +220,29 @@ def test_report_explains_each_choice(sample_episode_dir, tmp_path):
     assert [(r["view"], r["like"]) for r in explained["rejected_by_tau"]] == \
         [(views[r].id, views[c].id) for r, c in rejected]
     assert "grid-template-columns: repeat(auto-fill" in page and "width: 420px" not in page  # cards fill the page
+
+
+def test_refined_cards_explain_the_view_they_came_from(sample_episode_dir, tmp_path):
+    """A refined view's card explains the candidate it was refined from; a view that took a slot freed by a merge
+    says so instead of borrowing another view's reasons."""
+    from omnieqa.pipeline import RefinedViews
+
+    episode = load_episode(sample_episode_dir)
+    result, relevance, _ = _synthetic_result(episode, "ours-refine:model=lite,k=3", tmp_path / "c")
+    chosen = [result.views[i] for i in result.selection.indices]
+    refill = next(v for v in result.views if v not in chosen)
+    origins = (chosen[0], chosen[1], refill)
+    moved = tuple(CandidateView.looking(v.frame, ViewSpec((v.spec.yaw_deg + 195 + 10 * j) % 360 - 180, 0.0, 120.0))
+                  for j, v in enumerate(origins))  # turned apart, so no two share a name
+    result.refined = RefinedViews(moved, np.ones(3), np.full(3, 0.5), 2, 9, origins)
+    page = write_selection_report(tmp_path, episode, result, [np.zeros((8, 8, 3), np.uint8)] * 3).read_text()
+    parser = _Cards()
+    parser.feed(page)
+    cards = [parser.cards[v.id] for v in moved]
+    assert cards[1]["relevance"] == f"{relevance[result.selection.indices[1]]:.4f}"
+    assert cards[0]["probability"] == "probability 0.5000"  # the refined view's own numbers
+    assert "relevance" not in cards[2] and "took a slot that refinement freed by merging" in page
+    assert "<th>tau</th><td>0.97 (cosine similarity)</td>" in page and "<th>refinement</th>" in page
 
 
 def test_histogram_legend_leaves_the_rank_markers_visible():

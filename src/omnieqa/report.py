@@ -192,7 +192,7 @@ def write_selection_report(out: str | Path, episode: Episode, result, pixels: Se
     if extra:
         payload.update(extra)
     (out / "selection.json").write_text(json.dumps(payload, indent=2) + "\n")
-    explanation = payload.get("explanation")
+    explanation = payload.get("explanation")  # about the selector's choice: refined views name their origin
     gamma = None if explanation is None else explanation["gamma"]
     by_index = {f.index: f for f in episode.frames}
     cards = []
@@ -205,8 +205,12 @@ def write_selection_report(out: str | Path, episode: Episode, result, pixels: Se
                    if row[key] is not None]
         lines = [" &middot; ".join(numbers)] if numbers else []
         if "refined_from" in row:
-            lines.append(f"refined from {html.escape(row['refined_from'])}")
-        lines += _why(explanation["chosen"][rank - 1] if explanation else None, gamma)
+            lines.append(f"refined from {html.escape(row['refined_from'])} (what follows is about that view)")
+        origin = row.get("refined_from", row["view"])  # the selector chose the candidate a view was refined from
+        chosen = explanation and next((c for c in explanation["chosen"] if c["view"] == origin), None)
+        if explanation and chosen is None:
+            lines.append("took a slot that refinement freed by merging two views (the next candidate by relevance)")
+        lines += _why(chosen, gamma)
         cards.append(f"""<div class="card" data-view="{view.id}"><div class="rank">{rank}</div>
 <img class="view" src="view_{stem}.png" alt="{view.id}">
 <div class="meta"><b>{view.id}</b> &middot; {html.escape(frame.path.name)}<br>{'<br>'.join(lines)}</div>
