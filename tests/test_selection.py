@@ -65,7 +65,8 @@ def literal_tie_rank(N, K, layout):
 
 def literal_dags(s, e, K, gamma, tau, layout=None):
     """Algorithm 1 written out step by step, with plain lists and loops; the uniform fallback temporal given a
-    layout (frames, horizontal), over the indices without one."""
+    layout (frames, horizontal), over the indices without one. (S, fallback, turned away: (candidate, the member
+    of S it was most similar to) for each candidate the diversity test failed, in test order)."""
     N = len(s)
     K = min(K, N)
     e = [np.asarray(v) / np.linalg.norm(v) for v in e]
@@ -78,17 +79,23 @@ def literal_dags(s, e, K, gamma, tau, layout=None):
     C_low = [i for i in range(N) if s[i] < gamma]
     if len(C_high) == 0:
         if layout is None:
-            return [int(round_half_even(x)) for x in np.linspace(0, N - 1, K)], "uniform-index"
-        return literal_uniform_temporal(*layout, K), "uniform-temporal"
+            return [int(round_half_even(x)) for x in np.linspace(0, N - 1, K)], "uniform-index", []
+        return literal_uniform_temporal(*layout, K), "uniform-temporal", []
     C_high.sort(key=lambda i: (-s[i], rank[i]))
-    S, R = [], []
+    S, R, turned = [], [], []
+
+    def most_like(c):
+        sims = [sim(c, x) for x in S]
+        return S[sims.index(max(sims))]
+
     for c in C_high:
         if len(S) == 0 or max(sim(c, x) for x in S) < tau:
             S.append(c)
         else:
             R.append(c)
+            turned.append((c, most_like(c)))
         if len(S) >= K:
-            return S, None
+            return S, None, turned
     fallback = None
     for r in R:  # R is in score order already
         if len(S) >= K:
@@ -101,6 +108,8 @@ def literal_dags(s, e, K, gamma, tau, layout=None):
         if max(sim(c, x) for x in S) < tau:
             S.append(c)
             fallback = "low"
+        else:
+            turned.append((c, most_like(c)))
     if len(S) < K:
         for c in sorted(range(N), key=lambda i: (-s[i], rank[i])):
             if len(S) >= K:
@@ -108,7 +117,7 @@ def literal_dags(s, e, K, gamma, tau, layout=None):
             if c not in S:
                 S.append(c)
                 fallback = "fill"
-    return S, fallback
+    return S, fallback, turned
 
 
 def round_half_even(x):
@@ -156,9 +165,15 @@ def cases(draw, noises=(0.0, 0.01, 0.1, 1.0)):
 def test_dags_equals_literal_algorithm_1(case):
     scores, emb, k, gamma, tau, layout = case
     got = dags(scores, emb, k, gamma, tau, *(layout or (None, None)))
-    expected, fallback = literal_dags(scores, emb, k, gamma, tau, layout)
+    expected, fallback, turned = literal_dags(scores, emb, k, gamma, tau, layout)
     assert list(got.indices) == expected
     assert got.fallback == fallback
+    # what tau did, as the report tells it: the same candidates turned away, each for a chosen view as similar as
+    # the literal one (identical chosen views tie, and a matrix product may break the tie another way)
+    assert [c for c, _ in got.rejected] == [c for c, _ in turned]
+    unit = emb / np.linalg.norm(emb, axis=1, keepdims=True)
+    for (c, like), (_, literal_like) in zip(got.rejected, turned):
+        assert like in got.indices and abs(unit[c] @ unit[like] - unit[c] @ unit[literal_like]) < 1e-9
     assert len(got.indices) == min(k, len(scores)) and len(set(got.indices)) == len(got.indices)
 
 
