@@ -204,8 +204,8 @@ _QUESTION = typer.Argument(..., help="The question about the episode.")
 _METHOD = typer.Option("ours", "--method", help=f"Preset ({', '.join(preset_names())}) or a variant of one: "
                                                 "ours:tau=0.9,uniform=index (any method or selector setting).")
 _MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's: blip2:<id or "
-                                                  "folder>[+<adapter>], clip:..., siglip:..., or lite: offline, on "
-                                                  "the CPU, int8 (ImageNet labels of EfficientNet-Lite0 matched to "
+                                                  "folder>[+<adapter>], clip:..., siglip:..., or lite: offline, int8 "
+                                                  "on the CPU (ImageNet labels of EfficientNet-Lite0 matched to "
                                                   "the question by MiniLM): finds large furniture and fixtures, "
                                                   "misses small objects, colours and text (its recall: README, "
                                                   "'The offline lite model') [default: the preset's].")

@@ -82,7 +82,8 @@ class RefineConfig(BaseModel):
                                            "through, degrees; a view is first set into it (by default every view "
                                            "is searched at 60 degrees, where lite's probability finds the "
                                            "evidence best, and then framed)")
-    min_gain: float = Field(0.0, ge=0.0, allow_inf_nan=False, description="a move must raise the match probability by more than this")
+    min_gain: float = Field(0.0, ge=0.0, allow_inf_nan=False, description="a move must raise the match "
+                            "probability by more than this")
     frame_fov: float | None = Field(120.0, description="after the search, widen each view to this fov, degrees "
                                     "(None: keep the searched fov)")
     merge_deg: float | None = Field(40.0, gt=0.0, lt=180.0, description="after the search, two views of one frame "
