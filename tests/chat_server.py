@@ -15,7 +15,8 @@ def completion(text: str, prompt_tokens: int = 11, completion_tokens: int = 3) -
 
 
 class ChatServer:
-    """`script`: a list of (status, body dict, delay seconds), served in order; the last one repeats.
+    """`script`: a list of (status, body, delay seconds), served in order; the last one repeats. A body is a dict,
+    or a function of the request's JSON body that returns one (a judge whose mark depends on the prompt).
     Every request's path, headers and JSON body is recorded in `requests`."""
 
     def __init__(self, script):
@@ -29,7 +30,7 @@ class ChatServer:
                 server.requests.append({"path": self.path, "headers": dict(self.headers), "body": body})
                 status, payload, delay = server.script[min(len(server.requests), len(server.script)) - 1]
                 time.sleep(delay)
-                data = json.dumps(payload).encode()
+                data = json.dumps(payload(body) if callable(payload) else payload).encode()
                 try:
                     self.send_response(status)
                     self.send_header("Content-Type", "application/json")

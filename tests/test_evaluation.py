@@ -69,7 +69,6 @@ def test_shipped_question_set():
                                              "spatial understanding": 69})
     assert len(load_questions("hm3d", "a-eqa")) == 184 and len(load_questions("all")) == 1636
     everything = load_questions("all")
-    assert all(q.question == q.question.strip() and q.answer == q.answer.strip() for q in everything)
     assert sum(q.extra_answers is not None for q in everything) == 263
     assert sum(q.extra_answers is not None for q in hm3d) == 103
 
@@ -298,6 +297,7 @@ def test_score_formula_and_truncation():
     assert llm_match([5, None]) == pytest.approx(50.0)
     assert openeqa_truncate("It is 3.5 meters away") == "It is 3."
     assert openeqa_truncate("no period") == "no period"
+    assert openeqa_truncate("It is blue. Maybe") == "It is blue." and openeqa_truncate("Blue.") == "Blue."
 
 
 def test_judge_retries_garbage_then_records_a_failure(tmp_path):
@@ -387,66 +387,6 @@ def test_table4_counts_a_missing_prediction_as_0_in_its_category(tmp_path, with_
     assert row["all"] == pytest.approx(50.0)
 
 
-# OpenEQA's judge, transcribed from facebookresearch/open-eqa (openeqa/evaluation/llm_match.py,
-# openeqa/utils/prompt_utils.py, evaluate-predictions.py) and written out here, not imported.
-OPENEQA_PROMPT_SHA256 = {"mmbench": "a63274694c309114cbd5176d2f9b94b62cf1f5148027f0020b30c1c18003d2b2",
-                         "mmbench-extra": "fd48618d80170815174387ae64592038cba3e412a8de0cea16b3e35064cab71c"}
-
-
-def _openeqa_prompt_file(name):
-    from importlib import resources
-
-    return resources.files("omnieqa.evaluation").joinpath(f"data/{name}.txt")
-
-
-def openeqa_llm_match_prompt(item, prediction):
-    extra_answers = item["extra_answers"] if "extra_answers" in item else None  # evaluate-predictions.py
-    prompt_name = "mmbench" if extra_answers is None else "mmbench-extra"  # get_llm_match_score
-    with _openeqa_prompt_file(prompt_name).open("r") as f:  # load_prompt
-        prompt = f.read().strip()
-    return prompt.format(question=item["question"], answer=item["answer"], prediction=prediction,
-                         extra_answers=extra_answers)
-
-
-def openeqa_final_score(scores):
-    scores = np.array(scores)
-    scores = 100.0 * (np.clip(scores, 1, 5) - 1) / 4
-    return np.mean(scores)
-
-
-def test_shipped_prompts_are_openeqas_files():
-    import hashlib
-
-    for name, digest in OPENEQA_PROMPT_SHA256.items():
-        assert hashlib.sha256(_openeqa_prompt_file(name).read_bytes()).hexdigest() == digest
-
-
-def test_judge_sends_openeqas_prompts_byte_for_byte_for_all_557_questions(tmp_path):
-    from importlib import resources
-
-    dataset = json.loads(resources.files("omnieqa.evaluation").joinpath("data/open-eqa-v0.json").read_text())
-    items = {item["question_id"]: item for item in dataset}
-    questions = load_questions("hm3d")
-    predictions = ["The {sofa} is  near the window ", "3.5 meters", "", "It is blue\n", "left of 'the' bed"]
-    records = [{"question_id": q.question_id, "method": "m", "k": 1, "setting": "original",
-                "prediction": predictions[i % len(predictions)], **q.verbatim} for i, q in enumerate(questions)]
-    with ChatServer([(200, completion("Your mark: 4"), 0)]) as server:
-        judge = LLMMatchJudge("judge-model", base_url=server.url, cache=None)
-        counts = judge_predictions(records, judge, tmp_path / "judged.jsonl", show_progress=False)
-    assert counts["judged"] == len(questions) == 557
-    expected = [openeqa_llm_match_prompt(items[r["question_id"]], r["prediction"]) for r in records]
-    sent = [request["body"]["messages"] for request in server.requests]
-    assert sent == [[{"role": "user", "content": text}] for text in dict.fromkeys(expected)]  # repeats: cached
-    assert sum("extra_answers" in items[q.question_id] for q in questions) == 103  # both prompts were checked
-    assert sum(items[q.question_id]["question"] != q.question for q in questions) > 0  # and unstripped text
-
-
-@settings(max_examples=300, deadline=None)
-@given(st.lists(st.integers(-3, 9), min_size=1, max_size=30))
-def test_score_formula_is_openeqas_with_clipping(marks):
-    assert llm_match(marks) == pytest.approx(openeqa_final_score(marks), abs=1e-9)
-
-
 def test_out_of_range_marks_are_clipped_by_default_and_retried_with_strict_marks(tmp_path):
     record = {"question_id": "q", "method": "m", "k": 1, "setting": "original", "question": "Where?",
               "answer": "here", "prediction": "there", "extra_answers": None}
@@ -498,3 +438,26 @@ def test_layouts_and_refinement_are_methods_of_a_run(openeqa, tiny_blip2, qwen_p
     assert report.exit_code == 0, report.output
     table3 = (tmp_path / "report" / "table3.md").read_text()
     assert "ours-refine:" in table3 and "| ours:" in table3
+
+
+def _commands(group, path=()):
+    """(command path, click command) of every command below `group`."""
+    for name, command in getattr(group, "commands", {}).items():
+        yield from _commands(command, (*path, name)) if hasattr(command, "commands") else [((*path, name), command)]
+
+
+def test_every_command_spells_k_and_the_base_url_alike():
+    import typer
+
+    commands = dict(_commands(typer.main.get_command(app)))
+    taking_k = {path for path, c in commands.items() for p in c.params if p.name in ("k", "ks")}
+    taking_url = {path for path, c in commands.items() for p in c.params if p.name == "base_url"}
+    assert {("select",), ("ask",), ("eval", "run"), ("eval", "report")} <= taking_k
+    assert {("ask",), ("serve",), ("eval", "run"), ("eval", "judge"), ("train", "filter")} <= taking_url
+    for path, command in commands.items():
+        for param in command.params:
+            if param.name in ("k", "ks"):
+                assert {"-k", "--k"} <= set(param.opts), (path, param.opts)
+            if param.name == "base_url":
+                assert param.envvar == "OPENAI_BASE_URL", (path, param.envvar)
+

@@ -198,7 +198,7 @@ _MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overrid
                                                   "unseen rooms recall@5 0.52 (ours), 0.59 (mmr), top-1 0.28 "
                                                   "(benchmarks/evidence.py) "
                                                   "[default: the preset's].")
-_K = typer.Option(None, "-k", help="How many views [default: the preset's, 5].")
+_K = typer.Option(None, "-k", "--k", help="How many views [default: the preset's, 5].")
 _GAMMA = typer.Option(None, help="DAGS threshold on the match probability (the raw score only for a model with "
                                  "no probability: a CLIP checkpoint with no fitted calibration) [default: the "
                                  "preset's].")
@@ -222,6 +222,13 @@ _NO_INGEST = typer.Option(False, "--no-ingest", help="Use only an existing memor
 _CACHE = typer.Option(None, "--cache", help="Memory cache folder [default: $OMNIEQA_CACHE or ~/.cache/omnieqa].")
 _DEVICE = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when available].")
 _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bars.")
+
+
+def _base_url(text: str):
+    """The --base-url option of every command that talks to an OpenAI-compatible server: it reads
+    $OPENAI_BASE_URL, so one exported variable points them all at the same server."""
+    return typer.Option(None, "--base-url", envvar="OPENAI_BASE_URL",
+                        help=f"{text} [default: $OPENAI_BASE_URL, else https://api.openai.com/v1]")
 
 
 def _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine, interpolation, keep, cache,
@@ -289,8 +296,7 @@ def select(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _M
 def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METHOD, model: Optional[str] = _MODEL,
         answerer: str = typer.Option(..., "--answerer", "-a", help="hf:<hub id or folder>, openai:<model> or "
                                      "blind:<answerer spec>."),
-        base_url: Optional[str] = typer.Option(None, help="openai: server URL [default: $OPENAI_BASE_URL]; the "
-                                               "key comes from $OPENAI_API_KEY."),
+        base_url: Optional[str] = _base_url("openai: server URL; the key comes from $OPENAI_API_KEY."),
         prompt: Optional[Path] = typer.Option(None, help="Prompt template with {question} [default: OpenEQA's "
                                               "multi-frame prompt]."),
         k: Optional[int] = _K, gamma: Optional[float] = _GAMMA, tau: Optional[float] = _TAU,
@@ -394,7 +400,7 @@ def eval_run(
     answerer: str = typer.Option(..., "--answerer", "-a", help="hf:..., openai:... or blind:..."),
     out: Path = typer.Option(..., "--out", "-o", help="Predictions JSONL (appended to; re-running resumes)."),
     method: list[str] = typer.Option(["ours"], "--method", help="Preset or variant (ours:tau=0.9); repeatable."),
-    ks: str = typer.Option("5", "--k", help="K values: 5, 1,3,5 or 1-10."),
+    ks: str = typer.Option("5", "-k", "--k", help="K values: 5, 1,3,5 or 1-10."),
     setting: list[str] = typer.Option(["original"], "--setting", help="original and/or no-rotation; repeatable."),
     source: str = typer.Option("hm3d", help="hm3d, scannet or all."),
     subset: Optional[str] = typer.Option(None, help="a-eqa: the 184-question subset."),
@@ -402,7 +408,7 @@ def eval_run(
     limit: Optional[int] = typer.Option(None, help="Only the first N questions (a trial run)."),
     shard: str = typer.Option("0/1", help="i/n: this machine's share of the episodes."),
     strict: bool = typer.Option(False, "--strict", help="Fail on a missing episode instead of skipping it."),
-    base_url: Optional[str] = typer.Option(None, help="openai: server URL."),
+    base_url: Optional[str] = _base_url("openai: server URL."),
     interpolation: Optional[str] = _INTERPOLATION, keep: str = _KEEP,
     cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE,
     engine: str = typer.Option("local", "--engine", help="local, or ray: episodes are spread over actors holding "
@@ -447,11 +453,13 @@ def eval_judge(
     predictions: list[Path] = typer.Argument(..., help="Prediction JSONL files (shards are merged)."),
     judge: str = typer.Option(..., help="openai:<model>, e.g. openai:gpt-4-turbo-2024-04-09."),
     out: Path = typer.Option(..., "--out", "-o", help="Judged JSONL."),
-    base_url: Optional[str] = typer.Option(None, help="Judge server URL [default: $OPENAI_BASE_URL]."),
+    base_url: Optional[str] = _base_url("Judge server URL."),
     judge_cache: Optional[Path] = typer.Option(None, "--cache", help="Judgement cache JSONL [default: beside --out]."),
     retries: int = typer.Option(2, help="Asks again this often for an unusable reply."),
-    openeqa_truncation: bool = typer.Option(False, "--openeqa-truncation", help="Cut predictions after their last "
-                                            "period before judging, as OpenEQA's reference code does."),
+    openeqa_truncation: bool = typer.Option(True, "--openeqa-truncation/--no-openeqa-truncation", help="Cut each "
+                                            "prediction after its last period before judging, as OpenEQA's "
+                                            "evaluate-predictions.py does (--no-openeqa-truncation: judge "
+                                            "predictions whole)."),
     strict_marks: bool = typer.Option(False, "--strict-marks", help="Ask again for a mark outside 1-5 (and record "
                                       "a failure if it stays so) instead of clipping it into 1-5 as OpenEQA does."),
     quiet: bool = _QUIET,
@@ -482,7 +490,7 @@ def eval_judge(
 def eval_report(
     judged: list[Path] = typer.Argument(..., help="Judged JSONL files."),
     out: Path = typer.Option(Path("runs/report"), "--out", "-o", help="Folder for the tables and the figure."),
-    k: int = typer.Option(5, "--k", help="K of Tables 4, S3 and S4."),
+    k: int = typer.Option(5, "-k", "--k", help="K of Tables 4, S3 and S4."),
 ):
     """Tables 2, 3, 4, S3, S4 (Markdown and CSV) and LLM-Match against K."""
     from .checks import check_at_least, check_folder
@@ -511,7 +519,7 @@ _IMAGES = typer.Option(None, help="COCO image folder [default: DATA/<split>2014]
 def train_filter(
     data: Path = _DATA, split: str = _SPLIT, images: Optional[Path] = _IMAGES,
     judge: str = typer.Option(..., help="openai:<model> that labels questions SPECIFIC or GENERIC."),
-    base_url: Optional[str] = typer.Option(None, help="Its server URL [default: $OPENAI_BASE_URL]."),
+    base_url: Optional[str] = _base_url("Its server URL."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder: labels cache, GENERIC list, filtered pairs."),
     verified: Optional[Path] = typer.Option(None, help="The verified GENERIC list: write the training pairs."),
     batch_size: int = typer.Option(50, help="Questions per request."),
@@ -695,7 +703,7 @@ def serve(
     method: str = _METHOD,
     answerer: Optional[str] = typer.Option(None, "--answerer", "-a", help="hf:..., openai:... or blind:... for "
                                            "/ask [default: none: /ask refuses]."),
-    base_url: Optional[str] = typer.Option(None, help="openai: server URL [default: $OPENAI_BASE_URL]."),
+    base_url: Optional[str] = _base_url("openai: server URL."),
     face_size: Optional[int] = typer.Option(None, help="Cube face size in px [default: frame width / 4]."),
     cache: Optional[Path] = typer.Option(None, "--cache", help="Cache folder: memories and the streamed "
                                          "episodes [default: $OMNIEQA_CACHE or ~/.cache/omnieqa]."),

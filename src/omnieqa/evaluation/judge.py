@@ -12,10 +12,11 @@ A reply is read only when it holds one unambiguous integer: the reply itself, or
 text ("4", "**4**", "4. close enough"), or the number after "Your mark:" ("**Your mark:** 4"; every "Your mark:"
 in the reply must agree). Markdown emphasis, code marks and heading or quote marks are ignored. A decimal, a list,
 a range or a fraction ("Your mark: 4.5", "4,5", "1-5: 3", "4/5") is ambiguous: it is asked again and, if still
-unusable, recorded as a failure and reported: never a crash, never a silent score. Predictions are judged as
-they are, unless `openeqa_truncation` asks for the reference code's cut after the last period (which turns
-"3.5 meters" into "3."). Judgements are cached by (judge model, prompt, question, answer, extra answers,
-prediction), so a second method with the same prediction costs nothing.
+unusable, recorded as a failure and reported: never a crash, never a silent score. Before judging, every
+prediction is cut after its last period, as OpenEQA's `evaluate-predictions.py` does (it turns "3.5 meters" into
+"3." and "It is blue. Maybe" into "It is blue."); `openeqa_truncation=False` judges predictions as they are.
+Judgements are cached by (judge model, prompt, question, answer, extra answers, prediction), so a second method
+with the same prediction costs nothing.
 
 Score of a set: the mean of 100 * (clip(mark, 1, 5) - 1) / 4 over the judged questions; missing predictions count
 as 0.
@@ -67,8 +68,10 @@ def llm_match(marks: Iterable[int | None]) -> float:
 
 
 def openeqa_truncate(prediction: str) -> str:
-    """The reference code's cut: everything after the last period goes."""
-    return prediction[:prediction.rfind(".") + 1] if "." in prediction else prediction
+    """The reference code's cut: everything after the last period goes (a prediction without a period, or whose
+    last character is its last period, is kept whole)."""
+    end = prediction.rfind(".")
+    return prediction[:end + 1] if 0 <= end < len(prediction) - 1 else prediction
 
 
 def _prompt(name: str) -> str:
@@ -91,10 +94,11 @@ class Judgement:
 
 
 class LLMMatchJudge:
-    """An `openai:` judge with a JSONL cache of its judgements."""
+    """An `openai:` judge with a JSONL cache of its judgements. `openeqa_truncation`: cut each prediction after
+    its last period first, as OpenEQA's reference script does (the default)."""
 
     def __init__(self, model: str, base_url: str | None = None, cache: str | Path | None = None,
-                 retries: int = 2, openeqa_truncation: bool = False, strict_marks: bool = False, **client_kwargs):
+                 retries: int = 2, openeqa_truncation: bool = True, strict_marks: bool = False, **client_kwargs):
         self.client = OpenAIAnswerer(model, base_url=base_url, temperature=0.2, seed=1234, **client_kwargs)
         self.model, self.retries, self.truncation = model, retries, openeqa_truncation
         self.strict_marks = strict_marks

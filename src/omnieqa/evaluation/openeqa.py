@@ -14,7 +14,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Iterable, Literal
 
-from pydantic import BaseModel, ConfigDict, PrivateAttr, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, ValidationError
 
 from ..episode import Episode, drop_rotation_frames, load_episode
 from ..checks import check_choice
@@ -31,8 +31,9 @@ CATEGORIES = {  # the paper's column codes, in its order
 
 
 class Question(BaseModel):
-    """One OpenEQA record; strings are stripped of stray white space on load (for selection), and `verbatim`
-    keeps the question, answer and extra answers as the file holds them (for the judge, as OpenEQA sends them)."""
+    """One OpenEQA record, every string exactly as the question file holds it: OpenEQA's scripts send the
+    question, answer and extra answers unstripped to the answerer and the judge (7 HM3D questions end in a space),
+    so stripping them would change the judge's prompts."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     question_id: str
@@ -41,34 +42,13 @@ class Question(BaseModel):
     category: str
     episode_history: str
     extra_answers: tuple[str, ...] | None = None
-    _verbatim: dict = PrivateAttr(default_factory=dict)
-
-    @model_validator(mode="wrap")
-    @classmethod
-    def _keep_verbatim(cls, data, handler):
-        question = handler(data)
-        if isinstance(data, dict):
-            question._verbatim = {key: data[key] for key in ("question", "answer", "extra_answers") if key in data}
-        return question
 
     @property
-    def verbatim(self) -> dict:
-        """{"question", "answer", "extra_answers"} as the question file holds them (extra_answers None where the
-        record has none)."""
-        return {"question": self._verbatim.get("question", self.question),
-                "answer": self._verbatim.get("answer", self.answer),
-                "extra_answers": self._verbatim.get("extra_answers", None if self.extra_answers is None
-                                                    else list(self.extra_answers))}
-
-    @field_validator("question", "answer", "category", "episode_history", "question_id", mode="before")
-    @classmethod
-    def _strip(cls, value):
-        return value.strip() if isinstance(value, str) else value
-
-    @field_validator("extra_answers", mode="before")
-    @classmethod
-    def _strip_all(cls, value):
-        return tuple(v.strip() for v in value) if value is not None else None
+    def judge_fields(self) -> dict:
+        """{"question", "answer", "extra_answers"} as the judge formats them (extra_answers a list, or None where
+        the record has none, as OpenEQA's `evaluate-predictions.py` passes them)."""
+        return {"question": self.question, "answer": self.answer,
+                "extra_answers": None if self.extra_answers is None else list(self.extra_answers)}
 
     @property
     def source(self) -> str:

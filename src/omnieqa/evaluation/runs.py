@@ -325,7 +325,7 @@ def _record(q: Question, config: MethodConfig, setting: str, frames: int, result
         selection["refined_from"] = [r["refined_from"] for r in rows]
     return {
         "question_id": q.question_id, "method": config.name, "k": result.k, "setting": setting,
-        "episode": q.episode_history, "category": q.category, **q.verbatim,  # the judge sends them as they are
+        "episode": q.episode_history, "category": q.category, **q.judge_fields,  # as the file holds them, as the judge sends them
         "prediction": reply.text, "answerer": answerer, "model": config.model,
         "frames": frames, "candidates": len(result.views), "selection": selection,
         "tokens": {"prompt": reply.prompt_tokens, "completion": reply.completion_tokens},
