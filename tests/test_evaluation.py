@@ -116,18 +116,38 @@ def test_run_writes_every_prediction_once_and_reports_the_missing_episode(full_r
     assert r["question"] != r["question"].strip(), "the judge gets the text as OpenEQA's file holds it"
     assert set(r["seconds"]) == {"ingest", "scoring", "selection", "materialization", "answer"}
     assert len(r["selection"]["views"]) == r["k"]
-    again = runner.invoke(app, _run_args(openeqa, tiny_blip2, qwen_path, out))
-    assert again.exit_code == 0 and "0 predictions written, 32 already done" in again.output
-    manifest = json.loads(Path(f"{out}.run.json").read_text())
-    assert (manifest["answerer"], manifest["interpolation"]) == (f"hf:{qwen_path}", None)
-    # resuming with other settings would mix them into one file: refused before anything runs
-    for extra, fragments in [(["--interpolation", "nearest"], ["--interpolation each method's own", "nearest"]),
-                             (["--answerer", "openai:other"], [f"hf:{qwen_path}", "openai:other"])]:
-        refused = runner.invoke(app, [*_run_args(openeqa, tiny_blip2, qwen_path, out), *extra])
-        assert refused.exit_code == 2, refused.output
-        assert str(out) in refused.output.splitlines()[-1]
-        assert all(f in refused.output for f in fragments), refused.output
-    assert len(read_predictions([out])) == 32
+    # the same command, the presets' own interpolation spelled out: the same configuration, nothing to do
+    again = runner.invoke(app, [*_run_args(openeqa, tiny_blip2, qwen_path, out), "--interpolation", "bilinear"])
+    assert again.exit_code == 0 and "0 predictions written, 32 already done" in again.output, again.output
+    manifest_file = Path(f"{out}.run.json")
+    manifest = json.loads(manifest_file.read_text())
+    recorded = manifest["configuration"]
+    ours = f"ours:model=blip2:{tiny_blip2},face_size=32"
+    assert manifest["answerer"] == f"hf:{qwen_path}" and recorded["keep"] == "all"
+    assert set(recorded["methods"]) == {ours, f"rag-blip-cube:model=blip2:{tiny_blip2},face_size=32"}
+    method = recorded["methods"][ours]
+    assert (method["candidates"], method["face_size"], method["interpolation"], method["model"], method["refine"],
+            method["selector"]["gamma"], method["selector"]["tau"]) == ("cube", 32, "bilinear",
+                                                                        f"blip2:{tiny_blip2}", None, 0.1, 0.97)
+
+    def refused(extra, *fragments):
+        before = manifest_file.read_bytes()
+        result = runner.invoke(app, [*_run_args(openeqa, tiny_blip2, qwen_path, out), *extra])
+        assert result.exit_code == 2, result.output
+        line = result.output.strip()
+        assert "\n" not in line and line.startswith(f"error: {out}: its predictions were made with"), line
+        assert all(f in line for f in fragments), line
+        assert manifest_file.read_bytes() == before and len(read_predictions([out])) == 32
+
+    # resuming with other settings would count old predictions as done: refused before anything runs
+    refused(["--interpolation", "nearest"], f"method {ours!r}: interpolation \"bilinear\"", "asks for \"nearest\"")
+    refused(["--keep", "embeddings"], '--keep "all"', 'asks for "embeddings"')
+    refused(["--answerer", "openai:other"], f"--answerer hf:{qwen_path}", "openai:other")
+    changed = json.loads(manifest_file.read_text())  # as if the preset's tau had changed since the run
+    changed["configuration"]["methods"][ours]["selector"]["tau"] = 0.5
+    manifest_file.write_text(json.dumps(changed))
+    refused([], f"method {ours!r}: selector.tau 0.5", "asks for 0.97")
+    manifest_file.write_text(json.dumps(manifest))
 
 
 def test_sigkill_then_resume_equals_uninterrupted(full_run, openeqa, tiny_blip2, qwen_path):

@@ -144,8 +144,8 @@ def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequenc
               interpolation: str | None = None, answerer: str | None = None) -> list[MethodConfig]:
     """Check a run's settings and that it has something to do, before any model loads (the method configs are
     returned, with `interpolation` applied): an error when no episode of this shard is under `frames_root` and no
-    prediction is done yet, and when `out` holds predictions of another answerer or interpolation (resuming would
-    mix them into one file)."""
+    prediction is done yet, and when `out` holds predictions of another answerer or configuration (resuming would
+    count them as done and mix them into one file; see `check_resumable`)."""
     for setting in settings:
         check_choice(setting, SETTINGS, "setting")
     for k in ks:
@@ -163,7 +163,7 @@ def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequenc
     root = Path(frames_root)
     done = PredictionLog(out)
     if done.keys:
-        check_resumable(done, answerer, interpolation)
+        check_resumable(done, answerer, run_configuration(configs, keep))
     if not any((root / e).is_dir() for e in episodes) and not done.keys:
         problem = ("folder not found" if not root.is_dir() else
                    f"none of the {len(episodes)} episodes of this run is in it (expected folders such as "
@@ -172,22 +172,63 @@ def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequenc
     return configs
 
 
-def check_resumable(log: PredictionLog, answerer: str | None, interpolation: str | None) -> None:
+def run_configuration(configs: Sequence[MethodConfig], keep: str) -> dict:
+    """What decides a run's predictions besides their keys and the answerer: every method's resolved configuration
+    by name (candidates, face size, interpolation, relevance model, selector and its thresholds, refinement: the
+    preset with the method's variant and `--interpolation` applied) and the memory's `keep`."""
+    return {"keep": keep,
+            "methods": {c.name: c.model_dump(mode="json", exclude={"name", "description"}) for c in configs}}
+
+
+def manifest_path(out: str | Path) -> Path:
+    """A run's manifest, `<out>.run.json`: what it set out to predict and its configuration."""
+    return Path(f"{out}.run.json")
+
+
+def recorded_configuration(out: str | Path) -> dict | None:
+    """The configuration the manifest of `out` records (None: no manifest, or one that predates the field)."""
+    try:
+        manifest = json.loads(manifest_path(out).read_text())
+    except (OSError, ValueError):
+        return None
+    return manifest.get("configuration") if isinstance(manifest, dict) else None
+
+
+def first_difference(was, now, path: str = "") -> tuple[str, object, object] | None:
+    """The first (dotted path, was, now) where two JSON values differ, nested objects walked key by key (the
+    path is "" where the values themselves differ); None when equal."""
+    if isinstance(was, dict) and isinstance(now, dict):
+        for key in [*was, *(k for k in now if k not in was)]:
+            found = first_difference(was.get(key), now.get(key), f"{path}.{key}" if path else key)
+            if found:
+                return found
+        return None
+    return None if was == now else (path, was, now)
+
+
+def check_resumable(log: PredictionLog, answerer: str | None, configuration: dict) -> None:
     """Refuse to append to `log` what would not be comparable with the predictions already there: answers of
-    another answerer (every record names its own) or views cut with another `--interpolation` (recorded in the
-    run's manifest `<out>.run.json`; runs that predate the field are not checked for it)."""
+    another answerer (every record names its own), or a configuration (`run_configuration`) that differs from
+    the one its manifest records: another `--keep`, or a method of the same name resolved otherwise (another
+    `--interpolation`, or a preset changed since). Methods new to the file are not compared; manifests that
+    predate the recorded configuration are not checked."""
     out, made_by = log.path, log.answerers
     if answerer is not None and made_by and made_by != {answerer}:
         raise ParameterError(f"{out}: its predictions were made with --answerer {', '.join(sorted(made_by))}; this "
                              f"run asks for {answerer}. Resume with the same answerer or write to another --out")
-    try:
-        manifest = json.loads(Path(f"{out}.run.json").read_text())
-    except (OSError, ValueError):
+    recorded = recorded_configuration(out)
+    if not recorded:
         return
-    if isinstance(manifest, dict) and "interpolation" in manifest and manifest["interpolation"] != interpolation:
-        was, now = (v or "each method's own" for v in (manifest["interpolation"], interpolation))
-        raise ParameterError(f"{out}: its predictions were made with --interpolation {was}; this run asks for "
-                             f"{now}. Resume with the same interpolation or write to another --out")
+    pairs = [("--keep", recorded.get("keep"), configuration["keep"])]
+    pairs += [(f"method {name!r}: ", recorded["methods"][name], config)
+              for name, config in configuration["methods"].items() if name in recorded.get("methods", {})]
+    for label, was, now in pairs:
+        found = first_difference(was, now)
+        if found:
+            path, was, now = found
+            raise ParameterError(f"{out}: its predictions were made with {label}{path} {json.dumps(was)}; this run "
+                                 f"asks for {json.dumps(now)}. Resume with the same settings or write to another "
+                                 f"--out")
 
 
 @dataclass
@@ -278,8 +319,11 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
 
         engine = LocalEngine()
     log = PredictionLog(out)
-    _write_manifest(Path(str(out) + ".run.json"), questions, methods, ks, settings, shard, answerer.spec,
-                    interpolation)
+    configuration = run_configuration(list(configs.values()), keep)
+    if log.keys:  # the methods this run leaves out keep their record, for the runs that resume them
+        configuration["methods"] = {**(recorded_configuration(out) or {}).get("methods", {}),
+                                    **configuration["methods"]}
+    _write_manifest(manifest_path(out), questions, methods, ks, settings, shard, answerer.spec, configuration)
     groups = by_episode(questions)
     summary = RunSummary()
     episodes = shard_episodes(list(groups), shard)
@@ -334,9 +378,9 @@ def _record(q: Question, config: MethodConfig, setting: str, frames: int, result
 
 
 def _write_manifest(path: Path, questions, methods, ks, settings, shard, answerer: str,
-                    interpolation: str | None) -> None:
+                    configuration: dict) -> None:
     manifest = {"questions": [q.question_id for q in questions], "methods": list(methods), "ks": list(ks),
                 "settings": list(settings), "shard": list(shard), "answerer": answerer,
-                "interpolation": interpolation,
+                "configuration": configuration,
                 "categories": {q.question_id: q.category for q in questions}}
     path.write_text(json.dumps(manifest))
