@@ -481,3 +481,27 @@ def test_every_command_spells_k_and_the_base_url_alike():
             if param.name == "base_url":
                 assert param.envvar == "OPENAI_BASE_URL", (path, param.envvar)
 
+
+
+def test_a_resume_keeps_the_record_of_the_methods_it_leaves_out(openeqa, tmp_path):
+    """Run two methods, resume one, then resume the other with another --interpolation: still refused, as the
+    manifest kept the configuration of the method the middle run left out. Cheap: no relevance model, a fake
+    answerer."""
+    out = tmp_path / "p.jsonl"
+    with ChatServer([(200, completion("On the sofa."), 0)]) as server:
+        def run(*methods, extra=()):
+            args = ["eval", "run", "--frames-root", str(openeqa / "frames"), "--questions",
+                    str(openeqa / "questions.json"), "--answerer", "openai:vlm", "--base-url", server.url,
+                    "--out", str(out), "-k", "1", "--limit", "1", *extra,
+                    "--cache", str(tmp_path / "cache"), "-q"]
+            return runner.invoke(app, [*args, *(a for m in methods for a in ("--method", m))])
+
+        assert run("multi-frame", "multi-frame:uniform=index").exit_code == 0
+        assert "0 predictions written, 1 already done" in run("multi-frame").output
+        refused = run("multi-frame:uniform=index", extra=("--interpolation", "nearest"))
+    assert refused.exit_code == 2, refused.output
+    assert "method 'multi-frame:uniform=index': interpolation \"bilinear\"; this run asks for \"nearest\"" in \
+        refused.output, refused.output
+    recorded = json.loads(Path(f"{out}.run.json").read_text())["configuration"]["methods"]
+    assert recorded["multi-frame:uniform=index"]["selector"]["uniform"] == "index"
+    assert recorded["multi-frame"]["candidates"] == "frames" and len(read_predictions([out])) == 2
