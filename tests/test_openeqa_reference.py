@@ -189,6 +189,9 @@ def test_no_openeqa_truncation_judges_predictions_whole(tmp_path):
     whole, _ = _judge_and_report(tmp_path / "whole", [record], manifest, "--no-openeqa-truncation")
     assert cut[0][0]["content"].endswith("Response: It is blue.")
     assert whole[0][0]["content"].endswith("Response: It is blue. Maybe")
+    for folder, truncated in (("cut", True), ("whole", False)):
+        (judged,) = [json.loads(line) for line in (tmp_path / folder / "judged.jsonl").read_text().splitlines()]
+        assert judged["openeqa_truncation"] is truncated and judged["prediction"] == "It is blue. Maybe"
 
 
 @settings(max_examples=300, deadline=None)

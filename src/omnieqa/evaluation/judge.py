@@ -141,7 +141,8 @@ class LLMMatchJudge:
 
 def judge_predictions(records: Sequence[dict], judge: LLMMatchJudge, out: str | Path,
                       show_progress: bool = True) -> dict:
-    """Judge every record and write them, each with "mark" (None for a failure) and "judge_reply", to `out`.
+    """Judge every record and write them, each with "mark" (None for a failure), "judge_reply" and
+    "openeqa_truncation" (whether the judge saw the prediction cut after its last period), to `out`.
     Returns counts: judged, failed, cached."""
     counts = {"judged": 0, "failed": 0, "cached": 0}
     out = Path(out)
@@ -153,6 +154,6 @@ def judge_predictions(records: Sequence[dict], judge: LLMMatchJudge, out: str | 
             counts["cached"] += verdict.cached
             counts["judged" if verdict.mark is not None else "failed"] += 1
             f.write(json.dumps({**record, "mark": verdict.mark, "judge": judge.model,
-                                "judge_reply": verdict.reply}) + "\n")
+                                "judge_reply": verdict.reply, "openeqa_truncation": judge.truncation}) + "\n")
     os.replace(tmp, out)
     return counts
