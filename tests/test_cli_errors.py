@@ -46,8 +46,8 @@ def test_help_shows_every_default_of_every_option():
         assert text.count("[default: ") == len(options), (path, result.output)
         for option in options:
             if option.default is not None and not (option.is_flag and not option.default):
-                shown = ", ".join(map(str, option.default)) if isinstance(option.default, (list, tuple)) \
-                    else str(option.default)
+                shown = "on" if option.is_flag else ", ".join(map(str, option.default)) \
+                    if isinstance(option.default, (list, tuple)) else str(option.default)
                 assert f"[default: {shown}]" in text, (path, option.name)
         seen += len(options)
     assert seen > 50

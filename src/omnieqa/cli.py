@@ -22,7 +22,7 @@ _STATED_DEFAULT = re.compile(r"\[default: [^\]]+\]")
 def _show_defaults(command) -> None:
     """Make every option of `command` and its subcommands show its default in --help: a "[default: ...]" written
     in the help text is kept visible (escaped, as Rich would read it as markup and drop it), an option without a
-    value to show (None, an unset flag) gets "[default: none]" or "[default: off]"."""
+    value to show (None) gets "[default: none]", a flag "[default: on]" or "[default: off]"."""
     for sub in getattr(command, "commands", {}).values():
         _show_defaults(sub)
     for param in command.params:
@@ -32,8 +32,9 @@ def _show_defaults(command) -> None:
         if not _STATED_DEFAULT.search(text):
             if param.default is None:
                 text = f"{text} [default: none]".strip()
-            elif param.is_flag and not param.default and not param.secondary_opts:
-                text = f"{text} [default: off]".strip()
+            elif param.is_flag:  # a flag or an on/off pair: on or off, where click would name the pair's flag
+                text = f"{text} [default: {'on' if param.default else 'off'}]".strip()
+                param.show_default = False
             else:
                 param.show_default = True
         param.help = escape(text) if getattr(command, "rich_markup_mode", None) == "rich" else text
