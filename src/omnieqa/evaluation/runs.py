@@ -186,12 +186,14 @@ def manifest_path(out: str | Path) -> Path:
 
 
 def recorded_configuration(out: str | Path) -> dict | None:
-    """The configuration the manifest of `out` records (None: no manifest, or one that predates the field)."""
+    """The configuration the manifest of `out` records (None: no manifest, one that predates the field, or one
+    that is not JSON)."""
     try:
         manifest = json.loads(manifest_path(out).read_text())
     except (OSError, ValueError):
         return None
-    return manifest.get("configuration") if isinstance(manifest, dict) else None
+    configuration = manifest.get("configuration") if isinstance(manifest, dict) else None
+    return configuration if isinstance(configuration, dict) else None
 
 
 def first_difference(was, now, path: str = "") -> tuple[str, object, object] | None:
