@@ -505,3 +505,26 @@ def test_a_resume_keeps_the_record_of_the_methods_it_leaves_out(openeqa, tmp_pat
     recorded = json.loads(Path(f"{out}.run.json").read_text())["configuration"]["methods"]
     assert recorded["multi-frame:uniform=index"]["selector"]["uniform"] == "index"
     assert recorded["multi-frame"]["candidates"] == "frames" and len(read_predictions([out])) == 2
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.recursive(st.none() | st.booleans() | st.integers() | st.text(max_size=3),
+                    lambda inner: st.dictionaries(st.text("abc", min_size=1, max_size=2), inner, max_size=3),
+                    max_leaves=8), st.data())
+def test_first_difference_names_the_changed_setting(config, data):
+    from omnieqa.evaluation.runs import first_difference
+
+    assert first_difference(config, json.loads(json.dumps(config))) is None
+    path, node = [], config
+    while isinstance(node, dict) and node and data.draw(st.booleans()):
+        key = data.draw(st.sampled_from(sorted(node)))
+        path, node = [*path, key], node[key]
+    changed = json.loads(json.dumps(config))
+    if path:
+        parent = changed
+        for key in path[:-1]:
+            parent = parent[key]
+        parent[path[-1]] = ["changed"]
+    else:
+        changed = ["changed"]
+    assert first_difference(config, changed) == (".".join(path), node, ["changed"])
