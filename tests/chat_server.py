@@ -18,7 +18,8 @@ def completion(text: str, prompt_tokens: int = 11, completion_tokens: int = 3) -
 
 
 class ChatServer:
-    """`script`: a list of (status, body dict, delay seconds), served in order; the last one repeats.
+    """`script`: a list of (status, body, delay seconds), served in order; the last one repeats. A body is a dict,
+    or a function of the request's JSON body that returns one (a judge whose mark depends on the prompt).
     Every POST's path, headers and JSON body is recorded in `requests`; GET /v1/models lists one model, and its
     path and headers are recorded in `probes`. api_key: every request without `Authorization: Bearer <api_key>`
     gets vLLM's 401 (as `vllm serve --api-key` answers)."""
@@ -46,7 +47,7 @@ class ChatServer:
                     return
                 status, payload, delay = server.script[min(len(server.requests), len(server.script)) - 1]
                 time.sleep(delay)
-                self._send(status, payload)
+                self._send(status, payload(body) if callable(payload) else payload)
 
             def _authorized(self) -> bool:
                 if api_key is None or self.headers.get("Authorization") == f"Bearer {api_key}":
