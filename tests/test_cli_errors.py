@@ -366,7 +366,7 @@ def test_a_typer_error_in_a_real_process_is_one_stderr_line(tiny_episode):
                           text=True)
     assert done.returncode == 2 and done.stdout == "", done
     assert len(done.stderr.splitlines()) == 1, done.stderr
-    assert done.stderr.startswith("error: Invalid value for '-k': ") and done.stderr.endswith(
+    assert done.stderr.startswith("error: Invalid value for '-k' / '--k': ") and done.stderr.endswith(
         " (see omnieqa select --help)\n"), done.stderr
 
 
