@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections import Counter
 from pathlib import Path
 
@@ -131,19 +130,36 @@ def test_run_writes_every_prediction_once_and_reports_the_missing_episode(full_r
     assert len(read_predictions([out])) == 32
 
 
+# `omnieqa ARGS...` in a child that prints how many predictions its file holds after each one it writes, and waits
+# (on its stdin, which nobody writes) after the STOP-th, so that a SIGKILL finds it there however slow the machine.
+_ANNOUNCING = """import sys
+from omnieqa.cli import app
+from omnieqa.evaluation import runs
+stop, append = int(sys.argv[1]), runs.PredictionLog.append
+def announce(self, record):
+    append(self, record)
+    print(len(self.keys), flush=True)
+    if len(self.keys) == stop:
+        sys.stdin.read()
+runs.PredictionLog.append = announce
+sys.argv[1:] = sys.argv[2:]
+app()
+"""
+
+
 def test_sigkill_then_resume_equals_uninterrupted(full_run, openeqa, tiny_blip2, qwen_path):
     out = openeqa / "killed.jsonl"
     args = _run_args(openeqa, tiny_blip2, qwen_path, out)
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "omnieqa.cli", *args], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline and (not out.exists() or out.read_text().count("\n") < 5):
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    partial = out.read_text().count("\n")
-    assert 5 <= partial < 32, partial
+    with (openeqa / "killed.stderr").open("w+") as stderr:
+        proc = subprocess.Popen([sys.executable, "-c", _ANNOUNCING, "5", *args], env=env, stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, stderr=stderr, text=True)
+        announced = [proc.stdout.readline() for _ in range(5)]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        stderr.seek(0)
+        assert announced == [f"{n}\n" for n in range(1, 6)], (announced, stderr.read()[-3000:])
+    assert out.read_text().count("\n") == 5
     with out.open("a") as f:
         f.write('{"question_id": "q00", "method": "ours')  # a torn line, as a kill mid-write leaves
     result = runner.invoke(app, args)

@@ -8,7 +8,6 @@ import os
 import shutil
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -131,13 +130,12 @@ def test_killed_build_resumes_and_equals_uninterrupted(blip2, episode_dir, tmp_p
         torch.testing.assert_close(resumed.features()[key], clean.features()[key], rtol=0, atol=0)
 
 
-# A child process that writes `path` with atomic_write and dies (or waits) between writing its temporary file and
-# renaming it into place, as a SIGKILL mid-write leaves it.
-_WRITER = """import os, sys, time
+# A child process that writes `path` with atomic_write and dies (or says so on its stdout and waits on its stdin)
+# between writing its temporary file and renaming it into place, as a SIGKILL mid-write leaves it.
+_WRITER = """import os, sys
 from pathlib import Path
 from omnieqa import hashing
-flag = Path(sys.argv[2])
-os.replace = lambda a, b: os._exit(9) if sys.argv[3] == "die" else (flag.touch(), time.sleep(120))
+os.replace = lambda a, b: os._exit(9) if sys.argv[2] == "die" else (print("renaming", flush=True), sys.stdin.read())
 hashing.atomic_write(Path(sys.argv[1]), b"x" * 4096)
 """
 
@@ -147,14 +145,10 @@ def test_writers_killed_mid_write_leave_files_that_only_they_own(tmp_path):
 
     folder = tmp_path / "frames"
     folder.mkdir()
-    flag = tmp_path / "waiting"
-    live = subprocess.Popen([sys.executable, "-c", _WRITER, str(folder / "a.safetensors"), str(flag), "wait"])
+    live = subprocess.Popen([sys.executable, "-c", _WRITER, str(folder / "a.safetensors"), "wait"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
-        for _ in range(600):
-            if flag.exists():
-                break
-            time.sleep(0.05)
-        assert flag.exists(), "the writer reached its rename"
+        assert live.stdout.readline() == "renaming\n", "the writer reached its rename"
         other_host = folder / ".b.safetensors.w1@00000000.x1y2.tmp"  # another host's writer: never ours to judge
         other_host.write_bytes(b"")
         unrelated = folder / ".notes.tmp"
@@ -174,7 +168,7 @@ def test_a_resumed_build_removes_what_a_killed_writer_left(blip2, episode_dir, t
     store = FrameStore(tmp_path / "cache" / memory.key)
     victim = store.path(memory.frame_hashes[2])
     victim.unlink()
-    died = subprocess.run([sys.executable, "-c", _WRITER, str(victim), str(tmp_path / "flag"), "die"])
+    died = subprocess.run([sys.executable, "-c", _WRITER, str(victim), "die"])
     assert died.returncode == 9
     (orphan,) = victim.parent.glob(f".{victim.name}.*.tmp")
     counting = CountingModel(blip2)

@@ -101,14 +101,14 @@ def test_cut_or_damaged_records_are_not_read(tmp_path):
 
 
 _WRITER = textwrap.dedent("""
-    import sys, time
+    import sys
     from pathlib import Path
     import numpy as np, torch
     from omnieqa.view_store import ViewStore
     folder, who = Path(sys.argv[1]), sys.argv[2]
     rng = np.random.default_rng(ord(who))
-    while not (folder / "go").exists():
-        time.sleep(0.01)
+    print("ready", flush=True)
+    sys.stdin.readline()  # both start writing at once: when the test, having heard both are ready, says go
     for batch in range(25):
         store = ViewStore(folder, "key")  # a new handle now and then, as separate memories would be
         store.write([(f"{who}{batch}-{i}", {"x": torch.from_numpy(rng.standard_normal((1, 300), np.float32))})
@@ -117,9 +117,13 @@ _WRITER = textwrap.dedent("""
 
 
 def test_two_processes_appending_at_once_lose_nothing(tmp_path):
-    procs = [subprocess.Popen([sys.executable, "-c", _WRITER, str(tmp_path), who]) for who in "pq"]
-    (tmp_path / "go").touch()
-    assert [p.wait(timeout=120) for p in procs] == [0, 0]
+    procs = [subprocess.Popen([sys.executable, "-c", _WRITER, str(tmp_path), who], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True) for who in "pq"]
+    assert [p.stdout.readline() for p in procs] == ["ready\n"] * 2
+    for p in procs:
+        p.stdin.write("go\n")
+        p.stdin.close()
+    assert [p.wait() for p in procs] == [0, 0]
     got = ViewStore(tmp_path, "key").read([f"{who}{b}-{i}" for who in "pq" for b in range(25) for i in range(3)])
     assert len(got) == 150
     for who in "pq":  # each writer's values, regenerated here

@@ -215,6 +215,9 @@ def make_qwen_tokenizer():
         model_max_length=32768, padding_side="left", chat_template=QWEN_CHAT_TEMPLATE)
 
 
+EOS_ROW_SCALE = 4.0  # see make_tiny_qwen_vl
+
+
 def make_tiny_qwen_vl(folder: Path, version: str = "2", seed: int = 0) -> Path:
     """A tiny Qwen2-VL (version "2") or Qwen2.5-VL ("2.5") with tokenizer and image processor, saved."""
     import transformers
@@ -242,6 +245,11 @@ def make_tiny_qwen_vl(folder: Path, version: str = "2", seed: int = 0) -> Path:
         model_class = transformers.Qwen2_5_VLForConditionalGeneration
     torch.manual_seed(seed)
     model = model_class(config).eval()
+    # A random model would rarely pick <|im_end|> and so write all MAX_NEW_TOKENS (128) tokens of every answer,
+    # most of a test's time; a longer <|im_end|> row of the head makes its greedy answers end after a few tokens
+    # (5 or 6 for Qwen2-VL, about 40 for Qwen2.5-VL), as a real VLM's short answers do.
+    with torch.no_grad():
+        model.lm_head.weight[ids["<|im_end|>"]] *= EOS_ROW_SCALE
     model.generation_config.eos_token_id = ids["<|im_end|>"]
     model.generation_config.pad_token_id = ids["<|endoftext|>"]
     model.save_pretrained(folder)
