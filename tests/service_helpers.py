@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import time
 
 import cv2
@@ -9,7 +10,6 @@ import numpy as np
 
 from conftest import SAMPLE_EPISODE
 from omnieqa.images import read_image
-from omnieqa.service.local import free_port
 
 SIZE = (256, 128)
 
@@ -31,40 +31,36 @@ def upload(client, episode: str, data: bytes, **form):
     return client.post(f"/episodes/{episode}/frames", files={"image": ("frame.png", data, "image/png")}, data=form)
 
 
-def wait_encoded(client, episode: str, n: int, timeout: float = 120.0) -> dict:
-    """GET the episode until n frames are encoded (bounded in time)."""
-    deadline = time.monotonic() + timeout
+def wait_encoded(client, episode: str, n: int) -> dict:
+    """GET the episode until n frames are encoded or the service reports an error. The HTTP API is all that a
+    client sees of the encoder, so this asks again, but with no deadline: a slow machine makes it slower, not red."""
     while True:
         summary = client.get(f"/episodes/{episode}").json()
         if summary["frames_encoded"] >= n or summary.get("error"):
             return summary
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{episode}: {summary}")
         time.sleep(0.05)
 
 
 class ThreadServer:
-    """A uvicorn server over an app in a thread of this process, on 127.0.0.1 and a random free port."""
+    """A uvicorn server over an app in a thread of this process, on 127.0.0.1 and a random free port. Its socket
+    listens from the start: a request sent before uvicorn serves waits in the socket's backlog (nothing to poll)."""
 
     def __init__(self, app):
         import threading
 
         import uvicorn
 
-        self.port = free_port()
+        self.socket = socket.create_server(("127.0.0.1", 0))
+        self.port = self.socket.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.socket]}, daemon=True)
 
     def __enter__(self) -> "ThreadServer":
         self.thread.start()
-        deadline = time.monotonic() + 60
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("server did not start")
-            time.sleep(0.05)
         return self
 
     def __exit__(self, *exc):
         self.server.should_exit = True
-        self.thread.join(timeout=30)
+        self.thread.join()
+        self.socket.close()

@@ -3,6 +3,7 @@ survive a killed actor, and fail fast on a cluster nobody runs. One local Ray (2
 
 from __future__ import annotations
 
+import ctypes
 import ipaddress
 import json
 import os
@@ -27,7 +28,7 @@ from omnieqa.engines import default_batch_frames, plan_memories
 from omnieqa.engines.local import LocalEngine
 from omnieqa.engines.work import FramePlan, plan_chunks
 from omnieqa.episode import Frame, load_episode
-from omnieqa.evaluation.runs import read_predictions, record_key
+from omnieqa.evaluation.runs import PredictionLog, read_predictions, record_key
 from omnieqa.images import read_image, write_image
 from omnieqa.memory import ProjectionSettings, build_memory
 from omnieqa.models import load_model
@@ -262,8 +263,7 @@ def test_ray_ingest_reports_a_corrupt_frame_in_one_line_and_keeps_the_work_done(
     args = _ingest_args(folders, tmp_path / "out", cache, spec, "--engine", "ray", "--ray-address",
                         ray_cluster.get_runtime_context().gcs_address)
     env = {k: v for k, v in os.environ.items() if k != "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"}  # set by connect
-    failed = subprocess.run([sys.executable, "-m", "omnieqa.cli", *args], capture_output=True, text=True,
-                            timeout=180, env=env)
+    failed = subprocess.run([sys.executable, "-m", "omnieqa.cli", *args], capture_output=True, text=True, env=env)
     assert failed.returncode == 2, failed.stderr
     # Ray core's own notice that Ray Data's actors take their arguments from the object store is its C++
     # logger's, on every run; any other line is ours: the one-line error.
@@ -296,23 +296,35 @@ def _worker_pids(name: str) -> set[int]:
     return found
 
 
-def _kill_when(count, name: str, timeout: float = 600.0) -> dict:
-    """In a thread: once count() (results written so far) is at least 1, SIGKILL every actor process called
-    `name`; returns the pids and the count it saw."""
+def _kill_actors(name: str) -> set[int]:
+    """SIGKILL every actor process called `name`; returns their pids."""
+    pids = _worker_pids(name)
+    for pid in pids:
+        os.kill(pid, signal.SIGKILL)
+    return pids
+
+
+_IN_MOVED_TO = 0x80  # <sys/inotify.h>: a file was renamed into the watched folder
+
+
+def _kill_at_first_file(folder: Path, name: str) -> dict:
+    """In a thread: once a file is renamed into `folder` (as atomic_write puts each result in place), SIGKILL every
+    actor process called `name`. The thread blocks in read() on an inotify descriptor, so it wakes at the rename
+    itself, however loaded the machine; the returned dict gets the pids and the files there at the kill."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = libc.inotify_init1(os.O_CLOEXEC)
+    assert fd >= 0 and libc.inotify_add_watch(fd, os.fsencode(folder), _IN_MOVED_TO) >= 0, ctypes.get_errno()
     seen: dict = {}
 
     def watch():
-        deadline = time.time() + timeout
-        while time.time() < deadline and count() < 1:
-            time.sleep(0.02)
-        seen["pids"] = _worker_pids(name)
-        seen["at"] = count()
-        for pid in seen["pids"]:
-            os.kill(pid, signal.SIGKILL)
+        os.read(fd, 4096)
+        seen["pids"] = _kill_actors(name)
+        seen["at"] = len([p for p in folder.iterdir() if not p.name.startswith(".")])
+        os.close(fd)
 
-    thread = threading.Thread(target=watch, daemon=True)
-    thread.start()
-    seen["thread"] = thread
+    seen["thread"] = threading.Thread(target=watch, daemon=True)
+    seen["thread"].start()
     return seen
 
 
@@ -325,12 +337,13 @@ def test_ray_ingest_redoes_the_work_of_a_killed_actor(ray_cluster, episodes, tin
     settings = [ProjectionSettings("cube", FACE)] * 2
     LocalEngine(model, batch_frames=1).encode(plan_memories(eps, model, tmp_path / "reference", settings))
     cache = tmp_path / "killed"
-    written = lambda: len(list(cache.glob("*/frames/*.safetensors")))  # noqa: E731
-    seen = _kill_when(written, "MapWorker")
-    report = RayEngine(spec, "cpu", batch_frames=1, actors=1).encode(plan_memories(eps, model, cache, settings))
+    plans = plan_memories(eps, model, cache, settings)
+    assert len({p.key for p in plans}) == 1
+    seen = _kill_at_first_file(cache / plans[0].key / "frames", "MapWorker")
+    report = RayEngine(spec, "cpu", batch_frames=1, actors=1).encode(plans)
     seen["thread"].join()
     assert seen["pids"] and 1 <= seen["at"] < 9, seen  # killed mid-run
-    assert report.frames == 9 and written() == 9
+    assert report.frames == 9 and len(list(cache.glob("*/frames/*.safetensors"))) == 9
     assert not list(cache.glob("*/frames/.*.tmp"))
     assert _same_frames(_frames(cache), _frames(tmp_path / "reference"))
 
@@ -367,24 +380,29 @@ def _comparable(path):
     return [{k: v for k, v in r.items() if k != "seconds"} for r in read_predictions([path])]
 
 
-def test_eval_on_ray_equals_local_and_survives_a_killed_actor(ray_cluster, openeqa, tiny_blip2, tmp_path):
+def test_eval_on_ray_equals_local_and_survives_killed_actors(ray_cluster, openeqa, tiny_blip2, tmp_path,
+                                                              monkeypatch):
     with ChatServer([(200, completion("by the wall"), 0.05)]) as server:
         local = runner.invoke(app, _eval_args(openeqa, tiny_blip2, server.url, tmp_path / "local.jsonl"))
         assert local.exit_code == 0, local.output
         reference = _comparable(tmp_path / "local.jsonl")
         assert len(reference) == 3 * 2 * 2 * 2 * 2  # episodes x questions x methods x K x settings
-        on_ray = runner.invoke(app, _eval_args(openeqa, tiny_blip2, server.url, tmp_path / "ray.jsonl",
-                                               "--engine", "ray", "--actors", "2"))
-        assert on_ray.exit_code == 0, on_ray.output
-        assert _comparable(tmp_path / "ray.jsonl") == reference  # same records, same order
-
+        # on two actors, both killed as the first prediction is written: the same records, in the same order
         out = tmp_path / "killed.jsonl"
-        lines = lambda: out.read_text().count("\n") if out.exists() else 0  # noqa: E731
-        seen = _kill_when(lines, "_ThreadedWorker")
-        killed = runner.invoke(app, _eval_args(openeqa, tiny_blip2, server.url, out, "--engine", "ray"))
-        seen["thread"].join()
+        seen, append = {}, PredictionLog.append
+
+        def append_then_kill(log, record):
+            append(log, record)
+            if not seen:
+                seen["at"] = len(log.keys)
+                seen["pids"] = _kill_actors("_ThreadedWorker")
+
+        monkeypatch.setattr(PredictionLog, "append", append_then_kill)
+        killed = runner.invoke(app, _eval_args(openeqa, tiny_blip2, server.url, out, "--engine", "ray",
+                                               "--actors", "2"))
+        monkeypatch.undo()
         assert killed.exit_code == 0, killed.output
-        assert seen["pids"] and 1 <= seen["at"] < len(reference), seen
+        assert seen["pids"] and seen["at"] == 1, seen
         assert _comparable(out) == reference
         keys = [record_key(r) for r in read_predictions([out])]
         assert len(keys) == len(set(keys))
