@@ -32,13 +32,13 @@ def child(int8: str, pixels: str, out: str) -> None:
     and whether NumPy's CPUID dispatch found VNNI here."""
     import onnxruntime as ort
 
-    from omnieqa.models.lite_vision import OnnxModel, cpu_features
+    from omnieqa.onnx_cpu import OnnxSession, cpu_features  # lite's session (OnnxModel is one), without torch
 
     px = np.load(pixels)
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
     default = ort.InferenceSession(int8, options, providers=["CPUExecutionProvider"]).run(None, {"pixels": px})
-    lite = OnnxModel(Path(int8), threads=1).run(px)
+    lite = OnnxSession(Path(int8), threads=1).run(px)
     np.savez(out, p0=default[0], f0=default[1], p1=lite[0], f1=lite[1], vnni=cpu_features().get("AVX512VNNI", False))
 
 
