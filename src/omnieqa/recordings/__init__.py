@@ -1,0 +1,1 @@
+"""Recordings (360 videos and ROS bags) read as episodes."""

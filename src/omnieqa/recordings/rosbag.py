@@ -1,0 +1,461 @@
+"""ROS bags as episodes, read with the pure-Python `rosbags` library (no ROS installation).
+
+A bag is a ROS 1 `.bag` file, a ROS 2 bag folder (holding `metadata.yaml`, with sqlite3 `.db3` or `.mcap`
+storage) or a bare `.mcap` file. One image topic (`sensor_msgs/CompressedImage` in jpeg or png, or
+`sensor_msgs/Image` in rgb8, bgr8, rgba8, bgra8 or mono8) gives the frames, sampled by header stamp: at
+t = t0, t0 + 1/fps, ... (t0 the first image's stamp) the frame on screen is the last with stamp <= t.
+
+Poses come from `/tf` and `/tf_static` (the transform from the world frame to the image's `header.frame_id`,
+composed through the tree and interpolated at the image stamp: slerp of rotations and lerp of translations
+between the neighbouring transforms of every moving edge), or from a `nav_msgs/Odometry` or
+`geometry_msgs/PoseStamped` topic (interpolated the same way; its pose is taken as the camera's). ROS poses
+follow REP-103 (camera x forward = the panorama's centre column, y left, z up; the world z up); they are turned
+into the episode convention (habitat's y-up world, camera looking down -z) by T -> W T W^T (see `ROS_TO_HABITAT`).
+
+Images stream: the reader holds one undecoded message ahead, so memory does not grow with the bag; the poses
+(a few floats per transform) are read in a first pass over the pose topics only.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_left
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from ..errors import EpisodeError, MissingPackageError
+
+IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
+POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped")
+TF_TOPICS = ("/tf", "/tf_static")
+_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}
+_COMPRESSED_FORMATS = ("jpeg", "jpg", "png")
+
+# A ROS vector (x forward, y left, z up) in habitat's axes (x right, y up, z backward): (-y, z, -x). The same W
+# maps the REP-103 camera frame to the episode's camera frame (looking down -z) and the z-up world to the y-up
+# one, so a ROS camera-to-world T becomes W T W^T. det W = +1: a proper rotation, no mirroring.
+ROS_TO_HABITAT = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])
+
+
+@dataclass(frozen=True, eq=False)
+class BagFrame:
+    """One sampled image: its header stamp in seconds (and exact nanoseconds), the image (H, W, 3) uint8 RGB,
+    and its (4, 4) float64 camera-to-world pose in the episode convention, or None."""
+
+    timestamp: float
+    image: np.ndarray
+    pose: np.ndarray | None
+    stamp_ns: int = 0
+
+
+def is_bag(path: Path) -> bool:
+    """True for a ROS 1 `.bag` file, a ROS 2 bag folder (holding `metadata.yaml`) or an `.mcap` file."""
+    path = Path(path)
+    if path.is_dir():
+        return (path / "metadata.yaml").is_file()
+    return path.is_file() and path.suffix.lower() in (".bag", ".mcap")
+
+
+def describe_bag(path: Path) -> dict:
+    """What a bag holds: {"kind": "ros1"|"ros2", "topics": [{"name", "type", "count", "rate_hz"}],
+    "duration_s", "start_s"}. rate_hz is the topic's mean rate over the bag's span (None for a single message)."""
+    path = Path(path)
+    with _open(path) as reader:
+        duration = reader.duration / 1e9 if reader.message_count else 0.0
+        topics = [{"name": name, "type": info.msgtype, "count": info.msgcount,
+                   "rate_hz": (info.msgcount - 1) / duration if duration > 0 and info.msgcount > 1 else None}
+                  for name, info in sorted(reader.topics.items())]
+        start = reader.start_time / 1e9 if reader.message_count else None
+        return {"kind": "ros2" if reader.is2 else "ros1", "topics": topics, "duration_s": duration,
+                "start_s": start}
+
+
+def iter_bag_frames(path: Path, fps: float, topic: str | None = None, world_frame: str | None = None,
+                    pose_topic: str | None = None,
+                    report: Callable[[str], None] | None = None) -> Iterator[BagFrame]:
+    """The frames of a bag's image topic sampled at `fps` (Hz) by header stamp, with their poses.
+
+    world_frame: the tf frame poses are given in (None: `map`, else `odom` when the tree has no `map`).
+    pose_topic: read poses from this Odometry or PoseStamped topic instead of tf.
+    report: told once, at the end, how many frames got no pose (a stamp outside the pose data).
+    Raises EpisodeError (one line) for an unknown, missing, ambiguous or empty image topic, an unsupported
+    encoding, a tf tree that does not connect the world frame and the image's frame, and a truncated or corrupt
+    bag or message; in the last cases the frames before the damage are yielded first.
+    """
+    path = Path(path)
+    if not (fps > 0 and math.isfinite(fps)):
+        raise EpisodeError(path, f"fps must be a positive number, got {fps}")
+    with _open(path) as reader:
+        image_conns = _image_connections(path, reader, topic)
+        poses = _pose_source(path, reader, world_frame, pose_topic)
+        taken = missing = 0
+        for stamp_ns, frame_id, msg, index in _sampled(path, reader, image_conns, fps):
+            image = _decode(path, msg, index)
+            pose = poses.at(frame_id, stamp_ns) if poses is not None else None
+            taken += 1
+            missing += pose is None
+            yield BagFrame(stamp_ns / 1e9, image, None if pose is None else _to_episode(pose), stamp_ns)
+        if missing and report is not None:
+            why = "no tf or pose topic" if poses is None else "their stamps lie outside the pose data"
+            report(f"{path}: {missing} of {taken} frames have no pose ({why})")
+
+
+# -- opening and choosing topics ---------------------------------------------------------------------------
+
+def _open(path: Path):
+    """An AnyReader on the bag (not yet entered); EpisodeError when it is no bag or cannot be opened."""
+    try:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError as exc:
+        raise MissingPackageError.from_import_error(exc, "reading ROS bags") or exc
+    if not path.exists():
+        raise EpisodeError(path, "bag not found")
+    if not is_bag(path):
+        raise EpisodeError(path, "is not a ROS bag (a .bag file, a ROS 2 folder with metadata.yaml, or .mcap)")
+    # bags from ROS 2 before Iron carry no message definitions: the standard ones come from this store
+    return _GuardedReader(path, AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)))
+
+
+class _GuardedReader:
+    """Context manager around AnyReader. A bag whose index does not read (a ROS 1 bag or MCAP file cut short)
+    is read front to back up to the damage instead (salvage.SalvageReader); other open errors become one-line
+    EpisodeErrors naming the bag."""
+
+    def __init__(self, path: Path, reader):
+        self.path, self.reader, self.entered = path, reader, None
+
+    def __enter__(self):
+        from .salvage import Damaged, SalvageReader
+
+        try:
+            self.entered = self.reader.__enter__()
+        except Exception as exc:  # rosbags raises many kinds (ReaderError, struct.error, sqlite3, KeyError)
+            try:
+                self.entered = SalvageReader(self.path)
+            except (Damaged, OSError):
+                raise EpisodeError(self.path, f"cannot be opened: truncated or corrupt ({_one_line(exc)})") \
+                    from None
+            return self.entered
+        self.entered = self.reader
+        return self.reader
+
+    def __exit__(self, *exc_info):
+        if self.entered is not self.reader:
+            return False
+        try:
+            return self.reader.__exit__(*exc_info)
+        except Exception:  # closing a damaged bag must not hide the error that is propagating
+            if exc_info[0] is None:
+                raise
+            return False
+
+
+def _image_connections(path: Path, reader, topic: str | None) -> list:
+    """The connections of the chosen image topic; EpisodeError naming the image topics when none fits."""
+    images = sorted({c.topic for c in reader.connections if c.msgtype in IMAGE_TYPES})
+    listed = ", ".join(images) or "none"
+    if topic is None:
+        if not images:
+            raise EpisodeError(path, "has no image topic (sensor_msgs/Image or sensor_msgs/CompressedImage)")
+        if len(images) > 1:
+            raise EpisodeError(path, f"has several image topics ({listed}); pick one with --topic")
+        topic = images[0]
+    elif topic not in images:
+        raise EpisodeError(path, f"has no image topic {topic!r} (image topics: {listed})")
+    conns = [c for c in reader.connections if c.topic == topic]
+    if sum(c.msgcount for c in conns) == 0:
+        raise EpisodeError(path, f"image topic {topic} has no messages")
+    return conns
+
+
+# -- sampling by stamp ---------------------------------------------------------------------------------------
+
+def _sampled(path: Path, reader, conns: list, fps: float) -> Iterator[tuple[int, str, object, int]]:
+    """(stamp ns, frame_id, message, index) of the messages on screen at t0 + i/fps, each once, in time order.
+
+    A message is on screen at grid time t when its stamp <= t < the next message's stamp; holding one message
+    back decides that without reading ahead further. Messages whose stamp goes backwards are skipped (their
+    place in time is taken). Errors mid-bag are raised after the messages before them were yielded.
+    """
+    period = 1e9 / fps
+    t0 = None
+    held = None  # (stamp, frame_id, msg, index) of the last message, not yet known to be taken
+    try:
+        for index, msg in _messages(path, reader, conns):
+            stamp = _stamp_ns(msg.header.stamp)
+            if t0 is None:
+                t0 = stamp
+            if held is not None:
+                if stamp < held[0]:
+                    continue
+                if _grid_point_in(held[0], stamp, t0, period):
+                    yield held
+            held = (stamp, msg.header.frame_id, msg, index)
+    except EpisodeError:
+        if held is not None and _grid_point_in(held[0], held[0] + 1, t0, period):
+            yield held  # the last intact message, as at the end of a bag
+        raise
+    if held is None:
+        raise EpisodeError(path, f"image topic {conns[0].topic} has no messages")
+    if _grid_point_in(held[0], held[0] + 1, t0, period):
+        yield held
+
+
+def _grid_point_in(start: int, stop: int, t0: int, period: float) -> bool:
+    """Whether a grid time t0 + round(i * period) lies in [start, stop) (ns)."""
+    i = max(0, math.ceil((start - t0) / period) - 1)
+    while t0 + round(i * period) < start:
+        i += 1
+    return t0 + round(i * period) < stop
+
+
+def _messages(path: Path, reader, conns: list, stop_at_damage: bool = False) -> Iterator[tuple[int, object]]:
+    """(index, deserialized message) of the connections' messages in log order; EpisodeError saying where the
+    bag stopped when its data or a message is damaged (or, with stop_at_damage, a quiet end at damaged data:
+    the poses before it still serve the images before it, whose pass reports the damage)."""
+    raw = reader.messages(connections=conns)
+    index, last_ns = 0, None
+    while True:
+        try:
+            conn, log_ns, data = next(raw)
+        except StopIteration:
+            return
+        except Exception as exc:  # a damaged chunk or page: rosbags raises its own, struct, zlib or sqlite errors
+            if stop_at_damage:
+                return
+            where = "before the first message" if last_ns is None else \
+                f"after {index} messages on {conns[0].topic} (at log time {last_ns / 1e9:.3f} s)"
+            raise EpisodeError(path, f"is truncated or corrupt: reading stopped {where} ({_one_line(exc)})") \
+                from None
+        try:
+            msg = reader.deserialize(data, conn.msgtype)
+        except Exception as exc:
+            raise EpisodeError(path, f"message {index} on {conn.topic} (log time {log_ns / 1e9:.3f} s) is "
+                                     f"corrupt ({_one_line(exc)})") from None
+        yield index, msg
+        index, last_ns = index + 1, log_ns
+
+
+def _stamp_ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+# -- decoding images -----------------------------------------------------------------------------------------
+
+def _decode(path: Path, msg, index: int) -> np.ndarray:
+    """The message's image as (H, W, 3) uint8 RGB; EpisodeError for an unsupported encoding or a damaged one."""
+    import cv2
+
+    if hasattr(msg, "format"):  # CompressedImage: "jpeg", "png", or image_transport's "bgr8; jpeg compressed bgr8"
+        fmt = msg.format.lower()
+        if not any(name in fmt for name in _COMPRESSED_FORMATS):
+            raise EpisodeError(path, f"compressed image format {msg.format!r} is not supported (jpeg, png)")
+        bgr = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise EpisodeError(path, f"image message {index} ({msg.format}) does not decode")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    encoding = msg.encoding.lower()
+    channels = _CHANNELS.get(encoding)
+    if channels is None:
+        raise EpisodeError(path, f"image encoding {msg.encoding!r} is not supported "
+                                 f"({', '.join(_CHANNELS)})")
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if step < width * channels or data.size < height * step:
+        raise EpisodeError(path, f"image message {index} holds {data.size} bytes; a {width}x{height} {encoding} "
+                                 f"image with step {step} needs {height * step}")
+    # rows may be padded to `step` bytes: cut every row to its pixels
+    pixels = data[:height * step].reshape(height, step)[:, :width * channels].reshape(height, width, channels)
+    if encoding == "rgb8":
+        return np.ascontiguousarray(pixels)
+    conversion = {"bgr8": cv2.COLOR_BGR2RGB, "rgba8": cv2.COLOR_RGBA2RGB, "bgra8": cv2.COLOR_BGRA2RGB,
+                  "mono8": cv2.COLOR_GRAY2RGB}[encoding]
+    return cv2.cvtColor(np.ascontiguousarray(pixels), conversion)
+
+
+# -- poses ---------------------------------------------------------------------------------------------------
+
+class _Track:
+    """Timed rigid transforms of one edge (parent -> child): stamps (ns), translations (N, 3), unit quaternions
+    (N, 4) as x, y, z, w; or one static transform."""
+
+    def __init__(self):
+        self.stamps: list[int] = []
+        self.translations: list[tuple[float, float, float]] = []
+        self.rotations: list[tuple[float, float, float, float]] = []
+        self.static = False
+
+    def add(self, stamp: int, translation, rotation, static: bool):
+        if static:  # a latched transform holds at every time; the last one published wins
+            self.stamps, self.translations, self.rotations = [stamp], [translation], [rotation]
+            self.static = True
+        elif not self.static:
+            self.stamps.append(stamp)
+            self.translations.append(translation)
+            self.rotations.append(rotation)
+
+    def freeze(self):
+        order = np.argsort(self.stamps, kind="stable")
+        self.stamps = [self.stamps[i] for i in order]
+        self.t = np.asarray(self.translations, dtype=np.float64)[order]
+        q = np.asarray(self.rotations, dtype=np.float64)[order]
+        self.q = q / np.linalg.norm(q, axis=1, keepdims=True)
+
+    def at(self, stamp: int) -> np.ndarray | None:
+        """The (4, 4) transform at `stamp` (ns), interpolated; None outside the track's stamps."""
+        if self.static:
+            return _matrix(self.t[0], self.q[0])
+        i = bisect_left(self.stamps, stamp)
+        if i < len(self.stamps) and self.stamps[i] == stamp:
+            return _matrix(self.t[i], self.q[i])
+        if i == 0 or i == len(self.stamps):
+            return None
+        s0, s1 = self.stamps[i - 1], self.stamps[i]
+        a = (stamp - s0) / (s1 - s0)
+        return _matrix((1 - a) * self.t[i - 1] + a * self.t[i], _slerp(self.q[i - 1], self.q[i], a))
+
+
+class _TfTree:
+    """The tf tree of a bag: child frame -> (parent frame, track)."""
+
+    def __init__(self, path: Path, edges: dict[str, tuple[str, _Track]], world_frame: str | None):
+        self.path, self.edges = path, edges
+        frames = set(edges) | {parent for parent, _ in edges.values()}
+        if world_frame is None:
+            world_frame = "map" if "map" in frames else "odom"
+        self.world, self.frames = world_frame, frames
+        self.chains: dict[str, tuple[list[_Track], list[_Track]]] = {}
+
+    def _ancestors(self, frame: str) -> list[str]:
+        chain = [frame]
+        while chain[-1] in self.edges and len(chain) <= len(self.edges):
+            chain.append(self.edges[chain[-1]][0])
+        return chain
+
+    def _chain(self, frame: str) -> tuple[list[_Track], list[_Track]]:
+        """The tracks from the common ancestor down to the world and down to `frame`; EpisodeError naming both
+        frames when the tree does not connect them."""
+        if frame not in self.chains:
+            up_world, up_frame = self._ancestors(self.world), self._ancestors(frame)
+            common = next((f for f in up_frame if f in up_world), None)
+            if common is None:
+                known = "" if frame in self.frames and self.world in self.frames else \
+                    f"; frames in the tree: {', '.join(sorted(self.frames))}"
+                raise EpisodeError(self.path, f"the tf tree does not connect {self.world!r} and the image frame "
+                                              f"{frame!r}{known}")
+            self.chains[frame] = (self._tracks(up_world, common), self._tracks(up_frame, common))
+        return self.chains[frame]
+
+    def _tracks(self, chain: list[str], ancestor: str) -> list[_Track]:
+        """The tracks from `ancestor` down a chain of frames (listed child first)."""
+        return [self.edges[f][1] for f in chain[:chain.index(ancestor)]][::-1]
+
+    def at(self, frame: str, stamp: int) -> np.ndarray | None:
+        """The (4, 4) frame-to-world transform (ROS axes) at `stamp`, or None outside the tf data."""
+        to_world, to_frame = self._chain(frame)
+        world = _compose(to_world, stamp)
+        camera = _compose(to_frame, stamp)
+        if world is None or camera is None:
+            return None
+        return np.linalg.inv(world) @ camera
+
+
+class _PoseTrack:
+    """Poses of an Odometry or PoseStamped topic, taken as the camera's."""
+
+    def __init__(self, track: _Track):
+        self.track = track
+
+    def at(self, frame: str, stamp: int) -> np.ndarray | None:
+        return self.track.at(stamp)
+
+
+def _compose(tracks: list[_Track], stamp: int) -> np.ndarray | None:
+    result = np.eye(4)
+    for track in tracks:
+        step = track.at(stamp)
+        if step is None:
+            return None
+        result = result @ step
+    return result
+
+
+def _pose_source(path: Path, reader, world_frame: str | None, pose_topic: str | None):
+    """A _TfTree, a _PoseTrack, or None when the bag has no tf and no pose topic was asked for."""
+    if pose_topic is not None:
+        conns = [c for c in reader.connections if c.topic == pose_topic]
+        if not conns or conns[0].msgtype not in POSE_TYPES:
+            found = [c.topic for c in reader.connections if c.msgtype in POSE_TYPES]
+            raise EpisodeError(path, f"has no pose topic {pose_topic!r} (Odometry or PoseStamped topics: "
+                                     f"{', '.join(sorted(set(found))) or 'none'})")
+        track = _Track()
+        for _, msg in _messages(path, reader, conns, stop_at_damage=True):
+            pose = msg.pose.pose if hasattr(msg, "child_frame_id") else msg.pose
+            track.add(_stamp_ns(msg.header.stamp), _xyz(pose.position), _xyzw(pose.orientation), False)
+        if not track.stamps:
+            raise EpisodeError(path, f"pose topic {pose_topic} has no messages")
+        track.freeze()
+        return _PoseTrack(track)
+    edges: dict[str, tuple[str, _Track]] = {}
+    for name in TF_TOPICS[::-1]:  # /tf_static first: a static edge then ignores stray dynamic copies
+        conns = [c for c in reader.connections if c.topic == name and c.msgtype == "tf2_msgs/msg/TFMessage"]
+        if not conns:
+            continue
+        for _, msg in _messages(path, reader, conns, stop_at_damage=True):
+            for transform in msg.transforms:
+                child, parent = transform.child_frame_id.lstrip("/"), transform.header.frame_id.lstrip("/")
+                track = edges.setdefault(child, (parent, _Track()))[1]
+                edges[child] = (parent, track)
+                track.add(_stamp_ns(transform.header.stamp), _xyz(transform.transform.translation),
+                          _xyzw(transform.transform.rotation), name == "/tf_static")
+    if not edges:
+        return None
+    for _, track in edges.values():
+        track.freeze()
+    return _TfTree(path, edges, world_frame)
+
+
+def _xyz(v) -> tuple[float, float, float]:
+    return (float(v.x), float(v.y), float(v.z))
+
+
+def _xyzw(q) -> tuple[float, float, float, float]:
+    return (float(q.x), float(q.y), float(q.z), float(q.w))
+
+
+def _matrix(translation: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
+    """(4, 4) rigid transform from a translation (3,) and a unit quaternion (x, y, z, w)."""
+    x, y, z, w = quaternion
+    m = np.eye(4)
+    m[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                 [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                 [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    m[:3, 3] = translation
+    return m
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
+    """Spherical interpolation of unit quaternions (4,), the short way round."""
+    dot = float(q0 @ q1)
+    if dot < 0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:  # nearly equal: lerp is exact to rounding and avoids dividing by sin(~0)
+        q = (1 - a) * q0 + a * q1
+        return q / np.linalg.norm(q)
+    theta = math.acos(dot)
+    return (math.sin((1 - a) * theta) * q0 + math.sin(a * theta) * q1) / math.sin(theta)
+
+
+def _to_episode(ros_pose: np.ndarray) -> np.ndarray:
+    """A ROS camera-to-world (4, 4) in the episode convention: W T W^T with W = ROS_TO_HABITAT."""
+    w = np.eye(4)
+    w[:3, :3] = ROS_TO_HABITAT
+    return w @ ros_pose @ w.T
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__

@@ -1,0 +1,235 @@
+"""Reading what a damaged ROS bag still holds, front to back, up to the damage.
+
+rosbags opens a ROS 1 bag or an MCAP file through the index at its end, so a recording cut short (a robot's
+disk full, a copy interrupted) does not open at all. The records before the cut are intact, though: this reader
+walks them in file order, as `rosbag reindex` would, including the readable part of an uncompressed chunk that
+the cut went through, and stops where the damage starts. It offers the part of AnyReader's interface that
+omnieqa.recordings.rosbag uses (connections, messages, deserialize, topics, start_time, duration,
+message_count); reading past the last intact record raises a `Damaged` error saying what broke.
+A damaged sqlite3 (.db3) bag is not salvaged: sqlite refuses the whole file.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from io import BytesIO
+from pathlib import Path
+from typing import BinaryIO, Iterator
+
+_ROS1_MAGIC = b"#ROSBAG V2.0\n"
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+class Damaged(Exception):
+    """The bag's data ends or breaks here; the message says how."""
+
+
+@dataclass
+class SalvagedConnection:
+    """A topic's connection found in the file: what the parts of omnieqa read of rosbags' Connection."""
+
+    id: int
+    topic: str
+    msgtype: str
+    msgcount: int = 0
+
+
+@dataclass
+class _TopicInfo:
+    msgtype: str
+    msgcount: int
+
+
+class SalvageReader:
+    """The intact records of a ROS 1 `.bag` or an `.mcap` file (bare or in a ROS 2 folder), in file order."""
+
+    def __init__(self, path: Path):
+        self.file = _data_file(path)
+        self.is2 = self.file.suffix.lower() == ".mcap"
+        from rosbags.typesys import Stores, get_typestore
+
+        self.store = get_typestore(Stores.ROS2_HUMBLE if self.is2 else Stores.ROS1_NOETIC)
+        self.connections: list[SalvagedConnection] = []
+        self.damage: str | None = None
+        self._stamps = [2**63 - 1, 0]
+        by_id: dict[int, SalvagedConnection] = {}
+        try:
+            for record in self._records():
+                if record[0] == "conn":
+                    by_id.setdefault(record[1], SalvagedConnection(record[1], record[2], record[3]))
+                elif record[1] in by_id:
+                    by_id[record[1]].msgcount += 1
+                    self._stamps = [min(self._stamps[0], record[2]), max(self._stamps[1], record[2])]
+        except Damaged as exc:
+            self.damage = str(exc)
+        if not by_id:
+            raise Damaged(self.damage or "holds no connection records")
+        self.connections = list(by_id.values())
+
+    # -- the part of AnyReader's interface that is used -------------------------------------------------------
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc_info):
+        return False
+
+    @property
+    def message_count(self) -> int:
+        return sum(c.msgcount for c in self.connections)
+
+    @property
+    def start_time(self) -> int:
+        return self._stamps[0]
+
+    @property
+    def duration(self) -> int:
+        return self._stamps[1] - self._stamps[0] + 1 if self.message_count else 0
+
+    @property
+    def topics(self) -> dict[str, _TopicInfo]:
+        return {c.topic: _TopicInfo(c.msgtype, sum(d.msgcount for d in self.connections if d.topic == c.topic))
+                for c in self.connections}
+
+    def messages(self, connections=()) -> Iterator[tuple[SalvagedConnection, int, bytes]]:
+        """(connection, log time ns, raw message) of the chosen connections in file order; Damaged at the end
+        when the file breaks there."""
+        wanted = {c.id: c for c in connections or self.connections}
+        for record in self._records():
+            if record[0] == "msg" and record[1] in wanted:
+                yield wanted[record[1]], record[2], record[3]
+
+    def deserialize(self, data: bytes, msgtype: str):
+        if self.is2:
+            return self.store.deserialize_cdr(data, msgtype)
+        return self.store.deserialize_ros1(data, msgtype)
+
+    # -- records -----------------------------------------------------------------------------------------------
+    def _records(self) -> Iterator[tuple]:
+        """("conn", id, topic, msgtype) and ("msg", connection id, log time ns, data) in file order."""
+        with self.file.open("rb") as src:
+            if self.is2:
+                yield from _mcap_records(src)
+            else:
+                yield from _ros1_records(src)
+
+
+def _data_file(path: Path) -> Path:
+    if path.is_dir():
+        files = sorted(path.glob("*.mcap"))
+        if len(files) != 1:
+            raise Damaged("its storage is not a single .mcap file")
+        return files[0]
+    return path
+
+
+def _read(src: BinaryIO, size: int, what: str) -> bytes:
+    data = src.read(size)
+    if len(data) < size:
+        raise Damaged(f"the file ends inside {what}")
+    return data
+
+
+# -- ROS 1: records of (header length, header fields, data length, data) ----------------------------------------
+
+def _ros1_records(src: BinaryIO) -> Iterator[tuple]:
+    if src.read(len(_ROS1_MAGIC)) != _ROS1_MAGIC:
+        raise Damaged("it does not start like a ROS 1 bag (#ROSBAG V2.0)")
+    yield from _ros1_stream(src, in_chunk=False)
+
+
+def _ros1_stream(src: BinaryIO, in_chunk: bool) -> Iterator[tuple]:
+    from rosbags.rosbag1.reader import decompressors
+    from rosbags.typesys.msg import normalize_msgtype
+
+    while True:
+        size = src.read(4)
+        if not size:
+            return  # a clean end: the last record was whole
+        fields = _ros1_fields(_read(src, _uint32(size), "a record header"))
+        data_size = _uint32(_read(src, 4, "a record"))
+        op = fields.get("op", b"\xff")[0]
+        if op == 0x05:  # a chunk of records, perhaps compressed
+            compression = fields.get("compression", b"none").decode()
+            data = src.read(data_size)
+            if len(data) < data_size and compression != "none":
+                raise Damaged(f"the file ends inside a {compression} chunk")
+            if compression not in decompressors:
+                raise Damaged(f"a chunk has unknown compression {compression!r}")
+            yield from _ros1_stream(BytesIO(decompressors[compression](data)), in_chunk=True)
+            if len(data) < data_size:
+                raise Damaged("the file ends inside a chunk")
+            continue
+        data = _read(src, data_size, "a record")
+        if op == 0x07:
+            info = _ros1_fields(data)
+            yield ("conn", _uint32(fields["conn"]), fields["topic"].decode(),
+                   normalize_msgtype(info["type"].decode()))
+        elif op == 0x02:
+            secs, nsecs = struct.unpack("<II", fields["time"])
+            yield ("msg", _uint32(fields["conn"]), secs * 1_000_000_000 + nsecs, data)
+
+
+def _ros1_fields(binary: bytes) -> dict[str, bytes]:
+    """A ROS 1 record header: (uint32 length, name=value) fields."""
+    fields, pos = {}, 0
+    while pos < len(binary):
+        (size,) = struct.unpack_from("<I", binary, pos)
+        name, sep, value = binary[pos + 4:pos + 4 + size].partition(b"=")
+        if not sep or pos + 4 + size > len(binary):
+            raise Damaged("a record header is damaged")
+        fields[name.decode(errors="replace")] = value
+        pos += 4 + size
+    return fields
+
+
+def _uint32(data: bytes) -> int:
+    return struct.unpack("<I", data)[0]
+
+
+# -- MCAP: records of (opcode u8, length u64, content) ----------------------------------------------------------
+
+def _mcap_records(src: BinaryIO) -> Iterator[tuple]:
+    if src.read(8) != _MCAP_MAGIC:
+        raise Damaged("it does not start like an MCAP file")
+    yield from _mcap_stream(src, {})
+
+
+def _mcap_stream(src: BinaryIO, schemas: dict[int, str]) -> Iterator[tuple]:
+    from rosbags.rosbag2.storage_mcap import decompress
+
+    while True:
+        op = src.read(1)
+        if not op:
+            return
+        length = struct.unpack("<Q", _read(src, 8, "a record"))[0]
+        if op[0] == 0x06:  # a chunk: times, sizes, crc, compression, then its records
+            start_end_size_crc = _read(src, 28, "a chunk")
+            uncompressed, crc = struct.unpack_from("<QI", start_end_size_crc, 16)
+            compression = _read(src, _uint32(_read(src, 4, "a chunk")), "a chunk").decode()
+            size = struct.unpack("<Q", _read(src, 8, "a chunk"))[0]
+            data = src.read(size)
+            if compression == "":
+                yield from _mcap_stream(BytesIO(data), schemas)
+            elif len(data) == size:
+                yield from _mcap_stream(BytesIO(decompress(data, compression, uncompressed, crc)), schemas)
+            if len(data) < size:
+                raise Damaged("the file ends inside a chunk")
+            continue
+        body = BytesIO(_read(src, length, "a record"))
+        if op[0] == 0x03:  # schema: id, name, encoding, data
+            (key,) = struct.unpack("<H", body.read(2))
+            schemas[key] = _mcap_string(body)
+        elif op[0] == 0x04:  # channel: id, schema id, topic, ...
+            key, schema = struct.unpack("<HH", body.read(4))
+            yield ("conn", key, _mcap_string(body), schemas.get(schema, ""))
+        elif op[0] == 0x05:  # message: channel id, sequence, log time, publish time, data
+            key, _, log_time, _ = struct.unpack("<HIQQ", body.read(22))
+            yield ("msg", key, log_time, body.read())
+        elif op[0] in (0x02, 0x0F):  # footer or data end: what follows is the index
+            return
+
+
+def _mcap_string(body: BytesIO) -> str:
+    (size,) = struct.unpack("<I", body.read(4))
+    return body.read(size).decode()
