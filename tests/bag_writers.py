@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from scipy.spatial.transform import Rotation
 
 KINDS = ("ros1", "sqlite3", "mcap", "bare-mcap")
@@ -23,6 +23,9 @@ class BagWriter:
         self.kind = kind
         self.ros1 = kind == "ros1"
         self.store = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
+        if self.ros1:  # noetic's store lacks tf2_msgs; its definition is one line
+            self.store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
+                                                   "tf2_msgs/msg/TFMessage"))
         if self.ros1:
             self.path = folder / f"{name}.bag"
             self.writer = Writer1(self.path)

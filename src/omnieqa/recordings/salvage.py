@@ -47,17 +47,16 @@ class SalvageReader:
     def __init__(self, path: Path):
         self.file = _data_file(path)
         self.is2 = self.file.suffix.lower() == ".mcap"
-        from rosbags.typesys import Stores, get_typestore
-
-        self.store = get_typestore(Stores.ROS2_HUMBLE if self.is2 else Stores.ROS1_NOETIC)
         self.connections: list[SalvagedConnection] = []
         self.damage: str | None = None
         self._stamps = [2**63 - 1, 0]
         by_id: dict[int, SalvagedConnection] = {}
+        definitions: dict[str, tuple[str, str]] = {}
         try:
             for record in self._records():
                 if record[0] == "conn":
                     by_id.setdefault(record[1], SalvagedConnection(record[1], record[2], record[3]))
+                    definitions[record[3]] = record[4:]
                 elif record[1] in by_id:
                     by_id[record[1]].msgcount += 1
                     self._stamps = [min(self._stamps[0], record[2]), max(self._stamps[1], record[2])]
@@ -66,6 +65,7 @@ class SalvageReader:
         if not by_id:
             raise Damaged(self.damage or "holds no connection records")
         self.connections = list(by_id.values())
+        self.store = _typestore(definitions, self.is2)
 
     # -- the part of AnyReader's interface that is used -------------------------------------------------------
     def __enter__(self):
@@ -106,12 +106,30 @@ class SalvageReader:
 
     # -- records -----------------------------------------------------------------------------------------------
     def _records(self) -> Iterator[tuple]:
-        """("conn", id, topic, msgtype) and ("msg", connection id, log time ns, data) in file order."""
+        """("conn", id, topic, msgtype, definition format "msg"|"idl"|"", definition) and ("msg", connection id, log time ns, data) in file order."""
         with self.file.open("rb") as src:
             if self.is2:
                 yield from _mcap_records(src)
             else:
                 yield from _ros1_records(src)
+
+
+def _typestore(definitions: dict[str, tuple[str, str]], is2: bool):
+    """A typestore of the message definitions the bag carries (as AnyReader builds one), or of the standard
+    types where it carries none (ROS 2 before Iron)."""
+    from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
+    types: dict = {}
+    for msgtype, (encoding, text) in definitions.items():
+        if encoding == "msg" and text:
+            types.update(get_types_from_msg(text, msgtype))
+        elif encoding == "idl" and text:
+            types.update(get_types_from_idl(text.split("\n", 1)[1] if text.startswith("=") else text))
+    if not types:
+        return get_typestore(Stores.ROS2_HUMBLE if is2 else Stores.ROS1_NOETIC)
+    store = get_typestore(Stores.EMPTY)
+    store.register(types)
+    return store
 
 
 def _data_file(path: Path) -> Path:
@@ -164,7 +182,7 @@ def _ros1_stream(src: BinaryIO, in_chunk: bool) -> Iterator[tuple]:
         if op == 0x07:
             info = _ros1_fields(data)
             yield ("conn", _uint32(fields["conn"]), fields["topic"].decode(),
-                   normalize_msgtype(info["type"].decode()))
+                   normalize_msgtype(info["type"].decode()), "msg", info.get("message_definition", b"").decode())
         elif op == 0x02:
             secs, nsecs = struct.unpack("<II", fields["time"])
             yield ("msg", _uint32(fields["conn"]), secs * 1_000_000_000 + nsecs, data)
@@ -195,7 +213,7 @@ def _mcap_records(src: BinaryIO) -> Iterator[tuple]:
     yield from _mcap_stream(src, {})
 
 
-def _mcap_stream(src: BinaryIO, schemas: dict[int, str]) -> Iterator[tuple]:
+def _mcap_stream(src: BinaryIO, schemas: dict[int, tuple[str, str, str]]) -> Iterator[tuple]:
     from rosbags.rosbag2.storage_mcap import decompress
 
     while True:
@@ -219,10 +237,11 @@ def _mcap_stream(src: BinaryIO, schemas: dict[int, str]) -> Iterator[tuple]:
         body = BytesIO(_read(src, length, "a record"))
         if op[0] == 0x03:  # schema: id, name, encoding, data
             (key,) = struct.unpack("<H", body.read(2))
-            schemas[key] = _mcap_string(body)
+            name, encoding, text = _mcap_string(body), _mcap_string(body), _mcap_string(body)
+            schemas[key] = (name, {"ros2msg": "msg", "ros2idl": "idl"}.get(encoding, ""), text)
         elif op[0] == 0x04:  # channel: id, schema id, topic, ...
             key, schema = struct.unpack("<HH", body.read(4))
-            yield ("conn", key, _mcap_string(body), schemas.get(schema, ""))
+            yield ("conn", key, _mcap_string(body), *schemas.get(schema, ("", "", "")))
         elif op[0] == 0x05:  # message: channel id, sequence, log time, publish time, data
             key, _, log_time, _ = struct.unpack("<HIQQ", body.read(22))
             yield ("msg", key, log_time, body.read())
