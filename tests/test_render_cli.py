@@ -194,3 +194,31 @@ def test_render_check_compares_renders_with_the_episode_frames(scenes_root, room
     assert all(r.psnr < 25 and r.ssim < 0.9 for r in shifted), shifted
     result = runner.invoke(app, ["render", "check", str(episode), "--scenes-root", str(tmp_path / "poses")])
     assert "scene TestRoom of episode 000-hm3d-TestRoom not found" in one_line_error(result)
+
+
+def test_render_openeqa_and_check_work_from_extracted_pose_files_alone(room, tmp_path):
+    """OpenEQA's state archive is gone; what survives are extract-frames.py's folders of NNNNN-rgb.png and
+    NNNNN.txt. Their scene is the HM3D id in the episode's name."""
+    episode = "hm3d-v0/000-hm3d-BFRyYbPCCPE"  # an episode of the shipped question set
+    scenes = tmp_path / "scenes"
+    (scenes / "00800-BFRyYbPCCPE").mkdir(parents=True)
+    shutil.copy(room, scenes / "00800-BFRyYbPCCPE" / "BFRyYbPCCPE.glb")
+    extracted = tmp_path / "frames" / episode  # as extract-frames.py leaves it: pinhole frames and their poses
+    result = runner.invoke(app, ["render", "scene", str(room), "--poses", str(write_poses(tmp_path / "p", WALK)),
+                                 "--out", str(extracted), "--perspective", "96x54"])
+    assert result.exit_code == 0, result.output
+    (extracted / "render.json").unlink()
+    assert not list(extracted.glob("*.pkl"))
+    out = tmp_path / "frames-360"
+    result = runner.invoke(app, ["render", "openeqa", "--states-root", str(tmp_path / "frames"), "--scenes-root",
+                                 str(scenes), "--out", str(out), "--width", "64", "--episode", episode])
+    assert result.exit_code == 0, result.output
+    assert "1 episodes: 4 frames rendered" in result.output
+    direct = tmp_path / "direct"
+    runner.invoke(app, ["render", "scene", str(room), "--poses", str(extracted), "--out", str(direct),
+                        "--width", "64"])
+    for number in range(len(WALK)):  # the same frames as rendering the named scene at those poses directly
+        assert (out / episode / f"{number:05d}-rgb.png").read_bytes() == (direct / f"{number:05d}-rgb.png").read_bytes()
+    result = runner.invoke(app, ["render", "check", str(extracted), "--scenes-root", str(scenes), "--frames", "2"])
+    assert result.exit_code == 0, result.output
+    assert "PSNR    inf dB  SSIM 1.0000" in result.output.splitlines()[0]

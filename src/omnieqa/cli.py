@@ -648,7 +648,8 @@ def render_scene_cmd(
 @render_app.command("openeqa")
 @user_errors
 def render_openeqa_cmd(
-    states_root: Path = typer.Option(..., help="Folder holding OpenEQA's states (hm3d-v0/<episode>/NNNNN.pkl)."),
+    states_root: Path = typer.Option(..., help="Folder holding OpenEQA's states or pose files "
+                                     "(hm3d-v0/<episode>/NNNNN.pkl or NNNNN.txt)."),
     scenes_root: Path = typer.Option(..., help="Folder holding the hm3d-val-glb-v0.2 scenes (searched for "
                                                "<scene>.glb)."),
     out: Path = typer.Option(..., "--out", "-o", help="Frames root to write hm3d-v0/<episode>/ into."),

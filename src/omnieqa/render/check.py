@@ -13,8 +13,8 @@ from ..episode import load_openeqa
 from ..images import read_image
 from ..errors import ParameterError
 from .errors import RenderError
-from .openeqa import find_scene, index_scenes, scene_name
-from .poses import POSE_FILE, check_rigid, read_state
+from .openeqa import episode_scene_id, find_scene, index_scenes, scene_name
+from .poses import POSE_FILE, check_rigid
 from .rasterizer import Rasterizer
 from .scene import load_scene
 
@@ -61,10 +61,9 @@ class FrameCheck:
 
 
 def episode_scene(episode: Path, scenes_root: Path) -> Path:
-    """The scene of an OpenEQA episode: from a state file's scene_id when there is one, else from the folder
-    name (`000-hm3d-BFRyYbPCCPE` -> BFRyYbPCCPE)."""
-    states = sorted(episode.glob("[0-9]*.pkl"))
-    scene_id = read_state(states[0]).scene_id if states else episode.name.rsplit("-", 1)[-1]
+    """The scene of an OpenEQA episode that has poses: from a state file's scene_id when there is one, else from
+    the folder name (`000-hm3d-BFRyYbPCCPE` -> BFRyYbPCCPE)."""
+    scene_id = episode_scene_id(episode)
     scene = find_scene(index_scenes(scenes_root), scene_id)
     if scene is None:
         raise RenderError(scenes_root, f"scene {scene_name(scene_id)} of episode {episode.name} not found "

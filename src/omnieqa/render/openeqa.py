@@ -1,7 +1,9 @@
-"""OpenEQA's HM3D episodes rendered from their state files: `<states-root>/hm3d-v0/<episode>/NNNNN.pkl` ->
-`<out>/hm3d-v0/<episode>/NNNNN-rgb.png` + `NNNNN.txt`, the frames root `omnieqa eval run` reads.
+"""OpenEQA's HM3D episodes rendered from their poses: `<states-root>/hm3d-v0/<episode>/NNNNN.pkl` (agent states)
+or `NNNNN.txt` (the pose files OpenEQA's `extract-frames.py` wrote) -> `<out>/hm3d-v0/<episode>/NNNNN-rgb.png` +
+`NNNNN.txt`, the frames root `omnieqa eval run` reads.
 
-The state files carry the scene path of OpenEQA's cluster (`/datasets01/hm3d/090121/val/00862-LT9Jq6dN3Ea/
+An episode of pose files alone takes its scene from its name (`000-hm3d-BFRyYbPCCPE` -> BFRyYbPCCPE). The state
+files carry the scene path of OpenEQA's cluster (`/datasets01/hm3d/090121/val/00862-LT9Jq6dN3Ea/
 LT9Jq6dN3Ea.basis.glb`, open-eqa issue #26); scenes are found under `--scenes-root` by name (`LT9Jq6dN3Ea.glb`
 anywhere below it, as in the `hm3d-val-glb-v0.2` download).
 """
@@ -18,7 +20,7 @@ from ..evaluation.openeqa import by_episode, load_questions, shard_episodes
 from ..progress import progress_bar
 from .episode_writer import check_settings, pending, render_settings, start_folder, write_frame
 from .errors import RenderError
-from .poses import read_pose_folder, read_state
+from .poses import POSE_FILE, read_pose_folder, read_state
 from .rasterizer import FrameSpec, Rasterizer
 from .scene import Scene, check_scene_file, load_scene, scene_files
 
@@ -74,9 +76,16 @@ def up_warning(scene: Scene, rasterizer: Rasterizer, poses: Sequence[np.ndarray]
             "HM3D, y for standard glTF)")
 
 
-def _first_state(folder: Path) -> Path | None:
+def episode_scene_id(folder: Path) -> str | None:
+    """The scene of an OpenEQA episode folder: a state file's scene_id when it holds `NNNNN.pkl` files, else the
+    HM3D id in its name (`000-hm3d-BFRyYbPCCPE` -> BFRyYbPCCPE) when it holds `NNNNN.txt` pose files; None when
+    it holds neither."""
     states = sorted(folder.glob("[0-9]*.pkl"))
-    return states[0] if states else None
+    if states:
+        return read_state(states[0]).scene_id
+    if any(POSE_FILE.match(p.name) for p in folder.glob("[0-9]*.txt")):
+        return folder.name.rsplit("-", 1)[-1]
+    return None
 
 
 def render_openeqa(states_root: str | Path, scenes_root: str | Path, out_root: str | Path, spec: FrameSpec,
@@ -105,11 +114,10 @@ def render_openeqa(states_root: str | Path, scenes_root: str | Path, out_root: s
     summary = OpenEQASummary()
     jobs: dict[Path, list[tuple[str, list]]] = {}
     for episode in shard_episodes(wanted, shard):
-        first = _first_state(states_root / episode)
-        if first is None:
+        scene_id = episode_scene_id(states_root / episode)
+        if scene_id is None:
             summary.missing_states.append(episode)
             continue
-        scene_id = read_state(first).scene_id
         scene = find_scene(index, scene_id)
         if scene is None:
             summary.missing_scenes.setdefault(scene_name(scene_id), []).append(episode)
@@ -121,7 +129,7 @@ def render_openeqa(states_root: str | Path, scenes_root: str | Path, out_root: s
                f"{n_questions} questions")
     if summary.missing_states:
         n_questions = sum(len(questions.get(e, [])) for e in summary.missing_states)
-        report(f"no state files under {states_root} for {len(summary.missing_states)} episodes "
+        report(f"no state or pose files under {states_root} for {len(summary.missing_states)} episodes "
                f"({', '.join(summary.missing_states)}), {n_questions} questions")
     if not jobs:
         raise RenderError(scenes_root, "none of the selected episodes has both its state files and its scene here")
