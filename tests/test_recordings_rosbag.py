@@ -110,6 +110,14 @@ def test_frames_are_sampled_by_header_stamp(tmp_path):
     assert [f.stamp_ns for f in iter_bag_frames(bag.path, 0.25, None, None, None)] == [stamps[0]]
 
 
+@pytest.mark.parametrize("fps, taken", [(1000.0, list(range(10))), (7.0, [0, 4, 8]), (3.2, [0, 9]), (2.9, [0])])
+def test_the_last_frame_stays_on_screen_for_its_frame_period(tmp_path, fps, taken):
+    stamps = [T0 + i * S // 30 for i in range(10)]  # 30 Hz: no stamp after the first lies on a 1 kHz grid
+    path = image_bag(tmp_path, "ros1", images(10, size=(4, 8)), stamps)
+    # on screen at t = i/fps: the last stamp <= t, the last frame until 10/30 s
+    assert [f.stamp_ns for f in iter_bag_frames(path, fps, None, None, None)] == [stamps[i] for i in taken]
+
+
 def test_tf_chain_is_composed_and_interpolated_at_the_image_stamp(tmp_path):
     camera = rigid(10, (0.2, 0.0, 1.1), axis=(0, 1, 0))  # the camera on its mast, tilted
     start, end = rigid(0, (1.0, 2.0, 0.0)), rigid(90, (3.0, 2.0, 0.0))

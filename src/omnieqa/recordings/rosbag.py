@@ -3,7 +3,8 @@
 A bag is a ROS 1 `.bag` file, a ROS 2 bag folder (holding `metadata.yaml`, with sqlite3 `.db3` or `.mcap`
 storage) or a bare `.mcap` file. One image topic (`sensor_msgs/CompressedImage` in jpeg or png, or
 `sensor_msgs/Image` in rgb8, bgr8, rgba8, bgra8 or mono8) gives the frames, sampled by header stamp: at
-t = t0, t0 + 1/fps, ... (t0 the first image's stamp) the frame on screen is the last with stamp <= t.
+t = t0, t0 + 1/fps, ... (t0 the first image's stamp) the frame on screen is the last with stamp <= t (the last
+image stays on screen for as long as the gap before it, its frame period).
 
 Poses come from `/tf` and `/tf_static` (the transform from the world frame to the image's `header.frame_id`,
 composed through the tree and interpolated at the image stamp: slerp of rotations and lerp of translations
@@ -177,13 +178,15 @@ def _image_connections(path: Path, reader, topic: str | None) -> list:
 def _sampled(path: Path, reader, conns: list, fps: float) -> Iterator[tuple[int, str, object, int]]:
     """(stamp ns, frame_id, message, index) of the messages on screen at t0 + i/fps, each once, in time order.
 
-    A message is on screen at grid time t when its stamp <= t < the next message's stamp; holding one message
-    back decides that without reading ahead further. Messages whose stamp goes backwards are skipped (their
-    place in time is taken). Errors mid-bag are raised after the messages before them were yielded.
+    A message is on screen at grid time t when its stamp <= t < the next message's stamp (the last one for as
+    long as the gap before it, its frame period); holding one message back decides that without reading ahead
+    further. Messages whose stamp goes backwards are skipped. At damaged data the messages before it are
+    yielded, then the error is raised.
     """
     period = 1e9 / fps
     t0 = None
     held = None  # (stamp, frame_id, msg, index) of the last message, not yet known to be taken
+    gap = 1  # ns the last message stays on screen after the bag ends: the gap before it
     try:
         for index, msg in _messages(path, reader, conns):
             stamp = _stamp_ns(msg.header.stamp)
@@ -194,14 +197,15 @@ def _sampled(path: Path, reader, conns: list, fps: float) -> Iterator[tuple[int,
                     continue
                 if _grid_point_in(held[0], stamp, t0, period):
                     yield held
+                gap = max(1, stamp - held[0])
             held = (stamp, msg.header.frame_id, msg, index)
     except EpisodeError:
-        if held is not None and _grid_point_in(held[0], held[0] + 1, t0, period):
+        if held is not None and _grid_point_in(held[0], held[0] + gap, t0, period):
             yield held  # the last intact message, as at the end of a bag
         raise
     if held is None:
         raise EpisodeError(path, f"image topic {conns[0].topic} has no messages")
-    if _grid_point_in(held[0], held[0] + 1, t0, period):
+    if _grid_point_in(held[0], held[0] + gap, t0, period):
         yield held
 
 
@@ -254,10 +258,11 @@ def _decode(path: Path, msg, index: int) -> np.ndarray:
         fmt = msg.format.lower()
         if not any(name in fmt for name in _COMPRESSED_FORMATS):
             raise EpisodeError(path, f"compressed image format {msg.format!r} is not supported (jpeg, png)")
-        bgr = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
+        rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.11 decodes straight to RGB
+        image = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_COLOR if rgb_flag is None else rgb_flag)
+        if image is None:
             raise EpisodeError(path, f"image message {index} ({msg.format}) does not decode")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if rgb_flag is None else image
     encoding = msg.encoding.lower()
     channels = _CHANNELS.get(encoding)
     if channels is None:
