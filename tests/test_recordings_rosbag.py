@@ -269,14 +269,19 @@ def test_a_truncated_bag_yields_the_frames_before_the_damage_then_says_where_it_
     last = got[-1].stamp_ns
     assert message(err).startswith(f"{path}: is truncated or corrupt: reading stopped after {len(got)} messages on "
                                    f"/cam (at log time {last / S:.3f} s)")
+    assert describe_bag(path)["topics"][0]["count"] == len(got)  # what inspect shows: the intact messages
 
 
-def test_a_damaged_sqlite_bag_is_refused_in_one_line(tmp_path):
+def test_a_damaged_sqlite_bag_or_metadata_is_refused_in_one_line(tmp_path):
     path = image_bag(tmp_path, "sqlite3", images(12), [T0 + i * S for i in range(12)])
     db = next(path.glob("*.db3"))
     db.write_bytes(db.read_bytes()[:db.stat().st_size // 2])
     with pytest.raises(EpisodeError) as err:
         next(iter_bag_frames(path, 1.0, None, None, None))
+    assert message(err).startswith(f"{path}: cannot be opened: truncated or corrupt (")
+    (path / "metadata.yaml").write_text("rosbag2_bagfile_information: [")
+    with pytest.raises(EpisodeError) as err:
+        describe_bag(path)
     assert message(err).startswith(f"{path}: cannot be opened: truncated or corrupt (")
 
 

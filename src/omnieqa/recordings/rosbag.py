@@ -118,7 +118,7 @@ def _open(path: Path):
     if not is_bag(path):
         raise EpisodeError(path, "is not a ROS bag (a .bag file, a ROS 2 folder with metadata.yaml, or .mcap)")
     # bags from ROS 2 before Iron carry no message definitions: the standard ones come from this store
-    return _GuardedReader(path, AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)))
+    return _GuardedReader(path, lambda: AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)))
 
 
 class _GuardedReader:
@@ -126,13 +126,14 @@ class _GuardedReader:
     is read front to back up to the damage instead (salvage.SalvageReader); other open errors become one-line
     EpisodeErrors naming the bag."""
 
-    def __init__(self, path: Path, reader):
-        self.path, self.reader, self.entered = path, reader, None
+    def __init__(self, path: Path, make_reader: Callable[[], object]):
+        self.path, self.make_reader, self.reader, self.entered = path, make_reader, None, None
 
     def __enter__(self):
         from .salvage import Damaged, SalvageReader
 
-        try:
+        try:  # AnyReader reads a ROS 2 folder's metadata.yaml when it is made, the storage when it is entered
+            self.reader = self.make_reader()
             self.entered = self.reader.__enter__()
         except Exception as exc:  # rosbags raises many kinds (ReaderError, struct.error, sqlite3, KeyError)
             try:
