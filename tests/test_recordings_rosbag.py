@@ -3,7 +3,6 @@ sampling by header stamp, image encodings, tf and odometry poses in the episode 
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import cv2
@@ -279,6 +278,11 @@ def test_a_damaged_sqlite_bag_or_metadata_is_refused_in_one_line(tmp_path):
     with pytest.raises(EpisodeError) as err:
         next(iter_bag_frames(path, 1.0, None, None, None))
     assert message(err).startswith(f"{path}: cannot be opened: truncated or corrupt (")
+    garbage = tmp_path / "garbage.bag"
+    garbage.write_bytes(b"#ROSBAG V2.0\n" + bytes(range(256)) * 4)
+    with pytest.raises(EpisodeError) as err:
+        describe_bag(garbage)
+    assert message(err).startswith(f"{garbage}: cannot be opened: truncated or corrupt (")
     (path / "metadata.yaml").write_text("rosbag2_bagfile_information: [")
     with pytest.raises(EpisodeError) as err:
         describe_bag(path)

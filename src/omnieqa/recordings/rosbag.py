@@ -130,7 +130,7 @@ class _GuardedReader:
         self.path, self.make_reader, self.reader, self.entered = path, make_reader, None, None
 
     def __enter__(self):
-        from .salvage import Damaged, SalvageReader
+        from .salvage import SalvageReader
 
         try:  # AnyReader reads a ROS 2 folder's metadata.yaml when it is made, the storage when it is entered
             self.reader = self.make_reader()
@@ -138,7 +138,7 @@ class _GuardedReader:
         except Exception as exc:  # rosbags raises many kinds (ReaderError, struct.error, sqlite3, KeyError)
             try:
                 self.entered = SalvageReader(self.path)
-            except (Damaged, OSError):
+            except Exception:  # salvage.Damaged: not even its start reads; or its type definitions do not parse
                 raise EpisodeError(self.path, f"cannot be opened: truncated or corrupt ({_one_line(exc)})") \
                     from None
             return self.entered

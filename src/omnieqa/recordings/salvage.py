@@ -47,11 +47,10 @@ class SalvageReader:
     def __init__(self, path: Path):
         self.file = _data_file(path)
         self.is2 = self.file.suffix.lower() == ".mcap"
-        self.connections: list[SalvagedConnection] = []
-        self.damage: str | None = None
         self._stamps = [2**63 - 1, 0]
         by_id: dict[int, SalvagedConnection] = {}
         definitions: dict[str, tuple[str, str]] = {}
+        damage = None
         try:
             for record in self._records():
                 if record[0] == "conn":
@@ -60,10 +59,10 @@ class SalvageReader:
                 elif record[1] in by_id:
                     by_id[record[1]].msgcount += 1
                     self._stamps = [min(self._stamps[0], record[2]), max(self._stamps[1], record[2])]
-        except Damaged as exc:
-            self.damage = str(exc)
+        except (Damaged, struct.error, KeyError, UnicodeDecodeError) as exc:  # garbage where a record should be
+            damage = str(exc)
         if not by_id:
-            raise Damaged(self.damage or "holds no connection records")
+            raise Damaged(damage or "holds no connection records")
         self.connections = list(by_id.values())
         self.store = _typestore(definitions, self.is2)
 
@@ -106,7 +105,8 @@ class SalvageReader:
 
     # -- records -----------------------------------------------------------------------------------------------
     def _records(self) -> Iterator[tuple]:
-        """("conn", id, topic, msgtype, definition format "msg"|"idl"|"", definition) and ("msg", connection id, log time ns, data) in file order."""
+        """("conn", id, topic, msgtype, definition format "msg"|"idl"|"", definition) and
+        ("msg", connection id, log time ns, data) in file order."""
         with self.file.open("rb") as src:
             if self.is2:
                 yield from _mcap_records(src)
