@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from bag_writers import KINDS, BagWriter, rigid
 from omnieqa.cli import app
 from omnieqa.episode import Episode, Frame, Pose, drop_rotation_frames, load_episode
-from omnieqa.errors import EpisodeError
+from omnieqa.errors import EpisodeError, ParameterError
 from omnieqa.recordings.rosbag import describe_bag, is_bag, iter_bag_frames
 from omnieqa.render.synthetic import box_room
 from test_render_cli import WALK, write_poses
@@ -104,6 +104,9 @@ def test_frames_are_sampled_by_header_stamp(tmp_path):
     assert [f.stamp_ns for f in got] == [stamps[0], stamps[2], stamps[3], stamps[5]]
     assert [f.timestamp for f in got] == [s / S for s in (stamps[0], stamps[2], stamps[3], stamps[5])]
     np.testing.assert_array_equal(got[1].image, frames[2])
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ParameterError, match="--fps"):
+            next(iter_bag_frames(bag.path, bad, None, None, None))
     # a denser grid takes every frame, each once; a sparser one keeps the first
     assert len(list(iter_bag_frames(bag.path, 100.0, None, None, None))) == len(offsets)
     assert [f.stamp_ns for f in iter_bag_frames(bag.path, 0.25, None, None, None)] == [stamps[0]]

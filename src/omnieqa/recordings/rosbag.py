@@ -27,7 +27,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from ..errors import EpisodeError, MissingPackageError
+from ..errors import EpisodeError, MissingPackageError, ParameterError
 
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped")
@@ -82,13 +82,13 @@ def iter_bag_frames(path: Path, fps: float, topic: str | None = None, world_fram
     world_frame: the tf frame poses are given in (None: `map`, else `odom` when the tree has no `map`).
     pose_topic: read poses from this Odometry or PoseStamped topic instead of tf.
     report: told once, at the end, how many frames got no pose (a stamp outside the pose data).
-    Raises EpisodeError (one line) for an unknown, missing, ambiguous or empty image topic, an unsupported
+    Raises ParameterError for an fps that is not a positive number, EpisodeError (one line) for an unknown, missing, ambiguous or empty image topic, an unsupported
     encoding, a tf tree that does not connect the world frame and the image's frame, and a truncated or corrupt
     bag or message; in the last cases the frames before the damage are yielded first.
     """
     path = Path(path)
     if not (fps > 0 and math.isfinite(fps)):
-        raise EpisodeError(path, f"fps must be a positive number, got {fps}")
+        raise ParameterError(f"--fps {fps}: must be a positive number of frames per second")
     with _open(path) as reader:
         image_conns = _image_connections(path, reader, topic)
         poses = _pose_source(path, reader, world_frame, pose_topic)
@@ -107,7 +107,7 @@ def iter_bag_frames(path: Path, fps: float, topic: str | None = None, world_fram
 # -- opening and choosing topics ---------------------------------------------------------------------------
 
 def _open(path: Path):
-    """An AnyReader on the bag (not yet entered); EpisodeError when it is no bag or cannot be opened."""
+    """A context manager giving the bag's reader; EpisodeError when it is no bag or cannot be opened."""
     try:
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
