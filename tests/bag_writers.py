@@ -90,16 +90,25 @@ class BagWriter:
             types["geometry_msgs/msg/TransformStamped"](header=self.header(stamp_ns, parent), child_frame_id=child,
                                                         transform=self._transform(m)) for parent, child, m in edges])
 
-    def odometry(self, stamp_ns: int, matrix: np.ndarray):
+    def _pose(self, matrix: np.ndarray):
         types = self.store.types
         t = self._transform(matrix)
-        pose = types["geometry_msgs/msg/Pose"](
+        return types["geometry_msgs/msg/Pose"](
             position=types["geometry_msgs/msg/Point"](x=t.translation.x, y=t.translation.y, z=t.translation.z),
             orientation=t.rotation)
+
+    def pose_stamped(self, stamp_ns: int, matrix: np.ndarray):
+        return self.store.types["geometry_msgs/msg/PoseStamped"](header=self.header(stamp_ns, "map"),
+                                                                pose=self._pose(matrix))
+
+    def odometry(self, stamp_ns: int, matrix: np.ndarray, child: str = "camera"):
+        """nav_msgs/Odometry: `matrix` is the child frame's pose in odom."""
+        types = self.store.types
+        pose = self._pose(matrix)
         zeros = np.zeros(36)
         vector = types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
         return types["nav_msgs/msg/Odometry"](
-            header=self.header(stamp_ns, "odom"), child_frame_id="camera",
+            header=self.header(stamp_ns, "odom"), child_frame_id=child,
             pose=types["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=zeros),
             twist=types["geometry_msgs/msg/TwistWithCovariance"](
                 twist=types["geometry_msgs/msg/Twist"](linear=vector, angular=vector), covariance=zeros))

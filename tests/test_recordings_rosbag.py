@@ -148,6 +148,23 @@ def test_odometry_topic_gives_interpolated_poses(tmp_path):
     np.testing.assert_allclose(frame.pose, habitat_axes(rigid(30, (0.5, 0, 0))), atol=1e-9)
 
 
+def test_a_pose_topic_of_the_robot_is_carried_to_the_camera_through_tf(tmp_path):
+    mount = rigid(-30, (0.3, 0.1, 1.2))  # the camera on the robot, a static transform
+    with BagWriter(tmp_path, "mcap") as bag:
+        bag.write("/tf_static", T0, bag.tf(T0, [("base_link", "cam360", mount)]))
+        for i, yaw in enumerate([0, 40]):
+            bag.write("/odom", T0 + i * S, bag.odometry(T0 + i * S, rigid(yaw, (0, 2 * i, 0)), child="base_link"))
+            bag.write("/pose", T0 + i * S, bag.pose_stamped(T0 + i * S, rigid(yaw, (0, 2 * i, 0))))
+        bag.write("/cam", T0 + S // 4, bag.compressed(T0 + S // 4, images(1, (8, 16))[0], frame_id="cam360"))
+    (frame,) = iter_bag_frames(bag.path, 1.0, None, None, "/odom")
+    np.testing.assert_allclose(frame.pose, habitat_axes(rigid(10, (0, 0.5, 0)) @ mount), atol=1e-9)
+    (frame,) = iter_bag_frames(bag.path, 1.0, None, None, "/pose")  # a PoseStamped names no body: the camera's
+    np.testing.assert_allclose(frame.pose, habitat_axes(rigid(10, (0, 0.5, 0))), atol=1e-9)
+    with pytest.raises(EpisodeError) as err:
+        next(iter_bag_frames(bag.path, 1.0, None, None, "/imu"))
+    assert message(err) == f"{bag.path}: has no pose topic '/imu' (Odometry or PoseStamped topics: /odom, /pose)"
+
+
 def test_a_rendered_walk_carried_in_a_bag_gives_back_the_rendering_poses(tmp_path):
     """A scene of known truth: frames rendered at known poses, put in a bag with a tf tree (map -> base_link
     moving, base_link -> camera static) whose composition is the rendering pose in ROS axes."""

@@ -9,7 +9,8 @@ image stays on screen for as long as the gap before it, its frame period).
 Poses come from `/tf` and `/tf_static` (the transform from the world frame to the image's `header.frame_id`,
 composed through the tree and interpolated at the image stamp: slerp of rotations and lerp of translations
 between the neighbouring transforms of every moving edge), or from a `nav_msgs/Odometry` or
-`geometry_msgs/PoseStamped` topic (interpolated the same way; its pose is taken as the camera's). ROS poses
+`geometry_msgs/PoseStamped` topic (interpolated the same way; an Odometry pose is carried from its child frame
+to the image's through the tf tree where that connects them, else taken as the camera's). ROS poses
 follow REP-103 (camera x forward = the panorama's centre column, y left, z up; the world z up); they are turned
 into the episode convention (habitat's y-up world, camera looking down -z) by T -> W T W^T (see `ROS_TO_HABITAT`).
 
@@ -334,7 +335,7 @@ class _TfTree:
         if world_frame is None:
             world_frame = "map" if "map" in frames else "odom"
         self.world, self.frames = world_frame, frames
-        self.chains: dict[str, tuple[list[_Track], list[_Track]]] = {}
+        self.chains: dict[tuple[str, str], tuple[list[_Track], list[_Track]] | None] = {}
 
     def _ancestors(self, frame: str) -> list[str]:
         chain = [frame]
@@ -342,42 +343,55 @@ class _TfTree:
             chain.append(self.edges[chain[-1]][0])
         return chain
 
-    def _chain(self, frame: str) -> tuple[list[_Track], list[_Track]]:
-        """The tracks from the common ancestor down to the world and down to `frame`; EpisodeError naming both
-        frames when the tree does not connect them."""
-        if frame not in self.chains:
-            up_world, up_frame = self._ancestors(self.world), self._ancestors(frame)
-            common = next((f for f in up_frame if f in up_world), None)
-            if common is None:
-                known = "" if frame in self.frames and self.world in self.frames else \
-                    f"; frames in the tree: {', '.join(sorted(self.frames))}"
-                raise EpisodeError(self.path, f"the tf tree does not connect {self.world!r} and the image frame "
-                                              f"{frame!r}{known}")
-            self.chains[frame] = (self._tracks(up_world, common), self._tracks(up_frame, common))
-        return self.chains[frame]
+    def _chain(self, target: str, source: str) -> tuple[list[_Track], list[_Track]] | None:
+        """The tracks from the common ancestor down to `target` and down to `source`; None when the tree does
+        not connect them."""
+        if (target, source) not in self.chains:
+            up_target, up_source = self._ancestors(target), self._ancestors(source)
+            common = next((f for f in up_source if f in up_target), None)
+            self.chains[target, source] = None if common is None else \
+                (self._tracks(up_target, common), self._tracks(up_source, common))
+        return self.chains[target, source]
 
     def _tracks(self, chain: list[str], ancestor: str) -> list[_Track]:
         """The tracks from `ancestor` down a chain of frames (listed child first)."""
         return [self.edges[f][1] for f in chain[:chain.index(ancestor)]][::-1]
 
+    def connects(self, target: str, source: str) -> bool:
+        return self._chain(target, source) is not None
+
+    def transform(self, target: str, source: str, stamp: int) -> np.ndarray | None:
+        """The (4, 4) source-to-target transform (ROS axes) at `stamp`, or None outside the tf data."""
+        chain = self._chain(target, source)
+        if chain is None:
+            known = "" if source in self.frames and target in self.frames else \
+                f"; frames in the tree: {', '.join(sorted(self.frames))}"
+            raise EpisodeError(self.path, f"the tf tree does not connect {target!r} and the image frame "
+                                          f"{source!r}{known}")
+        down_target, down_source = (_compose(tracks, stamp) for tracks in chain)
+        if down_target is None or down_source is None:
+            return None
+        return np.linalg.inv(down_target) @ down_source
+
     def at(self, frame: str, stamp: int) -> np.ndarray | None:
         """The (4, 4) frame-to-world transform (ROS axes) at `stamp`, or None outside the tf data."""
-        to_world, to_frame = self._chain(frame)
-        world = _compose(to_world, stamp)
-        camera = _compose(to_frame, stamp)
-        if world is None or camera is None:
-            return None
-        return np.linalg.inv(world) @ camera
+        return self.transform(self.world, frame, stamp)
 
 
 class _PoseTrack:
-    """Poses of an Odometry or PoseStamped topic, taken as the camera's."""
+    """Poses of an Odometry or PoseStamped topic. An Odometry pose is its child frame's (the robot's base): it
+    is carried to the image's frame through the tf tree when that connects the two, else taken as the camera's."""
 
-    def __init__(self, track: _Track):
-        self.track = track
+    def __init__(self, track: _Track, child: str | None, tree: _TfTree | None):
+        self.track, self.child, self.tree = track, child, tree
 
     def at(self, frame: str, stamp: int) -> np.ndarray | None:
-        return self.track.at(stamp)
+        body = self.track.at(stamp)
+        if body is None or not self.child or self.child == frame or self.tree is None \
+                or not self.tree.connects(self.child, frame):
+            return body
+        mount = self.tree.transform(self.child, frame, stamp)
+        return None if mount is None else body @ mount
 
 
 def _compose(tracks: list[_Track], stamp: int) -> np.ndarray | None:
@@ -392,20 +406,28 @@ def _compose(tracks: list[_Track], stamp: int) -> np.ndarray | None:
 
 def _pose_source(path: Path, reader, world_frame: str | None, pose_topic: str | None):
     """A _TfTree, a _PoseTrack, or None when the bag has no tf and no pose topic was asked for."""
-    if pose_topic is not None:
-        conns = [c for c in reader.connections if c.topic == pose_topic]
-        if not conns or conns[0].msgtype not in POSE_TYPES:
-            found = [c.topic for c in reader.connections if c.msgtype in POSE_TYPES]
-            raise EpisodeError(path, f"has no pose topic {pose_topic!r} (Odometry or PoseStamped topics: "
-                                     f"{', '.join(sorted(set(found))) or 'none'})")
-        track = _Track()
-        for _, msg in _messages(path, reader, conns, stop_at_damage=True):
-            pose = msg.pose.pose if hasattr(msg, "child_frame_id") else msg.pose
-            track.add(_stamp_ns(msg.header.stamp), _xyz(pose.position), _xyzw(pose.orientation), False)
-        if not track.stamps:
-            raise EpisodeError(path, f"pose topic {pose_topic} has no messages")
-        track.freeze()
-        return _PoseTrack(track)
+    tree = _tf_tree(path, reader, world_frame)
+    if pose_topic is None:
+        return tree
+    conns = [c for c in reader.connections if c.topic == pose_topic]
+    if not conns or conns[0].msgtype not in POSE_TYPES:
+        found = [c.topic for c in reader.connections if c.msgtype in POSE_TYPES]
+        raise EpisodeError(path, f"has no pose topic {pose_topic!r} (Odometry or PoseStamped topics: "
+                                 f"{', '.join(sorted(set(found))) or 'none'})")
+    track, child = _Track(), None
+    for _, msg in _messages(path, reader, conns, stop_at_damage=True):
+        odometry = hasattr(msg, "child_frame_id")
+        pose = msg.pose.pose if odometry else msg.pose
+        child = msg.child_frame_id.lstrip("/") if odometry else None
+        track.add(_stamp_ns(msg.header.stamp), _xyz(pose.position), _xyzw(pose.orientation), False)
+    if not track.stamps:
+        raise EpisodeError(path, f"pose topic {pose_topic} has no messages")
+    track.freeze()
+    return _PoseTrack(track, child, tree)
+
+
+def _tf_tree(path: Path, reader, world_frame: str | None) -> _TfTree | None:
+    """The bag's tf tree from /tf_static and /tf, or None when it has neither."""
     edges: dict[str, tuple[str, _Track]] = {}
     for name in TF_TOPICS[::-1]:  # /tf_static first: a static edge then ignores stray dynamic copies
         conns = [c for c in reader.connections if c.topic == name and c.msgtype == "tf2_msgs/msg/TFMessage"]
