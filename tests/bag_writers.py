@@ -10,7 +10,6 @@ import numpy as np
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-from scipy.spatial.transform import Rotation
 
 KINDS = ("ros1", "sqlite3", "mcap", "bare-mcap")
 
@@ -78,7 +77,7 @@ class BagWriter:
 
     def _transform(self, matrix: np.ndarray):
         types = self.store.types
-        x, y, z, w = Rotation.from_matrix(matrix[:3, :3]).as_quat()
+        x, y, z, w = quaternion(matrix[:3, :3])
         return types["geometry_msgs/msg/Transform"](
             translation=types["geometry_msgs/msg/Vector3"](x=matrix[0, 3], y=matrix[1, 3], z=matrix[2, 3]),
             rotation=types["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w))
@@ -114,9 +113,17 @@ class BagWriter:
                 twist=types["geometry_msgs/msg/Twist"](linear=vector, angular=vector), covariance=zeros))
 
 
+def quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation matrix (3, 3), through its axis-angle vector (OpenCV's Rodrigues)."""
+    rotvec = cv2.Rodrigues(np.asarray(rotation, np.float64))[0].ravel()
+    angle = float(np.linalg.norm(rotvec))
+    axis = rotvec / angle if angle > 0 else np.zeros(3)
+    return (*(axis * np.sin(angle / 2)), float(np.cos(angle / 2)))
+
+
 def rigid(yaw_deg: float = 0.0, translation=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.0)) -> np.ndarray:
     """4x4 rigid transform: rotation by yaw_deg about `axis`, then `translation`."""
     m = np.eye(4)
-    m[:3, :3] = Rotation.from_rotvec(np.radians(yaw_deg) * np.asarray(axis, float)).as_matrix()
+    m[:3, :3] = cv2.Rodrigues(np.radians(yaw_deg) * np.asarray(axis, float))[0]
     m[:3, 3] = translation
     return m
