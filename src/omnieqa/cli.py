@@ -84,6 +84,25 @@ _ACTORS = typer.Option(1, "--actors", help="With --engine ray: actors holding th
                                            "GPU nodes).")
 
 
+# how a recording (a video file or a ROS bag) becomes an episode: shared by every command that takes one
+_FPS = typer.Option(1.0, "--fps", help="Recordings: frames taken per second of recording time (the frame on screen "
+                                       "at t = 0, 1/F, 2/F, ...).")
+_STEREO = typer.Option("mono", "--stereo", help="Videos: mono (2:1), or top-bottom (a 1:1 stereo video: the top eye).")
+_TOPIC = typer.Option(None, "--topic", help="Bags: the image topic [default: the bag's only one].")
+_WORLD_FRAME = typer.Option(None, "--world-frame", help="Bags: the tf world frame of the poses [default: map, else "
+                                                        "odom].")
+_POSE_TOPIC = typer.Option(None, "--pose-topic", help="Bags: poses from this nav_msgs/Odometry or "
+                                                      "geometry_msgs/PoseStamped topic instead of /tf.")
+
+
+def _recording(fps: float, stereo: str, topic: Optional[str], world_frame: Optional[str],
+               pose_topic: Optional[str]):
+    """The RecordingOptions of the shared recording options."""
+    from .recordings import RecordingOptions
+
+    return RecordingOptions(fps=fps, stereo=stereo, topic=topic, world_frame=world_frame, pose_topic=pose_topic)
+
+
 def _ray_options(engine: str, ray_address: Optional[str], actors: int) -> None:
     from .engines import EngineError, check_engine
 
@@ -97,8 +116,8 @@ def _ray_options(engine: str, ray_address: Optional[str], actors: int) -> None:
 @app.command()
 @user_errors
 def ingest(
-    episodes: Optional[list[Path]] = typer.Argument(None, help="Episode folders: frames in time order, or OpenEQA "
-                                                               "episodes."),
+    episodes: Optional[list[Path]] = typer.Argument(None, help="Episode folders (frames in time order, or OpenEQA "
+                                                               "episodes), video files or ROS bags."),
     episodes_root: Optional[Path] = typer.Option(None, "--episodes-root", help="Also ingest every episode folder "
                                                  "below this one (outputs in --out/<path below it>)."),
     out: Path = typer.Option(Path("runs/ingest"), "--out", "-o", help="Output folder (with several episodes: one "
@@ -119,6 +138,8 @@ def ingest(
     device: Optional[str] = typer.Option(None, help="cpu, cuda, cuda:1 ... [default: cuda when available]."),
     engine: str = _ENGINE, ray_address: Optional[str] = _RAY_ADDRESS, actors: int = _ACTORS,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    fps: float = _FPS, stereo: str = _STEREO, topic: Optional[str] = _TOPIC, world_frame: Optional[str] = _WORLD_FRAME,
+    pose_topic: Optional[str] = _POSE_TOPIC,
 ):
     """Project every frame of the episodes to their candidate views (cube faces by default), build their memories
     with --model, write contact sheets."""
@@ -129,8 +150,10 @@ def ingest(
     folders = list(episodes or []) + (find_episodes(episodes_root) if episodes_root else [])
     if not folders:
         raise typer.BadParameter("give at least one EPISODE folder or --episodes-root")
+    recording = _recording(fps, stereo, topic, world_frame, pose_topic)
+    loaded = [load_episode(f, recording=recording, cache_dir=cache) for f in folders]
     # with Ray, --device is the actors' device: the cluster's, checked there
-    check_ingest([load_episode(f) for f in folders], out, face_size, interpolation, keep,
+    check_ingest(loaded, out, face_size, interpolation, keep,
                  None if engine == "ray" else device, model, cache, candidates)
     relevance = runner = None
     if model is not None:
@@ -149,7 +172,7 @@ def ingest(
 
             relevance = load_model(model, device=device)
             runner = LocalEngine(relevance, default_batch_frames(device))
-    results, report = ingest_many(folders, out, relevance, runner, episodes_root, face_size, no_rotation,
+    results, report = ingest_many(loaded, out, relevance, runner, episodes_root, face_size, no_rotation,
                                   interpolation, cache, keep, show_progress=not quiet and sys.stderr.isatty(),
                                   candidates=candidates, save_faces=save_faces)
     if report is not None:
@@ -188,7 +211,8 @@ def project(
         typer.echo(write_image(out / f"{image.stem}_{name}.png", pixels))
 
 
-_EPISODE = typer.Argument(..., help="Episode folder: frames in time order, or an OpenEQA episode.")
+_EPISODE = typer.Argument(..., help="Episode folder (frames in time order, or an OpenEQA episode), a video file or a "
+                                    "ROS bag.")
 _QUESTION = typer.Argument(..., help="The question about the episode.")
 _METHOD = typer.Option("ours", "--method", help=f"Preset: {', '.join(preset_names())}.")
 _MODEL = typer.Option(None, "--model", "-m", help="Relevance model spec, overriding the preset's. lite (offline, "
@@ -225,7 +249,7 @@ _QUIET = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 
 
 def _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine, interpolation, keep, cache,
-              device, quiet, as_json, no_ingest, out):
+              device, quiet, as_json, no_ingest, out, recording=None):
     """The shared set-up of `select` and `ask`, every setting checked before any model loads:
     (config, episode, pipeline)."""
     import warnings
@@ -242,7 +266,7 @@ def _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refi
         parse_spec(config.model)
     if out is not None:
         check_folder(out, "the report folder")
-    ep = load_episode(episode)
+    ep = load_episode(episode, recording=recording, cache_dir=cache)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         pipeline = Pipeline(config, device=device, cache_dir=cache, keep=keep, show_progress=not quiet
@@ -267,12 +291,15 @@ def select(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _M
            face_size: Optional[int] = _FACE_SIZE, candidates: Optional[str] = _CANDIDATES,
            refine: Optional[bool] = _REFINE, interpolation: Optional[str] = _INTERPOLATION, keep: str = _KEEP,
            out: Optional[Path] = _OUT, as_json: bool = _JSON, scores: bool = _SCORES, no_ingest: bool = _NO_INGEST,
-           cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET):
+           cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET,
+           fps: float = _FPS, stereo: str = _STEREO, topic: Optional[str] = _TOPIC,
+           world_frame: Optional[str] = _WORLD_FRAME, pose_topic: Optional[str] = _POSE_TOPIC):
     """Choose the K views of an episode that best answer a question, and show why."""
     import json as json_lib
 
     config, ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine,
-                                     interpolation, keep, cache, device, quiet, as_json, no_ingest, out)
+                                     interpolation, keep, cache, device, quiet, as_json, no_ingest, out,
+                                     _recording(fps, stereo, topic, world_frame, pose_topic))
     result = pipeline.select(ep, question)
     pixels = pipeline.materialize(ep, result) if out else None
     report = _report(out, config, ep, result, pixels) if out else None
@@ -297,7 +324,9 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
         face_size: Optional[int] = _FACE_SIZE, candidates: Optional[str] = _CANDIDATES,
         refine: Optional[bool] = _REFINE, interpolation: Optional[str] = _INTERPOLATION, keep: str = _KEEP,
         out: Optional[Path] = _OUT, as_json: bool = _JSON, scores: bool = _SCORES, no_ingest: bool = _NO_INGEST,
-        cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET):
+        cache: Optional[Path] = _CACHE, device: Optional[str] = _DEVICE, quiet: bool = _QUIET,
+        fps: float = _FPS, stereo: str = _STEREO, topic: Optional[str] = _TOPIC,
+        world_frame: Optional[str] = _WORLD_FRAME, pose_topic: Optional[str] = _POSE_TOPIC):
     """Select views as `select` does, then answer the question from them with a VLM."""
     import json as json_lib
 
@@ -307,7 +336,8 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
     check_answerer_spec(answerer)
     template = Prompt.from_file(prompt) if prompt else None
     config, ep, pipeline = _pipeline(episode, method, model, k, gamma, tau, face_size, candidates, refine,
-                                     interpolation, keep, cache, device, quiet, as_json, no_ingest, out)
+                                     interpolation, keep, cache, device, quiet, as_json, no_ingest, out,
+                                     _recording(fps, stereo, topic, world_frame, pose_topic))
     vlm = load_answerer(answerer, prompt=template, base_url=base_url, device=device)
     result = pipeline.select(ep, question)
     pixels = pipeline.materialize(ep, result)
@@ -323,6 +353,54 @@ def ask(episode: Path = _EPISODE, question: str = _QUESTION, method: str = _METH
     Console().print(f"[bold]answer[/] ({vlm.spec}, {reply.seconds:.2f} s): {reply.text}", highlight=False)
     if report:
         typer.echo(f"report: {report}")
+
+
+@app.command()
+@user_errors
+def inspect(recording: Path = typer.Argument(..., help="A video file or a ROS bag."), as_json: bool = _JSON,
+            fps: float = _FPS, stereo: str = _STEREO, topic: Optional[str] = _TOPIC,
+            world_frame: Optional[str] = _WORLD_FRAME, pose_topic: Optional[str] = _POSE_TOPIC):
+    """What a recording holds (a video's streams, size, duration and fps; a bag's topics with types, counts and
+    rates) and the frames an episode would take from it, with their timestamps and poses. Writes nothing."""
+    import json as json_lib
+
+    from .recordings import describe_recording
+
+    notes: list[str] = []
+    info = describe_recording(recording, _recording(fps, stereo, topic, world_frame, pose_topic), notes.append)
+    if as_json:
+        typer.echo(json_lib.dumps({**info, "notes": notes}))
+        return
+    _print_recording(info, notes)
+
+
+def _print_recording(info: dict, notes: list[str]) -> None:
+    from rich.table import Table
+
+    console = Console()
+    duration = f"{info['duration_s']:.3f} s" if info.get("duration_s") is not None else "unknown"
+    console.print(f"[bold]{info['path']}[/]: {info['kind']}, {duration}", highlight=False)
+    if info["kind"] == "video":
+        console.print(f"format {info['format']}, spherical projection: {info['projection']}", highlight=False)
+        for stream in info["streams"]:
+            shape = (f" {stream['width']}x{stream['height']}, {stream['fps']} fps, {stream['frames']} frames"
+                     if stream["type"] == "video" else "")
+            console.print(f"  stream {stream['index']}: {stream['type']} {stream['codec']}{shape}", highlight=False)
+    else:
+        topics = Table("topic", "type", "messages", "rate (Hz)")
+        for topic in info["topics"]:
+            rate = f"{topic['rate_hz']:.2f}" if topic.get("rate_hz") is not None else "-"
+            topics.add_row(topic["name"], topic["type"], str(topic["count"]), rate)
+        console.print(topics)
+    frames = Table("frame", "timestamp (s)", "position (m)", title=f"{len(info['frames'])} frames at "
+                   f"{info['options']['fps']} fps, {info['frame_size'][0]}x{info['frame_size'][1]}")
+    for frame in info["frames"]:
+        pose = frame["pose"]
+        where = "no pose" if pose is None else f"{pose[3]:.3f}, {pose[7]:.3f}, {pose[11]:.3f}"
+        frames.add_row(str(frame["index"]), f"{frame['timestamp']:.3f}", where)
+    console.print(frames)
+    for note in notes:
+        console.print(f"[yellow]note:[/] {note}", highlight=False)
 
 
 def _print_selection(result) -> None:

@@ -4,6 +4,7 @@ Two layouts load:
 - a folder of frames (png, jpg, jpeg, webp) in time order by natural sort of the file names ("f2" before "f10");
 - an OpenEQA episode folder: `NNNNN-rgb.png` frames, each with its 4x4 camera-to-world pose in `NNNNN.txt`
   (depth images `NNNNN-depth.png` are ignored).
+A video file or a ROS bag loads too (`load_episode`, through `omnieqa.recordings`).
 Whether frames are equirectangular (2:1) or perspective is detected from the file headers and can be overridden.
 """
 
@@ -140,8 +141,14 @@ def load_openeqa(path: str | Path, kind: str = "auto") -> Episode:
     return Episode(name=root.name, root=root, frames=tuple(frames), kind=resolved, size=size)
 
 
-def load_episode(path: str | Path, kind: str = "auto") -> Episode:
-    """Episode from either layout: OpenEQA when the folder holds `NNNNN-rgb.png` files, else a plain folder."""
+def load_episode(path: str | Path, kind: str = "auto", recording=None, cache_dir: str | Path | None = None) -> Episode:
+    """Episode from either layout: OpenEQA when the folder holds `NNNNN-rgb.png` files, else a plain folder; or
+    from a recording (a video file or a ROS bag, `omnieqa.recordings`), sampled as `recording` (RecordingOptions;
+    default: 1 frame per second) says and extracted under `cache_dir` [default: the default cache]."""
+    from .recordings import is_recording, load_recording
+
+    if is_recording(path):
+        return load_recording(path, recording, cache_dir)
     root = _existing_folder(path)
     if any(_OPENEQA_RGB.match(p.name) for p in root.iterdir()):
         return load_openeqa(root, kind)
@@ -171,7 +178,7 @@ def _existing_folder(path: str | Path) -> Path:
     if not root.exists():
         raise EpisodeError(root, "episode folder not found")
     if not root.is_dir():
-        raise EpisodeError(root, "is a file; an episode is a folder of frames")
+        raise EpisodeError(root, "is a file; an episode is a folder of frames, a video file or a ROS bag")
     return root
 
 

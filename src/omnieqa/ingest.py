@@ -151,16 +151,16 @@ def output_folders(folders: Sequence[Path], out: Path, root: Path | None = None)
     return named
 
 
-def ingest_many(folders: Sequence[str | Path], out: str | Path, model=None, engine=None, episodes_root=None,
+def ingest_many(folders: Sequence[str | Path | Episode], out: str | Path, model=None, engine=None, episodes_root=None,
                 face_size: int | None = None, no_rotation: bool = False, interpolation: str = "bilinear",
                 cache_dir: str | Path | None = None, keep: str = "all", show_progress: bool = True,
                 candidates: str = "cube", **options) -> tuple[list[IngestResult], object]:
-    """Ingest several episodes; their frames are encoded by `engine` (an `omnieqa.engines` engine holding the
+    """Ingest several episodes (folders, or Episodes loaded before); their frames are encoded by `engine` (an `omnieqa.engines` engine holding the
     model) before each episode's outputs are written. `model`: a RelevanceModel, used for the memories' keys.
     Returns the results and the engine's EncodeReport (None without a model)."""
     from .memory import ProjectionSettings
 
-    episodes = [load_episode(folder) for folder in folders]
+    episodes = [folder if isinstance(folder, Episode) else load_episode(folder) for folder in folders]
     check_ingest(episodes, out, face_size, interpolation, keep, options.get("device"), model, cache_dir, candidates)
     episodes = [drop_rotation_frames(e).episode if no_rotation else e for e in episodes]
     targets = output_folders([e.root for e in episodes], Path(out), Path(episodes_root) if episodes_root else None)

@@ -42,8 +42,8 @@ class Question(BaseModel):
 
 
 class OpenFolder(BaseModel):
-    path: str = Field(..., description="Episode folder, inside the cache or a --data folder (relative: to the "
-                                       "cache).")
+    path: str = Field(..., description="Episode folder, video file or ROS bag, inside the cache or a --data folder "
+                                       "(relative: to the cache); a recording is sampled at 1 frame per second.")
     id: Optional[str] = Field(None, description="Episode id [default: the folder's name].")
 
 
@@ -180,7 +180,8 @@ def create_app(service: Service, token: str | None = None, max_upload_bytes: int
 
     @app.post("/episodes/open", status_code=201)
     def open_folder(body: OpenFolder) -> dict:
-        """Serve an on-disk episode folder (frames in time order, or OpenEQA's NNNNN-rgb.png layout)."""
+        """Serve an on-disk episode folder (frames in time order, or OpenEQA's NNNNN-rgb.png layout), a video file
+        or a ROS bag."""
         return service.open_folder(body.path, body.id).summary()
 
     @app.get("/episodes/{episode_id}")

@@ -88,7 +88,7 @@ class Service:
         for root in sorted(self.episodes_dir.iterdir()):
             if (root / "episode.json").is_file():
                 try:
-                    self.stores[root.name] = EpisodeStore.open(root)
+                    self.stores[root.name] = EpisodeStore.open(root, self.cache)
                 except OmniEQAError as exc:  # e.g. an opened folder deleted since: the others are still served
                     log.error("episode %s is not served: %s", root.name, exc)
         self._wake = threading.Event()
@@ -117,9 +117,11 @@ class Service:
             return self.stores[episode_id]
 
     def open_folder(self, path: str, episode_id: str | None = None) -> EpisodeStore:
-        """Serve an episode folder (either on-disk layout) found inside the cache or a --data folder."""
+        """Serve an episode folder (either on-disk layout) or a recording (a video file, a ROS bag: its frames
+        extracted into the cache) found inside the cache or a --data folder; the id defaults to its name (a
+        file's without its suffix)."""
         folder = inside(path, self.roots)
-        episode_id = check_id(episode_id or folder.name)
+        episode_id = check_id(episode_id or (folder.stem if folder.is_file() else folder.name))
         with self._registry_lock:
             existing = self.stores.get(episode_id)
             if existing is not None:
@@ -127,7 +129,7 @@ class Service:
                     raise Conflict(f"episode id {episode_id!r} is taken (by {existing.source or 'a stream'}); "
                                    "pass another id")
                 return existing
-            store = EpisodeStore.create(self.episodes_dir / episode_id, source=folder)
+            store = EpisodeStore.create(self.episodes_dir / episode_id, source=folder, cache=self.cache)
             self.stores[episode_id] = store
         self._wake.set()
         return store

@@ -168,7 +168,9 @@ class Snapshot:
 class EpisodeStore:
     """One episode of the service: its stored frames and its latest published snapshot (set by the encoder)."""
 
-    def __init__(self, root: Path, source: Path | None = None):
+    def __init__(self, root: Path, source: Path | None = None, cache: Path | None = None):
+        """`source`: the episode folder or recording it was opened from (None: a streamed episode); `cache`: where a
+        recording's frames are extracted [default: the default cache]."""
         self.id, self.root, self.source = root.name, root, source
         self.lock = threading.Lock()  # one writer of frame indices at a time
         self.snapshot: Snapshot | None = None
@@ -178,22 +180,22 @@ class EpisodeStore:
         if source is None:
             self.frames = self._stored_frames()
         else:
-            self.frames = list(load_episode(source).frames)
+            self.frames = list(load_episode(source, cache_dir=cache).frames)
         self.resume_from = min(len(self.frames), self._read_encoded())
 
     @classmethod
-    def create(cls, root: Path, source: Path | None = None) -> "EpisodeStore":
+    def create(cls, root: Path, source: Path | None = None, cache: Path | None = None) -> "EpisodeStore":
         if source is not None:
-            load_episode(source)  # a folder that is no episode is refused before anything is written
+            load_episode(source, cache_dir=cache)  # what is no episode is refused before anything is written
         root.mkdir(parents=True, exist_ok=True)
         write_durably(root / "episode.json", json.dumps({"id": root.name, "source": source and str(source)}).encode())
         _fsync_dir(root.parent)
-        return cls(root, source)
+        return cls(root, source, cache)
 
     @classmethod
-    def open(cls, root: Path) -> "EpisodeStore":
+    def open(cls, root: Path, cache: Path | None = None) -> "EpisodeStore":
         source = json.loads((root / "episode.json").read_text()).get("source")
-        return cls(root, Path(source) if source else None)
+        return cls(root, Path(source) if source else None, cache)
 
     def _stored_frames(self) -> list[Frame]:
         files = sorted((int(m.group(1)), p) for p in self.root.iterdir() if (m := _FRAME_FILE.match(p.name)))

@@ -1,0 +1,203 @@
+"""Equirectangular videos read through PyAV (the FFmpeg inside the `av` package decodes MP4, MOV, MKV, WEBM ...).
+
+Frames are sampled by presentation time, never by frame count: at t = t0, t0 + 1/F, t0 + 2/F, ... (t0: the first
+frame's pts) the frame on screen is the last one whose pts <= t, so a variable-frame-rate file is sampled as it
+plays. A frame on screen at several grid times is taken once. Decoding streams: at most the previous decoded
+frame is held, and FFmpeg's own frame and slice threads decode (`thread_type = "AUTO"`).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from contextlib import contextmanager
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+from typing import Iterator, Literal
+
+import numpy as np
+
+from ..errors import EpisodeError, MissingPackageError
+
+Stereo = Literal["mono", "top-bottom"]
+VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".mkv", ".webm", ".avi")
+_ASPECT_TOLERANCE = 0.01  # as episode.classify_frame: 3840x1920 and 3840x1922 both count as 2:1
+# AVSphericalProjection (libavutil/spherical.h), the first int32 of FFmpeg's spherical side data
+_PROJECTIONS = {0: "equirectangular", 1: "cubemap", 2: "equirectangular (tiled)", 3: "half equirectangular",
+                4: "rectilinear", 5: "fisheye", 6: "parametric immersive"}
+_EQUIRECTANGULAR = {"equirectangular", "equirectangular (tiled)"}
+
+
+@dataclass(frozen=True, eq=False)
+class VideoFrame:
+    """One sampled frame: its presentation time (s, and exactly in integer ns) and uint8 (H, W, 3) RGB pixels
+    (the top eye of a top-bottom stereo video)."""
+
+    timestamp: float
+    ns: int
+    image: np.ndarray
+
+
+def _av():
+    try:
+        import av
+    except ImportError as exc:
+        raise MissingPackageError("av", "reading a video") from exc
+    return av
+
+
+@contextmanager
+def open_video(path: Path):
+    """(container, its best video stream), closed on exit; EpisodeError when FFmpeg cannot read one."""
+    av = _av()
+    try:
+        container = av.open(str(path))
+    except av.error.FFmpegError as exc:
+        raise EpisodeError(path, f"cannot be read as a video ({_reason(exc)})") from None
+    try:
+        if not container.streams.video:
+            raise EpisodeError(path, "holds no video stream")
+        yield container, container.streams.video[0]
+    finally:
+        container.close()
+
+
+def _reason(exc) -> str:
+    return getattr(exc, "strerror", None) or str(exc)
+
+
+def eye_size(path: Path, width: int, height: int, stereo: Stereo) -> tuple[int, int]:
+    """(width, height) of the equirectangular picture a frame of width x height holds; EpisodeError naming the
+    size when it holds none (mono: 2:1; top-bottom: 1:1, the top half is the left eye)."""
+    if stereo == "top-bottom":
+        if abs(width / height - 1.0) > _ASPECT_TOLERANCE:
+            raise EpisodeError(path, f"is {width}x{height}, not 1:1 as a top-bottom stereo 360 video must be")
+        return width, height // 2
+    if abs(width / height - 2.0) > 2.0 * _ASPECT_TOLERANCE:
+        hint = " (a top-bottom stereo 360 video: pass --stereo top-bottom)" if abs(width / height - 1.0) <= \
+            _ASPECT_TOLERANCE else ""
+        raise EpisodeError(path, f"is {width}x{height}, not 2:1 as an equirectangular video must be{hint}")
+    return width, height
+
+
+def projection_of(side_data) -> str | None:
+    """The projection named by a decoded frame's spherical side data (FFmpeg reads Google's spherical metadata,
+    the MP4 `sv3d` box or the V1 XML, and Matroska's Projection into it), or None when the frame has none."""
+    av = _av()
+    kind = av.sidedata.sidedata.Type.SPHERICAL
+    if kind not in side_data:
+        return None
+    code = struct.unpack("<i", bytes(side_data[kind])[:4])[0]
+    return _PROJECTIONS.get(code, f"projection #{code}")
+
+
+def _check_projection(path: Path, frame) -> None:
+    projection = projection_of(frame.side_data)
+    if projection is not None and projection not in _EQUIRECTANGULAR:
+        raise EpisodeError(path, f"declares a {projection} projection in its spherical metadata; only "
+                                 "equirectangular 360 videos can be read (convert it, e.g. with FFmpeg's v360 filter)")
+
+
+def _declared_end(stream, container) -> float | None:
+    """The end of the stream in seconds as the file's header declares it, or None."""
+    if stream.duration is not None and stream.time_base is not None:
+        return float((stream.start_time or 0) * stream.time_base + stream.duration * stream.time_base)
+    if container.duration is not None:
+        return container.duration / 1_000_000
+    return None
+
+
+def _frame_interval(stream) -> Fraction:
+    """One frame interval (s) from the stream's average rate; 0 when it declares none."""
+    rate = stream.average_rate or stream.guessed_rate
+    return 1 / Fraction(rate) if rate else Fraction(0)
+
+
+def describe_video(path: Path) -> dict:
+    """What a video file holds: its container format, duration (s) and every stream (video: codec, size, fps,
+    frame count, the declared spherical projection)."""
+    with open_video(path) as (container, video):
+        streams = []
+        for stream in container.streams:
+            entry = {"index": stream.index, "type": stream.type,
+                     "codec": stream.codec_context.name if stream.codec_context else None}
+            if stream.type == "video":
+                rate = stream.average_rate or stream.guessed_rate
+                entry.update(width=stream.codec_context.width, height=stream.codec_context.height,
+                             fps=float(rate) if rate else None, frames=stream.frames or None)
+            streams.append(entry)
+        projection = None
+        try:
+            for frame in container.decode(video):
+                projection = projection_of(frame.side_data) or "none declared"
+                break
+        except _av().error.FFmpegError:
+            projection = None
+        end = _declared_end(video, container)
+        return {"kind": "video", "format": container.format.name, "duration_s": end, "streams": streams,
+                "projection": projection}
+
+
+def _sampled(frames, fps: float) -> Iterator[tuple[object, Fraction]]:
+    """(decoded frame, its pts in seconds) for every decoded frame on screen at some grid time t0 + k/fps (t0: the
+    first frame's pts), the frame on screen at t being the last with pts <= t. `frames`: (frame, pts in s, how
+    long it is shown in s) in decoding order; only the last one's showing time is used. Holds one frame back
+    (bounded memory)."""
+    step = 1 / Fraction(fps).limit_denominator(1_000_000)
+    previous, start, shown, grid = None, None, None, None
+    for frame, t, duration in frames:
+        if previous is None:
+            grid = t
+        elif t <= start:  # a repeated pts: the later frame replaces the earlier on screen
+            pass
+        elif grid < t:  # the previous frame is on screen over [start, t), which holds the grid time `grid`
+            yield previous, start
+            grid += step * math.ceil((t - grid) / step)  # the first grid time at or after t
+        if previous is None or t >= start:
+            previous, start, shown = frame, t, duration
+    if previous is not None and (grid < start + shown or grid == start):
+        yield previous, start
+
+
+def iter_video_frames(path: Path, fps: float = 1.0, stereo: Stereo = "mono") -> Iterator[VideoFrame]:
+    """The frames of the video sampled at `fps` per second of presentation time (module docstring), in order.
+    A file that ends before its header says (truncated, damaged) yields the frames before the damage, then raises
+    EpisodeError saying where decoding stopped."""
+    av = _av()
+    with open_video(path) as (container, stream):
+        stream.thread_type = "AUTO"
+        width, height = stream.codec_context.width, stream.codec_context.height
+        eye_size(path, width, height, stereo)
+        time_base = stream.time_base
+        state = {"last": None, "decoded": 0, "error": None}
+
+        def decoded():
+            try:
+                for frame in container.decode(stream):
+                    if frame.pts is None:
+                        continue
+                    if state["decoded"] == 0:
+                        _check_projection(path, frame)
+                    state["decoded"] += 1
+                    t = Fraction(frame.pts) * time_base
+                    state["last"] = t
+                    yield frame, t, Fraction(frame.duration) * time_base if frame.duration else interval
+            except av.error.FFmpegError as exc:
+                state["error"] = _reason(exc)
+
+        interval = _frame_interval(stream)
+        for frame, t in _sampled(decoded(), fps):
+            image = frame.to_ndarray(format="rgb24")
+            if stereo == "top-bottom":
+                image = np.ascontiguousarray(image[: height // 2])
+            yield VideoFrame(timestamp=float(t), ns=round(t * 10**9), image=image)
+        end = _declared_end(stream, container)
+        last = state["last"]
+        short = end is not None and last is not None and float(last + 2 * interval) + 0.05 < end
+        if state["error"] or short or last is None:
+            where = (f"decoding stopped at t={float(last):.3f} s after {state['decoded']} frames" if last is not None
+                     else "no frame could be decoded")
+            declared = f" of the {end:.3f} s its header declares" if end is not None else ""
+            cause = f" ({state['error']})" if state["error"] else ""
+            raise EpisodeError(path, f"is truncated or damaged: {where}{declared}{cause}")
