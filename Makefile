@@ -28,7 +28,7 @@ $(STAMP): pyproject.toml | $(PY)
 		echo "warning: libEGL/Mesa missing and not installable here; omnieqa render will name the packages"
 	@$(PY) -c "import torch" 2>/dev/null || { echo "installing $(TORCH_PIN) (CPU build)"; $(PIP) install "$(TORCH_PIN)" 2>&1 | grep -v "^WARNING: Location" || true; $(PY) -c "import torch" 2>/dev/null; }
 	@echo "installing omnieqa and its dependencies into $(VENV)"
-	@$(PIP) install -e ".[test,render,serve,ray]" 2>&1 | grep -v "^WARNING: Location" || true
+	@$(PIP) install -e ".[test,render,serve,ray,recordings]" 2>&1 | grep -v "^WARNING: Location" || true
 	@$(PY) -c "import omnieqa, torch, cv2, py360convert, moderngl, trimesh, fastapi" && touch $(STAMP)
 
 DEMO_QUESTION ?= Where is the sofa?
@@ -55,7 +55,7 @@ test: $(STAMP) chromium qemu
 	$(PY) -m pytest -q
 
 $(VENV)/.omnieqa-bench: $(STAMP)
-	@$(PIP) install -e ".[test,render,serve,ray,bench]" 2>&1 | grep -v "^WARNING: Location" || true
+	@$(PIP) install -e ".[test,render,serve,ray,recordings,bench]" 2>&1 | grep -v "^WARNING: Location" || true
 	@touch $@
 
 bench: $(VENV)/.omnieqa-bench

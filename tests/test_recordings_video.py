@@ -35,16 +35,17 @@ def panoramas() -> list[np.ndarray]:
     return [cv2.resize(read_image(p), SIZE, interpolation=cv2.INTER_AREA) for p in sorted(SAMPLE_EPISODE.glob("*.jpg"))]
 
 
-def encode(path: Path, frames: list[np.ndarray], pts_ms: list[int], faststart: bool = True) -> Path:
+def encode(path: Path, frames: list[np.ndarray], pts_ms: list[int], faststart: bool = True,
+           preset: str = "ultrafast") -> Path:
     """Write `frames` (uint8 RGB) as a video shown at `pts_ms` (milliseconds), at high quality (x264 crf 10 in
-    4:4:4, or MPEG-4 at qscale 1)."""
+    4:4:4, or MPEG-4 at qscale 1); x264's `superfast` preset adds B-frames, `ultrafast` has none."""
     h, w = frames[0].shape[:2]
     options = {"movflags": "+faststart"} if faststart and path.suffix == ".mp4" else {}
     with av.open(str(path), "w", options=options) as container:
         stream = container.add_stream(CODEC, rate=10)
         stream.width, stream.height = w, h
         if CODEC == "libx264":
-            stream.pix_fmt, stream.options = "yuv444p", {"crf": "10", "preset": "ultrafast"}
+            stream.pix_fmt, stream.options = "yuv444p", {"crf": "10", "preset": preset}
         else:
             stream.pix_fmt, stream.options = "yuv420p", {"qscale": "1"}
         stream.codec_context.time_base = Fraction(1, 1000)
@@ -104,6 +105,23 @@ def test_a_variable_frame_rate_file_is_sampled_by_presentation_time(panoramas, t
     assert [f["timestamp"] for f in info["frames"]] == pytest.approx(expected)
     assert all(f["pose"] is None for f in info["frames"])
     assert info["streams"][0]["width"] == 256 and info["streams"][0]["height"] == 128
+
+
+def test_frames_skipped_by_the_decoder_change_nothing(panoramas, tmp_path):
+    """A panned 30 fps video with B-frames: the frames taken at 7 fps (a grid off the frame times) are exactly
+    those of decoding every frame and choosing by pts."""
+    frames = [np.roll(panoramas[i // 15], 9 * i, axis=1) for i in range(45)]
+    video = encode(tmp_path / "pan.mp4", frames, [round(1000 * i / 30) for i in range(45)], preset="superfast")
+    with av.open(str(video)) as container:
+        stream = container.streams.video[0]
+        every = [(float(f.pts * stream.time_base), f.to_ndarray(format="rgb24")) for f in container.decode(stream)]
+        end = container.duration / 1e6
+    taken = list(iter_video_frames(video, 7.0))
+    expected = on_screen([t for t, _ in every], end, 7.0)
+    assert [f.timestamp for f in taken] == pytest.approx(expected)
+    pixels = dict(every)
+    for frame in taken:
+        assert np.array_equal(frame.image, pixels[min(pixels, key=lambda t: abs(t - frame.timestamp))])
 
 
 def test_inspect_prints_streams_and_frames(panoramas, tmp_path):
@@ -177,7 +195,7 @@ def test_a_truncated_video_says_where_it_stopped_and_keeps_what_came_before(pano
     cut = tmp_path / "cut.mp4"
     cut.write_bytes(data[: len(data) // 2])
     taken = []
-    with pytest.raises(EpisodeError, match=r"is truncated or damaged: decoding stopped at t=\d+\.\d{3} s after "
+    with pytest.raises(EpisodeError, match=r"is truncated or damaged: demuxing stopped at t=\d+\.\d{3} s after "
                                            r"\d+ frames of the 5\.000 s its header declares") as caught:
         for frame in iter_video_frames(cut, 1.0):
             taken.append(frame)
@@ -188,7 +206,7 @@ def test_a_truncated_video_says_where_it_stopped_and_keeps_what_came_before(pano
     cache = tmp_path / "cache"
     result = runner.invoke(app, ["select", str(cut), "q?", "--model", "lite", "--cache", str(cache)])
     assert result.exit_code == 2 and result.output.count("\n") == 1
-    assert "is truncated or damaged: decoding stopped at t=" in result.output
+    assert "is truncated or damaged: demuxing stopped at t=" in result.output
     assert not list(cache.rglob("frames-*.json"))  # no index: the episode was not half-made
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections import deque
 from contextlib import contextmanager
 from dataclasses import dataclass
 from fractions import Fraction
@@ -144,7 +145,7 @@ def _sampled(frames, fps: float) -> Iterator[tuple[object, Fraction]]:
     first frame's pts), the frame on screen at t being the last with pts <= t. `frames`: (frame, pts in s, how
     long it is shown in s) in decoding order; only the last one's showing time is used. Holds one frame back
     (bounded memory)."""
-    step = 1 / Fraction(fps).limit_denominator(1_000_000)
+    step = 1 / Fraction(fps).limit_denominator(1_000_000)  # as iter_video_frames' grid
     previous, start, shown, grid = None, None, None, None
     for frame, t, duration in frames:
         if previous is None:
@@ -160,33 +161,78 @@ def _sampled(frames, fps: float) -> Iterator[tuple[object, Fraction]]:
         yield previous, start
 
 
+def _with_next_pts(packets, depth: int = 32) -> Iterator[tuple[object, int | None]]:
+    """(packet, the smallest pts above its own among the `depth` packets before and after it in decoding order, or
+    None): the pts of the frame shown next, since a decoder reorders frames by at most 16 (H.264, HEVC)."""
+    ahead: deque = deque()
+    behind: deque = deque(maxlen=depth)
+
+    def next_pts(packet):
+        if packet.pts is None:
+            return None
+        later = [q for q in (*behind, *(a.pts for a in ahead)) if q is not None and q > packet.pts]
+        return min(later, default=None)
+
+    for packet in packets:
+        ahead.append(packet)
+        if len(ahead) > depth:
+            current = ahead.popleft()
+            yield current, next_pts(current)
+            behind.append(current.pts)
+    while ahead:
+        current = ahead.popleft()
+        yield current, next_pts(current)
+        behind.append(current.pts)
+
+
+def _on_screen_at_grid(start: Fraction, end: Fraction, t0: Fraction, step: Fraction) -> bool:
+    """Whether a grid time t0 + k * step (k >= 0) lies in [start, end)."""
+    k = max(0, math.ceil((start - t0) / step))
+    return t0 + k * step < end
+
+
 def iter_video_frames(path: Path, fps: float = 1.0, stereo: Stereo = "mono") -> Iterator[VideoFrame]:
     """The frames of the video sampled at `fps` per second of presentation time (module docstring), in order.
     A file that ends before its header says (truncated, damaged) yields the frames before the damage, then raises
-    EpisodeError saying where decoding stopped."""
+    EpisodeError saying where demuxing stopped.
+
+    A frame that no other frame needs (a non-reference B-frame) and that is on screen at no grid time is not
+    decoded at all (FFmpeg's skip_frame): the frames taken are those of decoding everything, sooner."""
     av = _av()
     with open_video(path) as (container, stream):
         stream.thread_type = "AUTO"
-        width, height = stream.codec_context.width, stream.codec_context.height
+        context = stream.codec_context
+        width, height = context.width, context.height
         eye_size(path, width, height, stereo)
-        time_base = stream.time_base
-        state = {"last": None, "decoded": 0, "error": None}
+        time_base, interval = stream.time_base, _frame_interval(stream)
+        step = 1 / Fraction(fps).limit_denominator(1_000_000)
+        state = {"last": None, "packets": 0, "error": None, "t0": None}
+
+        def skippable(packet, next_pts) -> bool:
+            if state["t0"] is None or packet.pts is None or next_pts is None:
+                return False
+            start, end = Fraction(packet.pts) * time_base, Fraction(next_pts) * time_base
+            return start >= state["t0"] and not _on_screen_at_grid(start, end, state["t0"], step)
 
         def decoded():
             try:
-                for frame in container.decode(stream):
-                    if frame.pts is None:
-                        continue
-                    if state["decoded"] == 0:
-                        _check_projection(path, frame)
-                    state["decoded"] += 1
-                    t = Fraction(frame.pts) * time_base
-                    state["last"] = t
-                    yield frame, t, Fraction(frame.duration) * time_base if frame.duration else interval
+                for packet, next_pts in _with_next_pts(container.demux(stream)):
+                    if packet.pts is not None:
+                        state["packets"] += 1
+                        t = Fraction(packet.pts) * time_base
+                        state["last"] = t if state["last"] is None else max(state["last"], t)
+                    context.skip_frame = "NONREF" if skippable(packet, next_pts) else "DEFAULT"
+                    for frame in stream.decode(packet):
+                        if frame.pts is None:
+                            continue
+                        if state["t0"] is None:
+                            _check_projection(path, frame)
+                            state["t0"] = Fraction(frame.pts) * time_base
+                        yield (frame, Fraction(frame.pts) * time_base,
+                               Fraction(frame.duration) * time_base if frame.duration else interval)
             except av.error.FFmpegError as exc:
                 state["error"] = _reason(exc)
 
-        interval = _frame_interval(stream)
         for frame, t in _sampled(decoded(), fps):
             image = frame.to_ndarray(format="rgb24")
             if stereo == "top-bottom":
@@ -195,9 +241,9 @@ def iter_video_frames(path: Path, fps: float = 1.0, stereo: Stereo = "mono") -> 
         end = _declared_end(stream, container)
         last = state["last"]
         short = end is not None and last is not None and float(last + 2 * interval) + 0.05 < end
-        if state["error"] or short or last is None:
-            where = (f"decoding stopped at t={float(last):.3f} s after {state['decoded']} frames" if last is not None
-                     else "no frame could be decoded")
+        if state["error"] or short or state["t0"] is None:
+            where = (f"demuxing stopped at t={float(last):.3f} s after {state['packets']} frames"
+                     if last is not None else "no frame could be read")
             declared = f" of the {end:.3f} s its header declares" if end is not None else ""
             cause = f" ({state['error']})" if state["error"] else ""
             raise EpisodeError(path, f"is truncated or damaged: {where}{declared}{cause}")
