@@ -166,6 +166,29 @@ def test_a_second_ingest_encodes_nothing_and_a_denser_grid_reuses_frames(panoram
     assert all(p.stat().st_ino == inode for p, inode in pngs.items())  # the shared frames were not rewritten
 
 
+def test_a_killed_extraction_resumes_with_the_frames_it_wrote(panoramas, tmp_path):
+    import subprocess
+
+    from omnieqa import hashing
+
+    video = encode(tmp_path / "walk.mp4", *held(panoramas[:3]))
+    cache = tmp_path / "cache"
+    first = load_recording(video, cache_dir=cache)
+    index = next((cache / "recordings").rglob("frames-*.json"))
+    kept = {f.path: f.path.stat().st_ino for f in first.frames[:2]}
+    # as a writer killed after two frames leaves it: no index, one frame missing, its temporary file behind
+    index.unlink()
+    first.frames[2].path.unlink()
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    orphan = first.frames[2].path.with_name(f".{first.frames[2].path.name}.w{dead.pid}@{hashing._host()}.x.tmp")
+    orphan.write_bytes(b"torn")
+    again = load_recording(video, cache_dir=cache)
+    assert [f.path for f in again] == [f.path for f in first] and index.is_file()
+    assert all(path.stat().st_ino == inode for path, inode in kept.items())  # not written again
+    assert psnr(read_image(again.frames[2].path), panoramas[2]) >= 35 and not orphan.exists()
+
+
 def test_stereo_top_bottom_takes_the_top_eye(panoramas, tmp_path):
     stacked = [np.vstack([p, np.roll(p, 64, axis=1)]) for p in panoramas[:2]]  # 256x256: top and bottom eye
     video = encode(tmp_path / "stereo.mp4", *held(stacked))

@@ -392,8 +392,9 @@ def _print_recording(info: dict, notes: list[str]) -> None:
             rate = f"{topic['rate_hz']:.2f}" if topic.get("rate_hz") is not None else "-"
             topics.add_row(topic["name"], topic["type"], str(topic["count"]), rate)
         console.print(topics)
-    frames = Table("frame", "timestamp (s)", "position (m)", title=f"{len(info['frames'])} frames at "
-                   f"{info['options']['fps']} fps, {info['frame_size'][0]}x{info['frame_size'][1]}")
+    size = "x".join(map(str, info["frame_size"] or ()))
+    frames = Table("frame", "timestamp (s)", "position (m)",
+                   title=f"{len(info['frames'])} frames at {info['options']['fps']} fps, {size}")
     for frame in info["frames"]:
         pose = frame["pose"]
         where = "no pose" if pose is None else f"{pose[3]:.3f}, {pose[7]:.3f}, {pose[11]:.3f}"
