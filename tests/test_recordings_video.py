@@ -274,9 +274,11 @@ def test_spherical_metadata_refuses_a_cubemap_by_name(panoramas, tmp_path):
 
 def test_bad_recording_options_are_one_line(panoramas, tmp_path):
     video = encode(tmp_path / "walk.mp4", *held(panoramas[:1]))
-    for args, message in ((["--fps", "0"], "--fps must be a positive number"),
-                          (["--stereo", "side"], "--stereo 'side': expected one of mono, top-bottom")):
-        result = runner.invoke(app, ["inspect", str(video), *args])
+    (tmp_path / "notes.mp4").write_text("not a video")
+    for args, message in (([str(video), "--fps", "0"], "--fps must be a positive number"),
+                          ([str(video), "--stereo", "side"], "--stereo 'side': expected one of mono, top-bottom"),
+                          ([str(tmp_path / "notes.mp4")], "notes.mp4: cannot be read as a video (")):
+        result = runner.invoke(app, ["inspect", *args])
         assert result.exit_code == 2 and message in result.output and result.output.count("\n") == 1
 
 
