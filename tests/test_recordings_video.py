@@ -38,13 +38,17 @@ def panoramas() -> list[np.ndarray]:
 def encode(path: Path, frames: list[np.ndarray], pts_ms: list[int], faststart: bool = True,
            preset: str = "ultrafast") -> Path:
     """Write `frames` (uint8 RGB) as a video shown at `pts_ms` (milliseconds), at high quality (x264 crf 10 in
-    4:4:4, or MPEG-4 at qscale 1); x264's `superfast` preset adds B-frames, `ultrafast` has none."""
+    4:4:4, or MPEG-4 at qscale 1; a .webm file: lossless VP9); x264's `superfast` preset adds B-frames,
+    `ultrafast` has none."""
     h, w = frames[0].shape[:2]
     options = {"movflags": "+faststart"} if faststart and path.suffix == ".mp4" else {}
+    codec = "libvpx-vp9" if path.suffix == ".webm" else CODEC
     with av.open(str(path), "w", options=options) as container:
-        stream = container.add_stream(CODEC, rate=10)
+        stream = container.add_stream(codec, rate=10)
         stream.width, stream.height = w, h
-        if CODEC == "libx264":
+        if codec == "libvpx-vp9":
+            stream.pix_fmt, stream.options = "yuv444p", {"lossless": "1", "deadline": "realtime", "cpu-used": "8"}
+        elif codec == "libx264":
             stream.pix_fmt, stream.options = "yuv444p", {"crf": "10", "preset": preset}
         else:
             stream.pix_fmt, stream.options = "yuv420p", {"qscale": "1"}
@@ -70,8 +74,11 @@ def held(panoramas, each: int = 10) -> tuple[list[np.ndarray], list[int]]:
     return frames, [100 * i for i in range(len(frames))]
 
 
-def test_decoded_frames_match_their_sources_at_one_per_second(panoramas, tmp_path):
-    video = encode(tmp_path / "walk.mp4", *held(panoramas))
+@pytest.mark.parametrize("suffix", [".mp4", ".mkv", ".webm"])
+def test_decoded_frames_match_their_sources_at_one_per_second(panoramas, tmp_path, suffix):
+    if suffix == ".webm" and "libvpx-vp9" not in av.codecs_available:
+        pytest.skip("PyAV's FFmpeg has no VP9 encoder")
+    video = encode(tmp_path / f"walk{suffix}", *held(panoramas))
     episode = load_episode(video, cache_dir=tmp_path / "cache")
     assert [f.timestamp for f in episode] == [0.0, 1.0, 2.0, 3.0, 4.0]
     assert episode.kind == "equirect" and episode.size == SIZE and episode.name == "walk"
@@ -231,6 +238,12 @@ def test_a_truncated_video_says_where_it_stopped_and_keeps_what_came_before(pano
     assert result.exit_code == 2 and result.output.count("\n") == 1
     assert "is truncated or damaged: demuxing stopped at t=" in result.output
     assert not list(cache.rglob("frames-*.json"))  # no index: the episode was not half-made
+    unindexed = encode(tmp_path / "unindexed.mp4", *held(panoramas), faststart=False).read_bytes()
+    cut.write_bytes(unindexed[: len(unindexed) // 2])  # a camera's file cut before its index was written
+    result = runner.invoke(app, ["inspect", str(cut)])
+    assert result.exit_code == 2 and result.output.strip() == (
+        f"error: {cut}: is truncated: it holds frames (an mdat box) but not the index that is written after them "
+        "(the moov box), so no frame can be read")
 
 
 def _box(tag: bytes, payload: bytes) -> bytes:

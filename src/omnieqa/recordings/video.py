@@ -55,6 +55,9 @@ def open_video(path: Path):
     try:
         container = av.open(str(path))
     except av.error.FFmpegError as exc:
+        if _top_level_boxes(path) & {b"mdat", b"moov"} == {b"mdat"}:
+            raise EpisodeError(path, "is truncated: it holds frames (an mdat box) but not the index that is written "
+                                     "after them (the moov box), so no frame can be read") from None
         raise EpisodeError(path, f"cannot be read as a video ({_reason(exc)})") from None
     try:
         if not container.streams.video:
@@ -62,6 +65,27 @@ def open_video(path: Path):
         yield container, container.streams.video[0]
     finally:
         container.close()
+
+
+def _top_level_boxes(path: Path) -> set[bytes]:
+    """The types of an MP4/MOV file's top-level boxes (ISO BMFF: 32-bit size, 4-byte type; size 1: a 64-bit size
+    follows; size 0: to the end); empty for a file of another kind."""
+    found: set[bytes] = set()
+    total = path.stat().st_size
+    with path.open("rb") as f:
+        position = 0
+        while position + 8 <= total:
+            f.seek(position)
+            size, kind = struct.unpack(">I4s", f.read(8))
+            if size == 1:
+                size = struct.unpack(">Q", f.read(8))[0]
+            if (size < 8 and size != 0) or not kind.isalnum():  # not a box: not an MP4 (or a damaged one)
+                return found
+            found.add(kind)
+            if size == 0:
+                break
+            position += size
+    return found
 
 
 def _reason(exc) -> str:
