@@ -116,7 +116,7 @@ def iter_frames(path: Path, kind: RecordingKind, options: RecordingOptions,
 
     for frame in iter_bag_frames(path, options.fps, options.topic, options.world_frame, options.pose_topic,
                                  report=report):
-        yield SampledFrame(frame.timestamp, round(frame.timestamp * 1e9), frame.image, frame.pose)
+        yield SampledFrame(frame.timestamp, frame.stamp_ns, frame.image, frame.pose)
 
 
 def _pose_list(pose: np.ndarray | None) -> list[float] | None:

@@ -167,8 +167,8 @@ def describe_video(path: Path) -> dict:
 def _sampled(frames, fps: float) -> Iterator[tuple[object, Fraction]]:
     """(decoded frame, its pts in seconds) for every decoded frame on screen at some grid time t0 + k/fps (t0: the
     first frame's pts), the frame on screen at t being the last with pts <= t. `frames`: (frame, pts in s, how
-    long it is shown in s) in decoding order; only the last one's showing time is used. Holds one frame back
-    (bounded memory)."""
+    long it is shown in s) in the order the decoder outputs them (presentation order); only the last one's showing
+    time is used. Holds one frame back (bounded memory)."""
     step = 1 / Fraction(fps).limit_denominator(1_000_000)  # as iter_video_frames' grid
     previous, start, shown, grid = None, None, None, None
     for frame, t, duration in frames:
