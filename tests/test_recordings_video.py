@@ -114,9 +114,17 @@ def test_a_variable_frame_rate_file_is_sampled_by_presentation_time(panoramas, t
     assert info["streams"][0]["width"] == 256 and info["streams"][0]["height"] == 128
 
 
-def test_frames_skipped_by_the_decoder_change_nothing(panoramas, tmp_path):
+def test_frames_skipped_by_the_decoder_change_nothing(panoramas, tmp_path, monkeypatch):
     """A panned 30 fps video with B-frames: the frames taken at 7 fps (a grid off the frame times) are exactly
-    those of decoding every frame and choosing by pts."""
+    those of decoding every frame and choosing by pts, though some frames were never decoded."""
+    from omnieqa.recordings import video as video_module
+
+    decoded, sampled = [], video_module._sampled
+
+    def counting(frames, fps):
+        return sampled((decoded.append(f) or f for f in frames), fps)
+
+    monkeypatch.setattr(video_module, "_sampled", counting)
     frames = [np.roll(panoramas[i // 15], 9 * i, axis=1) for i in range(45)]
     video = encode(tmp_path / "pan.mp4", frames, [round(1000 * i / 30) for i in range(45)], preset="superfast")
     with av.open(str(video)) as container:
@@ -126,6 +134,7 @@ def test_frames_skipped_by_the_decoder_change_nothing(panoramas, tmp_path):
     taken = list(iter_video_frames(video, 7.0))
     expected = on_screen([t for t, _ in every], end, 7.0)
     assert [f.timestamp for f in taken] == pytest.approx(expected)
+    assert len(decoded) < len(every)  # the decoder skipped some frames
     pixels = dict(every)
     for frame in taken:
         assert np.array_equal(frame.image, pixels[min(pixels, key=lambda t: abs(t - frame.timestamp))])
