@@ -320,3 +320,34 @@ def test_the_service_opens_a_video(panoramas, tmp_path):
     assert opened.status_code == 201, opened.text
     assert opened.json()["id"] == "walk" and opened.json()["frames_stored"] == 3
     assert all(f.path.is_relative_to(tmp_path / "cache" / "recordings") for f in service.stores["walk"].frames)
+
+
+def test_inspect_and_select_take_a_bag(panoramas, tmp_path):
+    """A bag through the same path as a video (its reader is omnieqa.recordings.rosbag): inspect lists its topics
+    and each frame's pose, and select on it equals select on a folder of its frames."""
+    pytest.importorskip("omnieqa.recordings.rosbag", reason="the ROS bag reader is not in this checkout")
+    bag_writers = pytest.importorskip("bag_writers", reason="the bag test writers are not in this checkout")
+    S = 1_000_000_000
+    with bag_writers.BagWriter(tmp_path, "mcap") as bag:
+        for i in range(6):
+            stamp = 1_700_000_000 * S + i * S // 2
+            pose = bag_writers.rigid(0.0, (0.5 * i, 0.0, 1.0))
+            bag.write("/tf", stamp, bag.tf(stamp, [("map", "camera", pose)]))
+            bag.write("/cam", stamp, bag.compressed(stamp, np.roll(panoramas[i % 5], 11 * i, axis=1), "png"))
+    listed = runner.invoke(app, ["inspect", str(bag.path), "--json"])
+    assert listed.exit_code == 0, listed.output
+    info = json.loads(listed.stdout)
+    assert [(t["name"], t["count"]) for t in info["topics"]] == [("/cam", 6), ("/tf", 6)]
+    assert [f["timestamp"] - 1_700_000_000 for f in info["frames"]] == pytest.approx([0.0, 1.0, 2.0])
+    # ROS x forward 0.5 m per frame, z up 1 m: in the episode convention -z and +y
+    positions = np.array([np.reshape(f["pose"], (4, 4))[:3, 3] for f in info["frames"]])
+    assert np.allclose(positions, [[0.0, 1.0, 0.0], [0.0, 1.0, -1.0], [0.0, 1.0, -2.0]], atol=1e-9)
+    args = ["Where is the bed?", "--model", "lite", "--face-size", "32", "--json", "--scores", "-q"]
+    on_bag = runner.invoke(app, ["select", str(bag.path), *args, "--cache", str(tmp_path / "c1")])
+    assert on_bag.exit_code == 0, on_bag.output
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for frame in load_recording(bag.path, cache_dir=tmp_path / "c1"):
+        shutil.copy(frame.path, folder / f"{frame.index:04d}.png")
+    on_folder = runner.invoke(app, ["select", str(folder), *args, "--cache", str(tmp_path / "c2")])
+    assert json.loads(on_bag.stdout)["candidates"] == json.loads(on_folder.stdout)["candidates"]
