@@ -1,6 +1,6 @@
 """Do the views follow the question? Six fixed faces against ring:8 and refinement, on evidence that straddles seams.
 
-    python benchmarks/adaptive.py                       # lite and the tiny BLIP-2, 3 seam episodes, all three parts
+    python benchmarks/adaptive.py                       # lite and the tiny BLIP-2, 3 seam episodes, all four parts
     python benchmarks/adaptive.py --models lite --episodes 5 --keep runs/seam_episodes
 
 1. Whole objects: seam-room episodes (`omnieqa.render.seams`, rendered with the project's own renderer): real
@@ -20,7 +20,10 @@
    `ours`, on an episode of OpenEQA's size (170 frames: the seam rooms over and over, so the content-addressed
    memory encodes only the distinct ones; 1020 cube faces to score) and on a seam episode itself (two frames,
    where the ~105 views refinement probes outnumber the 12 candidates).
-   The cold refinement (first pass on that episode, probes encoded) is printed beside it.
+   Beside it, a user's first question: `omnieqa select` in a fresh process on the ingested episode, its view
+   store removed (so refinement encodes every view it probes), wall seconds against `ours`' own first question.
+4. Real panoramas cut at their seams (`benchmarks/real_seams.py`): hit and whole of the objects of the labelled
+   and unseen rooms, on the panoramas as recorded and turned 45 degrees, per split (fit, test, unseen).
 
 Methods: `ours` (cube, the paper's), `ours:candidates=ring:8`, `ours-refine` (cube then refined), each with the
 model replaced and no other flag. The tiny BLIP-2 is randomly initialised: its rows show the mechanics and the
@@ -40,6 +43,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import evidence  # noqa: E402  (the labelled set and its recall)
+import real_seams  # noqa: E402  (hit and whole on real panoramas)
 
 METHODS = {"cube": "ours", "ring:8": "ours:candidates=ring:8", "refine": "ours-refine"}
 
@@ -74,14 +78,16 @@ def whole_object(results, questions) -> tuple[float, float]:
     return float(np.mean(whole)), float(np.mean(shown))
 
 
-def pipelines(spec: str, model, cache: Path) -> dict:
+def pipelines(spec: str, model, cache: Path, methods: dict = METHODS) -> dict:
+    """{name: pipeline of `methods`' method (a spec or a MethodConfig) with the model replaced}, sharing one pool
+    of open memories."""
     from omnieqa.evaluation.runs import parse_method
     from omnieqa.pipeline import MemoryPool, Pipeline
 
     pool = MemoryPool(4)
     out = {}
-    for name, method in METHODS.items():
-        config = parse_method(method).override(model=spec, name=name)
+    for name, method in methods.items():
+        config = (parse_method(method) if isinstance(method, str) else method).override(model=spec, name=name)
         out[name] = Pipeline(config, model=model, cache_dir=cache, show_progress=False, memories=pool)
     return out
 
@@ -126,6 +132,35 @@ def long_episode(episodes, folder: Path, n: int = 170):
     return load_episode(folder)
 
 
+def model_spec(spec: str, root: Path) -> tuple[str, str]:
+    """(the spec to load, its label): `tiny-blip2` becomes a randomly initialised BLIP-2 written under root."""
+    if spec != "tiny-blip2":
+        return spec, spec
+    from omnieqa.testing import make_tiny_blip2
+
+    return f"blip2:{make_tiny_blip2(root / 'tiny_blip2')}", "tiny BLIP-2"
+
+
+def first_question_seconds(spec: str, method: str, episode, question: str, cache: Path, memory_root: Path,
+                           device: str) -> tuple[float, float]:
+    """(wall seconds of `omnieqa select` in a fresh process, the question's own seconds it reports: scoring,
+    selection, refinement) with the episode's memory on disk and its view store removed (cold), as a user's first
+    question after `omnieqa ingest`."""
+    import json
+    import shutil
+    import subprocess
+    import time
+
+    shutil.rmtree(memory_root / "views", ignore_errors=True)
+    command = [sys.executable, "-m", "omnieqa.cli", "select", str(episode.root), question, "--method", method,
+               "--model", spec, "--cache", str(cache), "--device", device, "--no-ingest", "--json", "-q"]
+    start = time.perf_counter()
+    done = subprocess.run(command, capture_output=True, text=True, check=True)
+    wall = time.perf_counter() - start
+    seconds = json.loads(done.stdout)["seconds"]
+    return wall, sum(seconds.get(k, 0.0) for k in ("scoring", "selection", "refinement"))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", nargs="+", default=["lite", "tiny-blip2"],
@@ -141,8 +176,6 @@ def main(argv=None) -> int:
     from omnieqa.episode import load_episode
     from omnieqa.models import load_model
     from omnieqa.render.seams import seam_episode
-    from omnieqa.testing import make_tiny_blip2
-
     hf_logging.disable_progress_bar()  # one bar per model load, and the warm passes load many
     warnings.filterwarnings("ignore", message="method .* fine-tuned BLIP-2")  # the tiny BLIP-2 has no adapter
 
@@ -161,36 +194,48 @@ def main(argv=None) -> int:
           f"across seams; evidence set: {len(labelled)} questions over {len(real)} panoramas; K=5")
     long = long_episode([e for e, _ in seam_sets], root / "long")
     header = (f"{'model':<11} {'method':<8} {'whole':>6} {'shown':>6} {'r@1':>5} {'r@5':>5} "
-              f"{'s/q 170fr':>10} {'x ours':>7} {'s/q seam':>9} {'x ours':>7} {'cold s':>7}")
+              f"{'s/q 170fr':>10} {'x ours':>7} {'s/q seam':>9} {'x ours':>7} "
+              f"{'1st 170fr':>10} {'x ours':>7} {'1st seam':>9} {'x ours':>7}")
     print(header)
+    loaded = {}
     for spec in args.models:
-        if spec == "tiny-blip2":
-            spec = f"blip2:{make_tiny_blip2(root / 'tiny_blip2')}"
-            label = "tiny BLIP-2"
-        else:
-            label = spec
+        spec, label = model_spec(spec, root)
         model = load_model(spec, device=args.device)
         cache = root / f"cache-{label.replace(' ', '_')}"
         runs = pipelines(spec, model, cache)
+        loaded[label] = pipelines(spec, model, cache, real_seams.methods())
         texts = [q.question for q in seam_questions]
-        episodes, cold = {"long": long, "seam": seams}, {}
+        episodes = {"long": long, "seam": seams}
         for name, pipeline in runs.items():
-            cold[name] = per_question_seconds(pipeline, seams, texts)  # builds the memory and encodes the probes
             for episode in episodes.values():
                 per_question_seconds(pipeline, episode, texts)  # this episode's memory and probes, on disk
         cost = warm_seconds(spec, args.device, cache, episodes, texts)
+        first = {(name, where): first_question_seconds(spec, METHODS[name], episode, texts[0], cache,
+                                                       runs[name].memory(episode).root, args.device)
+                 for where, episode in episodes.items() for name in runs}
         for name, pipeline in runs.items():
             results = [r for ep, qs in seam_sets for r in pipeline.select_many(ep, [q.question for q in qs])]
             whole, shown = whole_object(results, [q for _, qs in seam_sets for q in qs])
             picked = pipeline.select_many(real, [q.question for q in labelled])
+            cells = [f"{cost[name, w]:>{width}.4f} {cost[name, w] / cost['cube', w]:>7.2f}"
+                     for w, width in (("long", 10), ("seam", 9))]
+            cells += [f"{first[name, w][0]:>{width}.2f} {first[name, w][0] / first['cube', w][0]:>7.2f}"
+                      for w, width in (("long", 10), ("seam", 9))]
             print(f"{label:<11} {name:<8} {whole:>6.2f} {shown:>6.2f} {evidence_recall(picked, labelled, 1):>5.2f} "
-                  f"{evidence_recall(picked, labelled, 5):>5.2f} {cost[name, 'long']:>10.4f} "
-                  f"{cost[name, 'long'] / cost['cube', 'long']:>7.2f} {cost[name, 'seam']:>9.4f} "
-                  f"{cost[name, 'seam'] / cost['cube', 'seam']:>7.2f} {cold[name]:>7.3f}", flush=True)
+                  f"{evidence_recall(picked, labelled, 5):>5.2f} " + " ".join(cells), flush=True)
+        for name in runs:
+            print(f"{'':<11} {name:<8} first question's own seconds (scoring + selection + refinement, cold view "
+                  f"store): 170 frames {first[name, 'long'][1]:.3f}, seam {first[name, 'seam'][1]:.3f}")
     print("whole: share of questions with a selected view holding the whole object; shown: mean largest share of "
           "the object in one view;\nr@1/r@5: evidence recall on the labelled real panoramas; s/q: seconds per "
-          "question, warm memory, median (scoring + selection + refinement), on the 170-frame episode and on the "
-          "seam episode; cold: first pass on the seam episode")
+          "question, warm memory and view store, median (scoring + selection + refinement), on the 170-frame "
+          "episode and on the seam episode;\n1st: wall seconds of a user's first question, `omnieqa select` in a "
+          "fresh process on the ingested episode with its view store removed")
+    print(f"\nreal panoramas cut at their seams (benchmarks/real_seams.py): {real_seams.__doc__.split(chr(10) * 2)[2]}")
+    print(real_seams.HEADER)
+    sets = real_seams.episodes(root / "real")
+    for label, runs in loaded.items():
+        real_seams.table(label, runs, sets)
     return 0
 
 

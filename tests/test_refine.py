@@ -4,6 +4,7 @@ worse, DAGS's diversity kept), and the pipeline's refined views checked against 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,8 +18,13 @@ from omnieqa.episode import load_episode
 from omnieqa.layouts import ViewSpec
 from omnieqa.pipeline import Pipeline
 from omnieqa.projection import equirect_to_perspective
-from omnieqa.refine import Reserve, into_range, refine_views, turns, zooms
+from omnieqa.projection import contains_cone, in_view
+from omnieqa.refine import Reserve, into_range, kept_region, refine_views, turns, zooms
 from omnieqa.views import CandidateView, read_equirect_frame
+
+
+#: the search with no region kept: where the tests below check how it moves, not what it keeps
+FREE = RefineConfig(keep_deg=None)
 
 
 def _direction(yaw, pitch):
@@ -53,7 +59,7 @@ def test_search_finds_the_best_view(face, dyaw, dpitch, best_fov):
     target = _direction(start.spec.yaw_deg + dyaw, dpitch)
     score = _target_scorer(target, best_fov)
     rel, emb = score([start])
-    config = RefineConfig(steps=(30.0, 15.0, 7.5), fov_range=(60.0, 120.0), frame_fov=None)
+    config = RefineConfig(steps=(30.0, 15.0, 7.5), fov_range=(60.0, 120.0), frame_fov=None, keep_deg=None)
     out = refine_views([start], rel, emb, score, config, tau=0.97)
     final = out.views[0].spec
     assert _angle(_direction(final.yaw_deg, final.pitch_deg), target) < 7.5  # within the finest step
@@ -72,11 +78,11 @@ def test_refinement_keeps_diversity_and_never_loses(views, yaw, pitch, tau):
     start = [CandidateView(f, face) for f, face in views]
     score = _target_scorer(_direction(yaw, pitch))
     rel, emb = score(start)
-    searched = refine_views(start, rel, emb, score, RefineConfig(frame_fov=None), tau=tau)
+    searched = refine_views(start, rel, emb, score, FREE.model_copy(update={'frame_fov': None}), tau=tau)
     # never loses against where the search starts: each view set into the search's fov range
     entered = [CandidateView.looking(v.frame, into_range(v.spec, RefineConfig().fov_range)[0]) for v in start]
     assert np.all(searched.relevance >= score(entered)[0])
-    out = refine_views(start, rel, emb, score, RefineConfig(frame_fov=110.0), tau=tau)
+    out = refine_views(start, rel, emb, score, FREE.model_copy(update={'frame_fov': 110.0}), tau=tau)
     assert [v.spec.yaw_deg for v in out.views] == [v.spec.yaw_deg for v in searched.views]
     # the scorer's embedding ignores the fov, so framing never changes similarity: every view is widened
     assert all(v.spec.fov_deg == max(110.0, s.spec.fov_deg) for v, s in zip(out.views, searched.views))
@@ -100,7 +106,7 @@ def test_search_looks_through_fov_range_only(face, start_fov, low_width, frame_f
     most ranges drawn here), every view the search ends on is in the range, it is no less relevant than its start
     set into the range, and framing then widens it to frame_fov."""
     low, high = low_width[0], min(low_width[0] + low_width[1], 179.0)
-    config = RefineConfig(fov_range=(low, high), frame_fov=frame_fov)
+    config = RefineConfig(fov_range=(low, high), frame_fov=frame_fov, keep_deg=None)
     face_spec = CandidateView(0, face).spec
     start = [CandidateView.looking(0, ViewSpec(face_spec.yaw_deg, face_spec.pitch_deg, start_fov))]
     score = _target_scorer(_direction(yaw, pitch), best_fov=90.0)
@@ -128,7 +134,7 @@ def test_default_steps_reach_every_direction_within_60_degrees(face, i, j, off_y
         target = _direction(start.spec.yaw_deg + dyaw, dpitch)
         score = _target_scorer(target, best_fov=60.0)
         rel, emb = score([start])
-        out = refine_views([start], rel, emb, score, RefineConfig(frame_fov=None), tau=0.97)
+        out = refine_views([start], rel, emb, score, FREE.model_copy(update={'frame_fov': None}), tau=0.97)
         final = out.views[0].spec
         assert _angle(_direction(final.yaw_deg, final.pitch_deg), target) < within
         assert final.fov_deg == 60.0 and out.probed <= 1 + 2 * 8
@@ -148,11 +154,11 @@ def test_adjacent_faces_that_find_one_seam_merge_and_free_a_slot():
     rel, emb = score(start)
     same_place, elsewhere = CandidateView.looking(0, ViewSpec(40.0, 5.0, 90.0)), CandidateView(1, "back")
     reserve = _reserve([same_place, elsewhere, CandidateView(2, "left")], score)
-    out = refine_views(start, rel, emb, score, RefineConfig(frame_fov=None), tau=0.97, reserve=reserve)
+    out = refine_views(start, rel, emb, score, FREE.model_copy(update={'frame_fov': None}), tau=0.97, reserve=reserve)
     assert out.views[0] == CandidateView.looking(0, ViewSpec(45.0, 0.0, 60.0))
     assert out.origins == (CandidateView(0, "front"), elsewhere) and out.views[1].frame == 1
-    unmerged = refine_views(start, rel, emb, score, RefineConfig(frame_fov=None, merge_deg=None), tau=0.97,
-                            reserve=reserve)
+    unmerged = refine_views(start, rel, emb, score, RefineConfig(frame_fov=None, merge_deg=None, keep_deg=None),
+                            tau=0.97, reserve=reserve)
     assert unmerged.origins == tuple(start) and unmerged.views[0] == out.views[0]
 
 
@@ -170,7 +176,7 @@ def test_merging_keeps_k_views_diversity_and_reserve_order(views, yaw, pitch, ta
     score = _target_scorer(_direction(yaw, pitch), frames=15)
     rel, emb = score(start)
     reserve = _reserve([CandidateView(10 + i, face) for i, face in enumerate(reserve_faces)], score)
-    config = RefineConfig(frame_fov=None, merge_deg=merge_deg)
+    config = RefineConfig(frame_fov=None, merge_deg=merge_deg, keep_deg=None)
     out = refine_views(start, rel, emb, score, config, tau=tau, reserve=reserve)
     assert len(out.views) == len(start) and len(set(out.origins)) == len(start)
     axes = [_direction(v.spec.yaw_deg, v.spec.pitch_deg) for v in out.views]
@@ -188,6 +194,118 @@ def test_merging_keeps_k_views_diversity_and_reserve_order(views, yaw, pitch, ta
             assert max(sims[i, j] for j in range(len(start)) if j != i) < tau
     assert np.allclose(out.embeddings, score(list(out.views))[1])
     assert np.allclose(out.relevance, score(list(out.views))[0])
+
+
+def _bumps_scorer(bumps, frames=15):
+    """A scorer with no shape the search was made for: relevance is a sum of Gaussian bumps (yaw, pitch, width,
+    height) on the sphere of each frame (the frame shifts the bumps' yaw) plus a preference of fovs; the
+    embedding is the axis joined with a one-hot of the frame."""
+    def score(views):
+        rel, emb = [], []
+        for v in views:
+            axis = _direction(v.spec.yaw_deg, v.spec.pitch_deg)
+            rel.append(sum(h * np.exp(-(_angle(axis, _direction(y + 37.0 * v.frame, p)) / w) ** 2)
+                           for y, p, w, h in bumps) - abs(v.spec.fov_deg - 70.0) / 200.0)
+            emb.append(np.concatenate([axis, np.eye(frames)[v.frame]]) / np.sqrt(2))
+        return np.array(rel), np.stack(emb)
+    return score
+
+
+_START_VIEWS = st.lists(st.tuples(st.integers(0, 2), st.sampled_from(["front", "right", "back", "left", "top",
+                                                                      "bottom", "y30p20f60", "y-120p-10f100"])),
+                        min_size=1, max_size=5, unique=True)
+_BUMPS = st.lists(st.tuples(st.floats(-180, 180), st.floats(-80, 80), st.floats(5, 60), st.floats(0.1, 1.0)),
+                  min_size=1, max_size=4)
+
+
+@settings(max_examples=80, deadline=None)
+@given(_START_VIEWS, _BUMPS, st.floats(0.0, 45.0), st.sampled_from([(45.0, 15.0), (30.0, 10.0, 5.0), (60.0,)]),
+       st.sampled_from([None, 20.0, 40.0]), st.sampled_from([None, 90.0, 120.0]), st.floats(0.8, 0.999))
+def test_refinement_never_loses_a_chosen_views_region(views, bumps, keep_deg, steps, merge_deg, frame_fov, tau):
+    """Whatever the scorer (random bumps), every view given to refinement, and every reserve candidate that took
+    a freed slot, keeps its region (the cone of keep_deg around its axis, at most its half fov) inside some refined
+    view of its frame."""
+    fov_range = (60.0, 60.0) if frame_fov is None else (45.0, 90.0)
+    config = RefineConfig(steps=steps, fov_range=fov_range, frame_fov=frame_fov, merge_deg=merge_deg,
+                          keep_deg=min(keep_deg, (frame_fov or fov_range[0]) / 2))
+    start = [CandidateView.parse(f"{f:06d}/{face}") for f, face in views]
+    score = _bumps_scorer(bumps)
+    rel, emb = score(start)
+    reserve = _reserve([CandidateView(10 + i, face) for i, face in enumerate(["front", "left", "top"])], score)
+    out = refine_views(start, rel, emb, score, config, tau=tau, reserve=reserve)
+    assert len(out.views) == len(start)
+    for origin in {*start, *out.origins}:
+        axis, radius = kept_region(origin.spec, config)
+        assert any(v.frame == origin.frame and contains_cone(axis, radius, *v.spec.angles) for v in out.views), \
+            (origin.id, [v.id for v in out.views])
+
+
+def test_a_region_is_lost_without_keep_deg_and_kept_with_it():
+    """A scorer whose evidence lies 50 degrees off the chosen face: the free search leaves the face's centre, the
+    default one turns only as far as keeps the face's central 25 degrees in its framed 120-degree view."""
+    score = _target_scorer(_direction(50.0, 0.0), best_fov=60.0)
+    start = [CandidateView(0, "front")]
+    rel, emb = score(start)
+    free = refine_views(start, rel, emb, score, FREE, tau=0.97).views[0]
+    kept = refine_views(start, rel, emb, score, RefineConfig(), tau=0.97).views[0]
+    axis, radius = kept_region(start[0].spec, RefineConfig())
+    assert radius == 25.0 and not contains_cone(axis, radius, *free.spec.angles)
+    assert contains_cone(axis, radius, *kept.spec.angles) and 0.0 < kept.spec.yaw_deg < free.spec.yaw_deg
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-180, 180), st.floats(-89, 89), st.floats(10, 170), st.floats(-180, 180), st.floats(-89, 89),
+       st.floats(0, 60))
+def test_contains_cone_matches_sampled_directions(yaw, pitch, fov, c_yaw, c_pitch, radius):
+    """contains_cone against a reference computed another way: every direction on the cone's rim (dense samples)
+    lies in the view, checked with in_view; a margin of 0.5 degrees either way decides."""
+    axis = _direction(c_yaw, c_pitch)
+    helper = np.cross(axis, [0.0, 1.0, 0.0] if abs(axis[1]) < 0.9 else [1.0, 0.0, 0.0])
+    u = helper / np.linalg.norm(helper)
+    w = np.cross(axis, u)
+    t = np.linspace(0, 2 * np.pi, 720, endpoint=False)[:, None]
+
+    def rim(r):
+        r = np.radians(r)
+        return np.cos(r) * axis + np.sin(r) * (np.cos(t) * u + np.sin(t) * w)
+
+    got = contains_cone(axis, radius, yaw, pitch, fov)
+    if got:
+        assert in_view(rim(max(radius - 0.5, 0.0)), yaw, pitch, fov).all()
+    else:
+        assert not in_view(rim(radius + 0.5), yaw, pitch, fov).all()
+
+
+def test_turned_panoramas_move_every_direction_by_the_turn(sample_episode_dir):
+    """benchmarks/real_seams.py's turned episodes: what the recorded panorama shows at (yaw, pitch) the turned one
+    shows at (yaw + 45, pitch), pixel for pixel, so each face centre (where its object is taken to be) lies on a
+    seam of the turned frame's cube."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    from real_seams import TURN_DEG, targets, turn, turned_yaw
+
+    from omnieqa.images import read_image
+    from omnieqa.projection import FACE_ANGLES
+
+    image = read_image(sorted(sample_episode_dir.glob("*.jpg"))[0])
+    turned = turn(image, TURN_DEG)
+    rng = np.random.default_rng(0)
+    for yaw, pitch in zip(rng.uniform(-180, 180, 12), rng.uniform(-60, 60, 12)):
+        before = equirect_to_perspective(image, yaw, pitch, 30.0, 48, interpolation="nearest")
+        after = equirect_to_perspective(turned, turned_yaw(yaw, TURN_DEG), pitch, 30.0, 48, interpolation="nearest")
+        assert np.mean(before == after) > 0.99  # nearest samples at pixel edges may round either way
+        assert not np.array_equal(before, equirect_to_perspective(turned, yaw - TURN_DEG, pitch, 30.0, 48,
+                                                                  interpolation="nearest"))
+    for face in ("front", "right", "back", "left"):
+        assert min(abs(turned_yaw(FACE_ANGLES[face][0], TURN_DEG) - s) for s in (-135, -45, 45, 135)) == 0.0
+
+    class Q:  # the labelled set's shape: evidence face ids and a split
+        def __init__(self, evidence):
+            self.question, self.evidence, self.split = "q", frozenset(evidence), "fit"
+
+    got = targets([Q(["000002/right"]), Q(["000001/top"]), Q(["000000/front", "000000/left"])], TURN_DEG)
+    assert [(t.frame, t.yaw_deg) for t in got] == [(2, 135.0)]  # one horizontal evidence face only
 
 
 def test_moves():

@@ -10,7 +10,7 @@ import json
 from importlib import resources
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import OmniEQAError
 from .layouts import check_candidates
@@ -66,6 +66,10 @@ class RefineConfig(BaseModel):
                                     "whose axes are at most this many degrees apart are one view (the more probable, "
                                     "in the earlier slot) and the freed slot goes to the next candidate by relevance, "
                                     "searched the same way (None: never merge)")
+    keep_deg: float | None = Field(25.0, ge=0.0, lt=90.0, description="every selected view's central cone of this "
+                                   "radius, degrees (at most its half fov), stays in sight of a refined view: a move "
+                                   "or merge that would lose it is never taken, so refinement never loses what the "
+                                   "selector chose there (None: moves are free)")
 
     @field_validator("steps")
     @classmethod
@@ -80,6 +84,14 @@ class RefineConfig(BaseModel):
         if fov is not None and not 1.0 <= fov <= 179.0:
             raise ValueError(f"frame_fov must be in [1, 179] degrees or null, got {fov}")
         return fov
+
+    @model_validator(mode="after")
+    def _keep_fits(self):
+        narrowest = self.frame_fov if self.frame_fov is not None else self.fov_range[0]
+        if self.keep_deg is not None and 2.0 * self.keep_deg > narrowest:
+            raise ValueError(f"keep_deg {self.keep_deg} must be at most half the narrowest view refinement ends "
+                             f"with ({narrowest} degrees: frame_fov, or fov_range's low end without framing)")
+        return self
 
     @field_validator("fov_range")
     @classmethod

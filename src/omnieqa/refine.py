@@ -45,6 +45,7 @@ import numpy as np
 
 from .config import RefineConfig
 from .layouts import ViewSpec
+from .projection.coverage import contains_cone
 from .projection.geometry import camera_rotation
 from .views import CandidateView
 
@@ -106,16 +107,24 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
                  config: RefineConfig, tau: float, reserve: Reserve | None = None) -> Refinement:
     """Refine `views` (selection order) whose relevance (K,) and L2-normalised embeddings (K, D) are given;
     `score` scores any views of the episode; with a `reserve` (and `config.merge_deg`), views that end looking
-    at the same place are merged and the freed slots refilled from it. See the module docstring."""
+    at the same place are merged and the freed slots refilled from it. See the module docstring.
+
+    With `config.keep_deg`, every view given keeps its region (`kept_region`) in some returned view of its frame,
+    whatever `score` says: moves that would lose a slot's regions are never probed, and two views merge only when
+    the one that stays holds both's regions."""
     views, origins = list(views), list(views)
+    kept = [[v] for v in views]  # the views whose regions each slot must keep in sight
     relevance = np.asarray(relevance, np.float64).copy()
     embeddings = np.asarray(embeddings, np.float64).copy()
     moves = probed = 0
 
+    def keeps(spec: ViewSpec, slot: list[CandidateView]) -> bool:
+        return all(keeps_region(spec, origin, config) for origin in slot)
+
     def round_(moved, gain: float | None, movable: Sequence[int]) -> None:
         """Probe the `movable` views' `moved` views in one batch; each takes its best admissible one."""
         nonlocal moves, probed
-        probes = {i: [CandidateView.looking(views[i].frame, s) for s in moved(views[i].spec)]
+        probes = {i: [CandidateView.looking(views[i].frame, s) for s in moved(views[i].spec) if keeps(s, kept[i])]
                   for i in movable if views[i].face is not None}
         flat = [p for i in probes for p in probes[i]]
         if not flat:
@@ -141,15 +150,21 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
             round_(lambda v: turns(v, step), config.min_gain, movable)
             round_(lambda v: zooms(v, step, config.fov_range), config.min_gain, movable)
 
+    def joinable(i: int, j: int) -> bool:
+        return keeps(views[i].spec, kept[j]) and keeps(views[j].spec, kept[i])
+
     search(range(len(views)))
     if config.merge_deg is not None and reserve is not None and len(views) > 1:
         k, offered, spare = len(views), iter(reserve.order), []
         budget = k - 1  # slots refilled in all, each searched once: probes at most double
         while budget > 0:
-            keep = _merged(views, relevance, config.merge_deg)
-            if len(keep) == len(views):
+            groups = _merged(views, relevance, config.merge_deg, joinable)
+            if len(groups) == len(views):
                 break
-            spare += [(views[i], relevance[i], embeddings[i], origins[i]) for i in range(len(views)) if i not in keep]
+            keep = list(groups)
+            spare += [(views[i], relevance[i], embeddings[i], origins[i], kept[i]) for i in range(len(views))
+                      if i not in groups]
+            kept = [[o for m in groups[i] for o in kept[m]] for i in keep]
             views, origins = [views[i] for i in keep], [origins[i] for i in keep]
             relevance, embeddings = relevance[keep], embeddings[keep]
             added = _refill(views, embeddings, offered, reserve, min(k - len(views), budget), config.merge_deg, tau)
@@ -158,18 +173,40 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
             budget -= len(added)
             views += [reserve.views[c] for c in added]
             origins += [reserve.views[c] for c in added]
+            kept += [[reserve.views[c]] for c in added]
             relevance = np.concatenate([relevance, reserve.relevance[added]])
             embeddings = np.vstack([embeddings, reserve.embeddings[added]])
             search(range(len(views) - len(added), len(views)))
-        for view, rel, emb, origin in spare[:k - len(views)]:  # the reserve ran dry: merged views come back
+        for view, rel, emb, origin, slot in spare[:k - len(views)]:  # the reserve ran dry: merged views come back
             views.append(view)
             origins.append(origin)
+            kept.append(slot)
             relevance = np.append(relevance, rel)
             embeddings = np.vstack([embeddings, emb])
-    if config.frame_fov is not None:
-        round_(lambda v: [ViewSpec(v.yaw_deg, v.pitch_deg, config.frame_fov)]
-               if v.fov_deg < config.frame_fov else [], None, range(len(views)))
+    round_(lambda v: [framed] if (framed := final_view(v, config)) != v else [], None, range(len(views)))
     return Refinement(tuple(views), relevance, embeddings, moves, probed, tuple(origins))
+
+
+def final_view(spec: ViewSpec, config: RefineConfig) -> ViewSpec:
+    """The view a searched view ends as: widened to `config.frame_fov` when narrower."""
+    if config.frame_fov is None or spec.fov_deg >= config.frame_fov:
+        return spec
+    return ViewSpec(spec.yaw_deg, spec.pitch_deg, config.frame_fov)
+
+
+def kept_region(origin: ViewSpec, config: RefineConfig) -> tuple[np.ndarray, float] | None:
+    """(axis (3,), radius in degrees) of the cone around a view's axis that its refined view must keep in sight:
+    `config.keep_deg`, at most the view's own half fov (None: nothing is kept)."""
+    if config.keep_deg is None:
+        return None
+    return _axis(origin), min(config.keep_deg, origin.fov_deg / 2.0)
+
+
+def keeps_region(spec: ViewSpec, origin: CandidateView, config: RefineConfig) -> bool:
+    """Whether `spec`, once framed (`final_view`), still shows the kept region of `origin` (a whole frame has
+    none: it is never moved)."""
+    region = None if origin.face is None else kept_region(origin.spec, config)
+    return region is None or contains_cone(region[0], region[1], *final_view(spec, config).angles)
 
 
 @lru_cache(maxsize=4096)
@@ -183,20 +220,22 @@ def _same_place(a: CandidateView, b: CandidateView, merge_deg: float) -> bool:
         float(_axis(a.spec) @ _axis(b.spec)) >= np.cos(np.radians(merge_deg)) - 1e-12
 
 
-def _merged(views: Sequence[CandidateView], relevance: np.ndarray, merge_deg: float) -> list[int]:
-    """The views that stay, slot by slot, when each view absorbs the later ones that look at the same place: the
-    more relevant of a pair stays, in the earlier slot."""
-    keep, dropped = [], set()
+def _merged(views: Sequence[CandidateView], relevance: np.ndarray, merge_deg: float,
+            joinable: Callable[[int, int], bool]) -> dict[int, list[int]]:
+    """{the view that stays: the views it absorbed, itself included}, slot by slot, when each view absorbs the
+    later ones that look at the same place and are `joinable` with every view of its group: the most relevant of a
+    group stays, in the group's first slot."""
+    groups, dropped = {}, set()
     for i in range(len(views)):
         if i in dropped:
             continue
-        winner = i
+        group = [i]
         for j in range(i + 1, len(views)):
-            if j not in dropped and _same_place(views[i], views[j], merge_deg):
+            if j not in dropped and _same_place(views[i], views[j], merge_deg) and all(joinable(m, j) for m in group):
                 dropped.add(j)
-                winner = j if relevance[j] > relevance[winner] else winner
-        keep.append(winner)
-    return keep
+                group.append(j)
+        groups[max(group, key=lambda m: (relevance[m], -m))] = group
+    return groups
 
 
 def _refill(views: list[CandidateView], embeddings: np.ndarray, offered, reserve: Reserve, n: int,

@@ -58,6 +58,18 @@ def contains_whole(directions: np.ndarray, yaw_deg: float, pitch_deg: float, fov
     return bool(np.all(in_view(directions, yaw_deg, pitch_deg, fov_deg, aspect)))
 
 
+def contains_cone(axis: np.ndarray, radius_deg: float, yaw_deg: float, pitch_deg: float, fov_deg: float,
+                  aspect: float = 1.0) -> bool:
+    """Whether a view sees every direction within radius_deg (degrees, in [0, 90)) of `axis` (3,) (any length):
+    the cone is inside the view's convex cone iff its axis is at least sin(radius) inside each side plane."""
+    if not 0.0 <= radius_deg < 90.0:
+        raise ParameterError(f"radius_deg {radius_deg}: must be in [0, 90) degrees")
+    d = _directions(np.reshape(axis, (1, 3)))[0]
+    planes = view_planes(yaw_deg, pitch_deg, fov_deg, aspect)
+    margin = (planes / np.linalg.norm(planes, axis=1, keepdims=True)) @ (d / np.linalg.norm(d))
+    return bool(np.all(margin >= math.sin(math.radians(radius_deg)) - _EDGE_TOLERANCE))
+
+
 def _clip(polygon: np.ndarray, normal: np.ndarray) -> np.ndarray:
     # Sutherland-Hodgman against the half-space normal @ p >= 0 (a plane through the camera).
     if len(polygon) == 0:
