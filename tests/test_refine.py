@@ -380,6 +380,9 @@ def test_select_json_carries_angles_and_origins(sample_episode_dir, tmp_path):
         assert row["view"] == f"{row['frame']:06d}/{spec.name}" and row["face"] == spec.name
     refined = CliRunner().invoke(app, [*args, "--refine"])
     assert refined.exit_code == 0, refined.output
+    # lite cannot locate objects within a view: said once, on stderr, so that stdout stays one JSON object
+    assert refined.stderr.count("warning: refinement follows lite's probability") == 1
+    assert "warning" not in ring.stderr
     data = json.loads(refined.stdout)
     assert data["method"] == "ours" and data["refinement"]["probed"] > 0
     assert all(r["refined_from"].split("/")[0] == r["view"].split("/")[0] for r in data["selected"])

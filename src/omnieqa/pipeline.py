@@ -27,6 +27,14 @@ from .selection import Selection, dags, mmr, top_k, uniform
 from .views import CandidateView, auto_face_size, candidate_views, materialize, view_layout
 
 
+#: lite scores a view by the ImageNet labels it shows, which says little about where in the view they are
+#: (benchmarks/real_seams.py: on panoramas turned so that objects lie on seams it frames them whole for 0.29-0.47
+#: of the questions where it sees them for 0.57-0.80)
+LITE_REFINE_WARNING = ("refinement follows lite's probability, which does not locate objects within a view: it "
+                       "keeps each chosen view's centre in sight (keep_deg), but may turn the rest of the evidence "
+                       "out of view (benchmarks/real_seams.py)")
+
+
 class SelectionError(OmniEQAError, ValueError):
     """A question or K that cannot be served (empty question, K above the number of candidates)."""
 
@@ -160,6 +168,9 @@ class Pipeline:
                 and self.config.model.startswith("blip2"):
             warnings.warn(f"method {self.config.name!r} uses the fine-tuned BLIP-2 in the paper, but {self.config.model}"
                           " has no adapter (blip2:<checkpoint>+<adapter folder>): running it pretrained", stacklevel=2)
+        if self.config.refine is not None and self.config.model is not None \
+                and self.config.model.strip().partition(":")[0] == "lite":
+            warnings.warn(LITE_REFINE_WARNING, stacklevel=2)
 
     @property
     def model(self):
