@@ -53,8 +53,9 @@ class RefineConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     steps: tuple[float, ...] = Field((45.0, 15.0), min_length=1, description="step sizes in degrees, coarse "
-                                     "to fine (by default the first reaches a face's seams, the second makes a "
-                                     "15-degree lattice within 60 degrees of the start)")
+                                     "to fine (the first reaches a face's seams, the second makes a 15-degree "
+                                     "lattice within 60 degrees of the start; turns that would lose the kept "
+                                     "region, keep_deg, are never probed)")
     fov_range: tuple[float, float] = Field((60.0, 60.0), description="smallest and largest fov the search looks "
                                            "through, degrees; a view is first set into it (by default every view "
                                            "is searched at 60 degrees, where lite's probability finds the "

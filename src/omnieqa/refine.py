@@ -2,32 +2,28 @@
 
 The six fixed faces split objects at their seams and rarely point where a question needs to look (the paper's
 stated limitation). After selection, each chosen view's yaw, pitch and field of view are searched near where it
-looks, coarse to fine, through fields of view in `RefineConfig.fov_range`: each view is first set into that range
-(its fov clamped, whatever that does to its probability, so that the search compares like with like); then at
-every step size s (`RefineConfig.steps`, degrees) the view is turned by -s, 0 or +s in yaw and in pitch (8 turns),
-then its fov narrowed or widened by s (within `fov_range`; a one-fov range probes no zooms). Each round's moved
+looks, coarse to fine (`RefineConfig`): each view is first set into `fov_range` (60 degrees by default, where a
+view's probability says best where the evidence is); then at every step size s of `steps` it is turned by -s, 0
+or +s in yaw and in pitch (8 turns), then its fov narrowed or widened by s within the range. Each round's moved
 views of all K are encoded in one batch (kept in the memory's view store, so a view is encoded once per memory)
 and scored against the question, and each view takes its best move when that raises its match probability by
-more than `min_gain`. Then each view is framed: widened to `frame_fov` (120 degrees by default) where it looks,
-whatever that does to its probability.
+more than `min_gain`. Then each view is framed: widened to `frame_fov` (120 degrees by default) where it looks.
 
-The defaults locate, then frame. The search looks through 60-degree views because a tight view's probability says
-where the evidence is, not whether it is whole: on seam rooms of `benchmarks/adaptive.py` not used for its table
-(seeds 3-8; lite's fp32 320 px model of the time), the most probable 60-degree view near each object, framed at
-120 degrees, held the object whole for 0.96 of the questions, the most probable 90-degree view for 0.67 and
-120-degree view for 0.38. The steps, 45 then 15 degrees, reach a cube face's seams in the first step (where the
-seam rooms' objects are split) and every direction of a 15-degree lattice within 60 degrees of the start in the
-second.
+Refinement never loses what the selector chose: each chosen view's region, the cone of `keep_deg` (25 degrees by
+default, at most its half fov) around its axis, stays inside the view it becomes once framed. A move that would
+turn the region out of the framed view is never probed, whatever the model's probability says, so an object
+whole in the middle of a chosen face stays whole however badly the model locates it. With the defaults (a
+120-degree frame, 25 degrees kept) a framed view may look at most about 35 degrees away from its chosen face's
+axis, so the 45-degree turns are never probed and the search settles within one 15-degree turn of the chosen
+view (enough for a framed view to hold whole an object of 25 degrees on the seam beside the face); the 45-degree
+step serves searches that keep less (`keep_deg` None or smaller).
 
-Views that the search brings to one place are merged (`merge_deg`, 40 degrees: two 120-degree views that far apart
-share two thirds of their width): of two views of one frame whose axes end at most merge_deg apart, the more
-probable stays, in the earlier slot, and the freed slot goes to the next candidate in the selector's relevance
-order (the `Reserve` the pipeline passes) that looks at no place a view already looks at and passes DAGS's test
-(similarity below tau to every view), searched the same way; at most K - 1 slots are refilled, and if the
-reserve runs dry the merged views come back. Two adjacent faces that both find an object on their seam thus
-become one view there, and a view goes to evidence the selector ranked just below its K (on the seam rooms
-above, the whole-object share went from 0.90 to 0.94 with that model and from 0.77 to 0.79 with the int8 448 px
-one, with about 105 views probed per question instead of 87).
+Views that the search brings to one place are merged (`merge_deg`, 40 degrees): of two views of one frame whose
+axes end at most merge_deg apart, the more probable stays, in the earlier slot, when it holds the regions of
+both; the freed slot goes to the next candidate in the selector's relevance order (the `Reserve` the pipeline
+passes) that looks at no place a view already looks at and passes DAGS's test (similarity below tau to every
+view), searched the same way; at most K - 1 slots are refilled, and if the reserve runs dry the merged views come
+back.
 
 A move, entering the range and framing included, is taken only if it keeps DAGS's diversity constraint among the
 refined views: the moved view's cosine similarity to every other chosen view stays below tau, or at least no
