@@ -308,6 +308,16 @@ def test_turned_panoramas_move_every_direction_by_the_turn(sample_episode_dir):
     assert [(t.frame, t.yaw_deg) for t in got] == [(2, 135.0)]  # one horizontal evidence face only
 
 
+def test_a_kept_region_wider_than_the_final_view_is_refused():
+    import pydantic
+
+    with pytest.raises(pydantic.ValidationError, match="keep_deg 61.0 must be at most half the narrowest view"):
+        RefineConfig(keep_deg=61.0)
+    with pytest.raises(pydantic.ValidationError, match=r"\(60.0 degrees: frame_fov, or fov_range's low end"):
+        RefineConfig(frame_fov=None, keep_deg=31.0)
+    assert RefineConfig(frame_fov=None, keep_deg=30.0).keep_deg == 30.0
+
+
 def test_moves():
     got = turns(ViewSpec(170, 80, 110), 15)
     assert len(got) == 8 and ViewSpec(170, 80, 110) not in got
