@@ -199,14 +199,16 @@ def test_merging_keeps_k_views_diversity_and_reserve_order(views, yaw, pitch, ta
 def _bumps_scorer(bumps, frames=15):
     """A scorer with no shape the search was made for: relevance is a sum of Gaussian bumps (yaw, pitch, width,
     height) on the sphere of each frame (the frame shifts the bumps' yaw) plus a preference of fovs; the
-    embedding is the axis joined with a one-hot of the frame."""
+    embedding is the axis joined with a one-hot of the frame and a share of the fov, so that wide views are alike
+    (framing can break DAGS's tau)."""
     def score(views):
         rel, emb = [], []
         for v in views:
             axis = _direction(v.spec.yaw_deg, v.spec.pitch_deg)
             rel.append(sum(h * np.exp(-(_angle(axis, _direction(y + 37.0 * v.frame, p)) / w) ** 2)
                            for y, p, w, h in bumps) - abs(v.spec.fov_deg - 70.0) / 200.0)
-            emb.append(np.concatenate([axis, np.eye(frames)[v.frame]]) / np.sqrt(2))
+            e = np.concatenate([axis, np.eye(frames)[v.frame], [v.spec.fov_deg / 45.0]])
+            emb.append(e / np.linalg.norm(e))
         return np.array(rel), np.stack(emb)
     return score
 

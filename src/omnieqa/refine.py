@@ -27,8 +27,9 @@ back.
 
 A move, entering the range and framing included, is taken only if it keeps DAGS's diversity constraint among the
 refined views: the moved view's cosine similarity to every other chosen view stays below tau, or at least no
-higher than it was (a relaxed DAGS selection may start above tau). Whole perspective frames cannot turn, and are
-kept as they are.
+higher than it was (a relaxed DAGS selection may start above tau). The one exception is framing a view whose
+kept region only its framed view holds: it is framed whatever tau says. Whole perspective frames cannot turn, and
+are kept as they are.
 """
 
 from __future__ import annotations
@@ -114,11 +115,12 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
     embeddings = np.asarray(embeddings, np.float64).copy()
     moves = probed = 0
 
-    def keeps(spec: ViewSpec, slot: list[CandidateView]) -> bool:
-        return all(keeps_region(spec, origin, config) for origin in slot)
+    def keeps(spec: ViewSpec, slot: list[CandidateView], framed: bool = True) -> bool:
+        return all(keeps_region(spec, origin, config, framed) for origin in slot)
 
-    def round_(moved, gain: float | None, movable: Sequence[int]) -> None:
-        """Probe the `movable` views' `moved` views in one batch; each takes its best admissible one."""
+    def round_(moved, gain: float | None, movable: Sequence[int], forced: frozenset[int] = frozenset()) -> None:
+        """Probe the `movable` views' `moved` views in one batch; each takes its best admissible one (a `forced`
+        view its best, whatever DAGS's diversity constraint says)."""
         nonlocal moves, probed
         probes = {i: [CandidateView.looking(views[i].frame, s) for s in moved(views[i].spec) if keeps(s, kept[i])]
                   for i in movable if views[i].face is not None}
@@ -131,7 +133,8 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
         for i, candidates in probes.items():
             rows = range(start, start + len(candidates))
             start += len(candidates)
-            best = _best_move(i, rows, relevance, embeddings, probe_relevance, probe_embeddings, gain, tau)
+            best = _best_move(i, rows, relevance, embeddings, probe_relevance, probe_embeddings, gain,
+                              np.inf if i in forced else tau)
             if best is not None:
                 views[i] = candidates[best - rows.start]
                 relevance[i] = probe_relevance[best]
@@ -179,7 +182,10 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
             kept.append(slot)
             relevance = np.append(relevance, rel)
             embeddings = np.vstack([embeddings, emb])
-    round_(lambda v: [framed] if (framed := final_view(v, config)) != v else [], None, range(len(views)))
+    # a view whose kept regions only its framed view holds is framed whatever its similarity to the others: what
+    # the selector chose outranks the diversity constraint among refined views
+    unframed = frozenset(i for i in range(len(views)) if not keeps(views[i].spec, kept[i], framed=False))
+    round_(lambda v: [framed] if (framed := final_view(v, config)) != v else [], None, range(len(views)), unframed)
     return Refinement(tuple(views), relevance, embeddings, moves, probed, tuple(origins))
 
 
@@ -198,11 +204,12 @@ def kept_region(origin: ViewSpec, config: RefineConfig) -> tuple[np.ndarray, flo
     return _axis(origin), min(config.keep_deg, origin.fov_deg / 2.0)
 
 
-def keeps_region(spec: ViewSpec, origin: CandidateView, config: RefineConfig) -> bool:
-    """Whether `spec`, once framed (`final_view`), still shows the kept region of `origin` (a whole frame has
-    none: it is never moved)."""
+def keeps_region(spec: ViewSpec, origin: CandidateView, config: RefineConfig, framed: bool = True) -> bool:
+    """Whether `spec`, once framed (`final_view`; as it is, with framed False), still shows the kept region of
+    `origin` (a whole frame has none: it is never moved)."""
     region = None if origin.face is None else kept_region(origin.spec, config)
-    return region is None or contains_cone(region[0], region[1], *final_view(spec, config).angles)
+    view = final_view(spec, config) if framed else spec
+    return region is None or contains_cone(region[0], region[1], *view.angles)
 
 
 @lru_cache(maxsize=4096)
