@@ -169,6 +169,8 @@ def main(argv=None) -> int:
     parser.add_argument("--width", type=int, default=1024, help="seam frames' width in px")
     parser.add_argument("--device", default="cpu", help="where the models run (cuda for a real BLIP-2)")
     parser.add_argument("--keep", type=Path, default=None, help="render the seam episodes here and keep them")
+    parser.add_argument("--no-real", dest="real", action="store_false", help="skip part 4 (benchmarks/real_seams.py "
+                        "prints it alone)")
     args = parser.parse_args(argv)
 
     from transformers.utils import logging as hf_logging
@@ -231,6 +233,8 @@ def main(argv=None) -> int:
           "question, warm memory and view store, median (scoring + selection + refinement), on the 170-frame "
           "episode and on the seam episode;\n1st: wall seconds of a user's first question, `omnieqa select` in a "
           "fresh process on the ingested episode with its view store removed")
+    if not args.real:
+        return 0
     print(f"\nreal panoramas cut at their seams (benchmarks/real_seams.py): {real_seams.__doc__.split(chr(10) * 2)[2]}")
     print(real_seams.HEADER)
     sets = real_seams.episodes(root / "real")
