@@ -72,12 +72,14 @@ class RefineConfig(BaseModel):
     then at every step size s of `steps` the view is turned by -s, 0 or +s in yaw and pitch or its fov changed by
     +-s (kept in `fov_range`); the best move by match probability is taken when it gains more than `min_gain`.
     Views that then look at the same place (`merge_deg`) are merged and the freed slots refilled from the next
-    candidates. Then each view is widened to `frame_fov`."""
+    candidates. Then each view is widened to `frame_fov`. No move or merge loses a chosen view's central
+    `keep_deg` cone."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     steps: tuple[float, ...] = Field((45.0, 15.0), min_length=1, description="step sizes in degrees, coarse "
-                                     "to fine (by default the first reaches a face's seams, the second makes a "
-                                     "15-degree lattice within 60 degrees of the start)")
+                                     "to fine (the first reaches a face's seams, the second makes a 15-degree "
+                                     "lattice within 60 degrees of the start; turns that would lose the kept "
+                                     "region, keep_deg, are never probed)")
     fov_range: tuple[float, float] = Field((60.0, 60.0), description="smallest and largest fov the search looks "
                                            "through, degrees; a view is first set into it (by default every view "
                                            "is searched at 60 degrees, where lite's probability finds the "
@@ -90,6 +92,10 @@ class RefineConfig(BaseModel):
                                     "whose axes are at most this many degrees apart are one view (the more probable, "
                                     "in the earlier slot) and the freed slot goes to the next candidate by relevance, "
                                     "searched the same way (None: never merge)")
+    keep_deg: float | None = Field(25.0, ge=0.0, lt=90.0, description="every selected view's central cone of this "
+                                   "radius, degrees (at most its half fov), stays in sight of a refined view: a move "
+                                   "or merge that would lose it is never taken, so refinement never loses what the "
+                                   "selector chose there (None: moves are free)")
 
     @field_validator("steps")
     @classmethod
@@ -104,6 +110,14 @@ class RefineConfig(BaseModel):
         if fov is not None and not 1.0 <= fov <= 179.0:
             raise ValueError(f"frame_fov must be in [1, 179] degrees or null, got {fov}")
         return fov
+
+    @model_validator(mode="after")
+    def _keep_fits(self):
+        narrowest = self.frame_fov if self.frame_fov is not None else self.fov_range[0]
+        if self.keep_deg is not None and 2.0 * self.keep_deg > narrowest:
+            raise ValueError(f"keep_deg {self.keep_deg} must be at most half the narrowest view refinement ends "
+                             f"with ({narrowest} degrees: frame_fov, or fov_range's low end without framing)")
+        return self
 
     @field_validator("fov_range")
     @classmethod

@@ -2,37 +2,34 @@
 
 The six fixed faces split objects at their seams and rarely point where a question needs to look (the paper's
 stated limitation). After selection, each chosen view's yaw, pitch and field of view are searched near where it
-looks, coarse to fine, through fields of view in `RefineConfig.fov_range`: each view is first set into that range
-(its fov clamped, whatever that does to its probability, so that the search compares like with like); then at
-every step size s (`RefineConfig.steps`, degrees) the view is turned by -s, 0 or +s in yaw and in pitch (8 turns),
-then its fov narrowed or widened by s (within `fov_range`; a one-fov range probes no zooms). Each round's moved
+looks, coarse to fine (`RefineConfig`): each view is first set into `fov_range` (60 degrees by default, where a
+view's probability says best where the evidence is); then at every step size s of `steps` it is turned by -s, 0
+or +s in yaw and in pitch (8 turns), then its fov narrowed or widened by s within the range. Each round's moved
 views of all K are encoded in one batch (kept in the memory's view store, so a view is encoded once per memory)
 and scored against the question, and each view takes its best move when that raises its match probability by
-more than `min_gain`. Then each view is framed: widened to `frame_fov` (120 degrees by default) where it looks,
-whatever that does to its probability.
+more than `min_gain`. Then each view is framed: widened to `frame_fov` (120 degrees by default) where it looks.
 
-The defaults locate, then frame. The search looks through 60-degree views because a tight view's probability says
-where the evidence is, not whether it is whole: on seam rooms of `benchmarks/adaptive.py` not used for its table
-(seeds 3-8; lite's fp32 320 px model of the time), the most probable 60-degree view near each object, framed at
-120 degrees, held the object whole for 0.96 of the questions, the most probable 90-degree view for 0.67 and
-120-degree view for 0.38. The steps, 45 then 15 degrees, reach a cube face's seams in the first step (where the
-seam rooms' objects are split) and every direction of a 15-degree lattice within 60 degrees of the start in the
-second.
+Refinement never loses what the selector chose: each chosen view's region, the cone of `keep_deg` (25 degrees by
+default, at most its half fov) around its axis, stays inside the view it becomes once framed. A move that would
+turn the region out of the framed view is never probed, whatever the model's probability says, so an object
+whole in the middle of a chosen face stays whole however badly the model locates it. With the defaults (a
+120-degree frame, 25 degrees kept) a framed view may look at most about 35 degrees away from its chosen face's
+axis, so the 45-degree turns are never probed and the search settles within one 15-degree turn of the chosen
+view (enough for a framed view to hold whole an object of 25 degrees on the seam beside the face); the 45-degree
+step serves searches that keep less (`keep_deg` None or smaller).
 
-Views that the search brings to one place are merged (`merge_deg`, 40 degrees: two 120-degree views that far apart
-share two thirds of their width): of two views of one frame whose axes end at most merge_deg apart, the more
-probable stays, in the earlier slot, and the freed slot goes to the next candidate in the selector's relevance
-order (the `Reserve` the pipeline passes) that looks at no place a view already looks at and passes DAGS's test
-(similarity below tau to every view), searched the same way; at most K - 1 slots are refilled, and if the
-reserve runs dry the merged views come back. Two adjacent faces that both find an object on their seam thus
-become one view there, and a view goes to evidence the selector ranked just below its K (on the seam rooms
-above, the whole-object share went from 0.90 to 0.94 with that model and from 0.77 to 0.79 with the int8 448 px
-one, with about 105 views probed per question instead of 87).
+Views that the search brings to one place are merged (`merge_deg`, 40 degrees): of two views of one frame whose
+axes end at most merge_deg apart, the more probable stays, in the earlier slot, when it holds the regions of
+both; the freed slot goes to the next candidate in the selector's relevance order (the `Reserve` the pipeline
+passes) that looks at no place a view already looks at and passes DAGS's test (similarity below tau to every
+view), searched the same way; at most K - 1 slots are refilled, and if the reserve runs dry the merged views come
+back.
 
 A move, entering the range and framing included, is taken only if it keeps DAGS's diversity constraint among the
 refined views: the moved view's cosine similarity to every other chosen view stays below tau, or at least no
-higher than it was (a relaxed DAGS selection may start above tau). Whole perspective frames cannot turn, and are
-kept as they are.
+higher than it was (a relaxed DAGS selection may start above tau). The one exception is framing a view whose
+kept region only its framed view holds: it is framed whatever tau says. Whole perspective frames cannot turn, and
+are kept as they are.
 """
 
 from __future__ import annotations
@@ -45,6 +42,7 @@ import numpy as np
 
 from .config import RefineConfig
 from .layouts import ViewSpec
+from .projection.coverage import contains_cone
 from .projection.geometry import camera_rotation
 from .views import CandidateView
 
@@ -106,16 +104,25 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
                  config: RefineConfig, tau: float, reserve: Reserve | None = None) -> Refinement:
     """Refine `views` (selection order) whose relevance (K,) and L2-normalised embeddings (K, D) are given;
     `score` scores any views of the episode; with a `reserve` (and `config.merge_deg`), views that end looking
-    at the same place are merged and the freed slots refilled from it. See the module docstring."""
+    at the same place are merged and the freed slots refilled from it. See the module docstring.
+
+    With `config.keep_deg`, every view given keeps its region (`kept_region`) in some returned view of its frame,
+    whatever `score` says: moves that would lose a slot's regions are never probed, and two views merge only when
+    the one that stays holds both's regions."""
     views, origins = list(views), list(views)
+    kept = [[v] for v in views]  # the views whose regions each slot must keep in sight
     relevance = np.asarray(relevance, np.float64).copy()
     embeddings = np.asarray(embeddings, np.float64).copy()
     moves = probed = 0
 
-    def round_(moved, gain: float | None, movable: Sequence[int]) -> None:
-        """Probe the `movable` views' `moved` views in one batch; each takes its best admissible one."""
+    def keeps(spec: ViewSpec, slot: list[CandidateView], framed: bool = True) -> bool:
+        return all(keeps_region(spec, origin, config, framed) for origin in slot)
+
+    def round_(moved, gain: float | None, movable: Sequence[int], forced: frozenset[int] = frozenset()) -> None:
+        """Probe the `movable` views' `moved` views in one batch; each takes its best admissible one (a `forced`
+        view its best, whatever DAGS's diversity constraint says)."""
         nonlocal moves, probed
-        probes = {i: [CandidateView.looking(views[i].frame, s) for s in moved(views[i].spec)]
+        probes = {i: [CandidateView.looking(views[i].frame, s) for s in moved(views[i].spec) if keeps(s, kept[i])]
                   for i in movable if views[i].face is not None}
         flat = [p for i in probes for p in probes[i]]
         if not flat:
@@ -126,7 +133,8 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
         for i, candidates in probes.items():
             rows = range(start, start + len(candidates))
             start += len(candidates)
-            best = _best_move(i, rows, relevance, embeddings, probe_relevance, probe_embeddings, gain, tau)
+            best = _best_move(i, rows, relevance, embeddings, probe_relevance, probe_embeddings, gain,
+                              np.inf if i in forced else tau)
             if best is not None:
                 views[i] = candidates[best - rows.start]
                 relevance[i] = probe_relevance[best]
@@ -141,15 +149,21 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
             round_(lambda v: turns(v, step), config.min_gain, movable)
             round_(lambda v: zooms(v, step, config.fov_range), config.min_gain, movable)
 
+    def joinable(i: int, j: int) -> bool:
+        return keeps(views[i].spec, kept[j]) and keeps(views[j].spec, kept[i])
+
     search(range(len(views)))
     if config.merge_deg is not None and reserve is not None and len(views) > 1:
         k, offered, spare = len(views), iter(reserve.order), []
         budget = k - 1  # slots refilled in all, each searched once: probes at most double
         while budget > 0:
-            keep = _merged(views, relevance, config.merge_deg)
-            if len(keep) == len(views):
+            groups = _merged(views, relevance, config.merge_deg, joinable)
+            if len(groups) == len(views):
                 break
-            spare += [(views[i], relevance[i], embeddings[i], origins[i]) for i in range(len(views)) if i not in keep]
+            keep = list(groups)
+            spare += [(views[i], relevance[i], embeddings[i], origins[i], kept[i]) for i in range(len(views))
+                      if i not in groups]
+            kept = [[o for m in groups[i] for o in kept[m]] for i in keep]
             views, origins = [views[i] for i in keep], [origins[i] for i in keep]
             relevance, embeddings = relevance[keep], embeddings[keep]
             added = _refill(views, embeddings, offered, reserve, min(k - len(views), budget), config.merge_deg, tau)
@@ -158,18 +172,44 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
             budget -= len(added)
             views += [reserve.views[c] for c in added]
             origins += [reserve.views[c] for c in added]
+            kept += [[reserve.views[c]] for c in added]
             relevance = np.concatenate([relevance, reserve.relevance[added]])
             embeddings = np.vstack([embeddings, reserve.embeddings[added]])
             search(range(len(views) - len(added), len(views)))
-        for view, rel, emb, origin in spare[:k - len(views)]:  # the reserve ran dry: merged views come back
+        for view, rel, emb, origin, slot in spare[:k - len(views)]:  # the reserve ran dry: merged views come back
             views.append(view)
             origins.append(origin)
+            kept.append(slot)
             relevance = np.append(relevance, rel)
             embeddings = np.vstack([embeddings, emb])
-    if config.frame_fov is not None:
-        round_(lambda v: [ViewSpec(v.yaw_deg, v.pitch_deg, config.frame_fov)]
-               if v.fov_deg < config.frame_fov else [], None, range(len(views)))
+    # a view whose kept regions only its framed view holds is framed whatever its similarity to the others: what
+    # the selector chose outranks the diversity constraint among refined views
+    unframed = frozenset(i for i in range(len(views)) if not keeps(views[i].spec, kept[i], framed=False))
+    round_(lambda v: [framed] if (framed := final_view(v, config)) != v else [], None, range(len(views)), unframed)
     return Refinement(tuple(views), relevance, embeddings, moves, probed, tuple(origins))
+
+
+def final_view(spec: ViewSpec, config: RefineConfig) -> ViewSpec:
+    """The view a searched view ends as: widened to `config.frame_fov` when narrower."""
+    if config.frame_fov is None or spec.fov_deg >= config.frame_fov:
+        return spec
+    return ViewSpec(spec.yaw_deg, spec.pitch_deg, config.frame_fov)
+
+
+def kept_region(origin: ViewSpec, config: RefineConfig) -> tuple[np.ndarray, float] | None:
+    """(axis (3,), radius in degrees) of the cone around a view's axis that its refined view must keep in sight:
+    `config.keep_deg`, at most the view's own half fov (None: nothing is kept)."""
+    if config.keep_deg is None:
+        return None
+    return _axis(origin), min(config.keep_deg, origin.fov_deg / 2.0)
+
+
+def keeps_region(spec: ViewSpec, origin: CandidateView, config: RefineConfig, framed: bool = True) -> bool:
+    """Whether `spec`, once framed (`final_view`; as it is, with framed False), still shows the kept region of
+    `origin` (a whole frame has none: it is never moved)."""
+    region = None if origin.face is None else kept_region(origin.spec, config)
+    view = final_view(spec, config) if framed else spec
+    return region is None or contains_cone(region[0], region[1], *view.angles)
 
 
 @lru_cache(maxsize=4096)
@@ -183,20 +223,22 @@ def _same_place(a: CandidateView, b: CandidateView, merge_deg: float) -> bool:
         float(_axis(a.spec) @ _axis(b.spec)) >= np.cos(np.radians(merge_deg)) - 1e-12
 
 
-def _merged(views: Sequence[CandidateView], relevance: np.ndarray, merge_deg: float) -> list[int]:
-    """The views that stay, slot by slot, when each view absorbs the later ones that look at the same place: the
-    more relevant of a pair stays, in the earlier slot."""
-    keep, dropped = [], set()
+def _merged(views: Sequence[CandidateView], relevance: np.ndarray, merge_deg: float,
+            joinable: Callable[[int, int], bool]) -> dict[int, list[int]]:
+    """{the view that stays: the views it absorbed, itself included}, slot by slot, when each view absorbs the
+    later ones that look at the same place and are `joinable` with every view of its group: the most relevant of a
+    group stays, in the group's first slot."""
+    groups, dropped = {}, set()
     for i in range(len(views)):
         if i in dropped:
             continue
-        winner = i
+        group = [i]
         for j in range(i + 1, len(views)):
-            if j not in dropped and _same_place(views[i], views[j], merge_deg):
+            if j not in dropped and _same_place(views[i], views[j], merge_deg) and all(joinable(m, j) for m in group):
                 dropped.add(j)
-                winner = j if relevance[j] > relevance[winner] else winner
-        keep.append(winner)
-    return keep
+                group.append(j)
+        groups[max(group, key=lambda m: (relevance[m], -m))] = group
+    return groups
 
 
 def _refill(views: list[CandidateView], embeddings: np.ndarray, offered, reserve: Reserve, n: int,
