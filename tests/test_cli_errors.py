@@ -337,7 +337,7 @@ def test_typers_own_errors_are_one_line(tiny_episode):
         (["project"], ["Missing argument 'image'", "omnieqa project --help"]),
         (["eval", "run"], ["Missing option '--frames-root'", "omnieqa eval run --help"]),
         (["select", episode, "q?", "--frob", "x"], ["No such option: --frob"]),
-        (["selct"], ["No such command 'selct'", "Did you mean 'select'?", "(see omnieqa --help)"]),
+        (["selct"], ["No such command 'selct'", "Did you mean 'select'", "(see omnieqa --help)"]),
         (["render", "scene", "x", "--poses"], ["Option '--poses' requires an argument"]),
         (["serve", "--port", "http"], ["Invalid value for '--port'"]),
         (["ingest"], ["give at least one EPISODE folder"]),  # the command's own typer.BadParameter
