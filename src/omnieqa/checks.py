@@ -6,6 +6,7 @@ value and what is allowed, so the CLI reports it on one line before any model is
 
 from __future__ import annotations
 
+import ipaddress
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterable
@@ -95,3 +96,13 @@ def check_output_file(path: str | Path, what: str) -> Path:
         raise FileError(path, f"is a folder; {what} is a file")
     check_folder(path.parent, f"the folder of {what}")
     return path
+
+
+def is_loopback(host: str) -> bool:
+    """Whether `host` (a name or an address) is this machine's loopback interface only."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False

@@ -18,7 +18,6 @@ actor (a corrupt frame, a missing checkpoint) reach the caller as themselves, wi
 from __future__ import annotations
 
 import copy
-import ipaddress
 import logging
 import os
 import socket
@@ -29,6 +28,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Iterable, Iterator, Sequence
 
+from ..checks import is_loopback
 from ..errors import OmniEQAError, ParameterError
 from ..progress import progress_bar
 from . import EngineError
@@ -52,11 +52,7 @@ def _check_reachable(address: str, timeout: float = 3.0) -> None:
 
 
 def _on_loopback(address: str) -> bool:
-    host = address.removeprefix("ray://").rpartition(":")[0].strip("[]")
-    try:
-        return host == "localhost" or ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
+    return is_loopback(address.removeprefix("ray://").rpartition(":")[0])
 
 
 def loopback_only() -> None:

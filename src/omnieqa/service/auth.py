@@ -9,21 +9,10 @@ Latin-1, so a token with spaces or other characters would never match).
 
 from __future__ import annotations
 
-import ipaddress
-
+from ..checks import is_loopback
 from ..errors import ParameterError
 
 MIN_PUBLIC_TOKEN = 16
-
-
-def is_loopback(host: str) -> bool:
-    """Whether `host` (a name or an address to bind) is this machine's loopback interface only."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def check_token(token: str | None, host: str | None = None) -> str | None:
