@@ -27,14 +27,9 @@ from omnieqa.selection import dags, earlier_similarity
 from omnieqa.layouts import ViewSpec
 from omnieqa.views import CandidateView, candidate_views, view_layout
 
+from test_select_cli import QUESTION, base_args  # noqa: F401 (the select tests' question and arguments, a fixture)
+
 runner = CliRunner()
-QUESTION = "Where is the red sofa?"
-
-
-@pytest.fixture
-def base_args(sample_episode_dir, tiny_blip2, tmp_path):
-    return [str(sample_episode_dir), QUESTION, "--model", f"blip2:{tiny_blip2}", "--cache", str(tmp_path / "cache"),
-            "--face-size", "64", "-q"]
 
 
 def _select_json(args) -> dict:
