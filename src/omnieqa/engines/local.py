@@ -19,6 +19,7 @@ import cv2
 
 from ..models.base import RelevanceModel
 from ..progress import progress_bar
+from . import WorkerJob
 from .work import (Chunk, EncodeReport, FramePlan, device_projection, encode_chunk, plan_chunks, prepare,
                    remove_orphans, write_chunk)
 
@@ -91,10 +92,8 @@ class LocalEngine:
             for future in writes:
                 future.result()
 
-    def run_groups(self, worker_args: tuple, groups: Iterable) -> Iterator:
-        """`EpisodeWorker(*worker_args).run(group)` for each group in turn, with one worker (models loaded once)."""
-        from ..evaluation.runs import EpisodeWorker
-
-        worker = EpisodeWorker(*worker_args)
+    def run_groups(self, job: WorkerJob, groups: Iterable) -> Iterator:
+        """`job.start().run(group)` for each group in turn, with one worker (models loaded once)."""
+        worker = job.start()
         for group in groups:
             yield worker.run(group)

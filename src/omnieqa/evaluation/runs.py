@@ -24,6 +24,7 @@ import numpy as np
 
 from ..answer import Answerer
 from ..config import MethodConfig, load_method
+from ..engines import WorkerJob
 from ..checks import check_at_least, check_choice, check_device, check_folder, check_output_file
 from ..errors import EpisodeError, ParameterError
 from ..jsonl import append_jsonl, read_jsonl
@@ -246,24 +247,42 @@ class GroupResult:
     missing: tuple[str, str] | None = None  # (path, problem) of the EpisodeError that stopped the group
 
 
+@dataclass(frozen=True)
+class SelectionJob:
+    """What an `EpisodeWorker` needs to select for a run's episode groups (plain data: a Ray engine sends it to its
+    actors): the method specs, the settings in the order they run, and the memory settings of
+    `omnieqa.memory.build_memory`."""
+
+    methods: tuple[str, ...]
+    settings: tuple[str, ...]
+    frames_root: str | Path
+    cache_dir: str | Path | None = None
+    device: str | None = None
+    keep: str = "all"
+    interpolation: str | None = None  # None: each method's own
+
+    def worker_job(self) -> WorkerJob:
+        """This job as an engine runs it: each process or actor builds one `EpisodeWorker` of it."""
+        return WorkerJob(EpisodeWorker, self)
+
+
 class EpisodeWorker:
     """Selection for episode groups: the relevance models loaded once, one episode's memories open at a time.
     What an engine runs, in this process or in an actor; it never writes predictions."""
 
-    def __init__(self, methods: Sequence[str], settings: Sequence[str], frames_root: str | Path,
-                 cache_dir: str | Path | None = None, device: str | None = None, keep: str = "all",
-                 interpolation: str | None = None):
-        self.configs = [load_method(m).override(interpolation=interpolation) for m in methods]
-        self.frames_root, self.device = frames_root, device
+    def __init__(self, job: SelectionJob):
+        self.configs = [load_method(m).override(interpolation=job.interpolation) for m in job.methods]
+        self.frames_root, self.device = job.frames_root, job.device
         models: dict[str, object] = {}
-        pool = MemoryPool(size=2 * len(settings))  # one episode's memories in every setting, shared by the methods
+        pool = MemoryPool(size=2 * len(job.settings))  # one episode's memories in every setting, shared by methods
         self.pipelines = []
         for config in self.configs:
             if config.model is not None and config.model not in models:
-                models[config.model] = load_model(config.model, device=device)
-            self.pipelines.append(Pipeline(config, model=models.get(config.model), device=device,
-                                           cache_dir=cache_dir, keep=keep, show_progress=False, memories=pool))
-        self.scores = ScoreStore(Path(cache_dir or default_cache_dir()) / "scores")
+                models[config.model] = load_model(config.model, device=job.device)
+            self.pipelines.append(Pipeline(config, model=models.get(config.model), device=job.device,
+                                           cache_dir=job.cache_dir, keep=job.keep, show_progress=False,
+                                           memories=pool))
+        self.scores = ScoreStore(Path(job.cache_dir or default_cache_dir()) / "scores")
 
     def run(self, group: EpisodeGroup) -> GroupResult:
         out = GroupResult(group.episode_id, [])
@@ -324,8 +343,8 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
                 pending[setting] = keys
         if pending:
             work.append(EpisodeGroup(episode_id, qs, list(ks), pending))
-    worker_args = (list(methods), list(settings), frames_root, cache_dir, device, keep, interpolation)
-    for outcome in progress_bar(engine.run_groups(worker_args, work), len(work), "episodes",
+    job = SelectionJob(tuple(methods), tuple(settings), frames_root, cache_dir, device, keep, interpolation)
+    for outcome in progress_bar(engine.run_groups(job.worker_job(), work), len(work), "episodes",
                                 enabled=show_progress):
         for item in outcome.selected:
             reply = answerer.answer(item.question.question, item.pixels)

@@ -1,0 +1,157 @@
+"""The package's layout: imports flow one way, and no module or function grows past what a reader holds at once.
+
+Every module under src/omnieqa is parsed with `ast` (nothing is imported), so function-level imports count as much
+as module-level ones: an import inside a function is still a dependency, only a later one.
+"""
+
+from __future__ import annotations
+
+import ast
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+SRC = Path(__file__).resolve().parent.parent / "src"
+PACKAGE = SRC / "omnieqa"
+MAX_MODULE_LINES = 400
+MAX_FUNCTION_LINES = 60
+# The data flow's lower layers: what runs work (engines) never reaches up to what asks for it.
+ENGINES_NEVER_IMPORT = ("evaluation", "service", "cli")
+
+
+def module_name(path: Path) -> str:
+    """`omnieqa.engines.local` for src/omnieqa/engines/local.py (a package is its `__init__`'s name)."""
+    parts = list(path.relative_to(SRC).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def modules() -> dict[str, Path]:
+    return {module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
+
+
+def imported(name: str, path: Path, known: set[str]) -> list[tuple[str, int]]:
+    """Every omnieqa module that the module `name` (file `path`) imports anywhere in its body, with the line:
+    relative imports resolved; `from X import Y` names X.Y where that is a module, else X."""
+    tree = ast.parse(path.read_text(), str(path))
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            targets = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")
+                anchor = anchor[:len(anchor) - node.level + 1]
+                base = ".".join(anchor + ([base] if base else []))
+            targets = [f"{base}.{alias.name}" if f"{base}.{alias.name}" in known else base for alias in node.names]
+        else:
+            continue
+        found += [(t, node.lineno) for t in targets if t == "omnieqa" or t.startswith("omnieqa.")]
+    return found
+
+
+def top(module: str) -> str:
+    """The top-level part a module belongs to: `engines` for omnieqa.engines.local, `cli` for omnieqa.cli."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "omnieqa"
+
+
+def import_edges() -> dict[tuple[str, str], list[str]]:
+    """(from part, to part) -> the imports that make that edge, as "module:line -> module"."""
+    found = modules()
+    known = set(found)
+    edges: dict[tuple[str, str], list[str]] = defaultdict(list)
+    for name, path in found.items():
+        for target, line in imported(name, path, known):
+            a, b = top(name), top(target)
+            if a != b and "omnieqa" not in (a, b):  # the package's __init__ re-exports; it is no layer
+                edges[a, b].append(f"{name}:{line} -> {target}")
+    return edges
+
+
+def find_cycle(edges: dict[tuple[str, str], list[str]]) -> list[str] | None:
+    """One cycle of the part graph as its parts in order (the first repeated at the end), or None."""
+    graph: dict[str, list[str]] = defaultdict(list)
+    for a, b in sorted(edges):
+        graph[a].append(b)
+    state: dict[str, int] = {}  # 1: on the current path, 2: finished
+    path: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        path.append(node)
+        for nxt in graph[node]:
+            if state.get(nxt) == 1:
+                return path[path.index(nxt):] + [nxt]
+            if nxt not in state:
+                cycle = visit(nxt)
+                if cycle:
+                    return cycle
+        path.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(graph):
+        if node not in state:
+            cycle = visit(node)
+            if cycle:
+                return cycle
+    return None
+
+
+def describe_chain(cycle: list[str], edges: dict[tuple[str, str], list[str]]) -> str:
+    steps = []
+    for a, b in zip(cycle, cycle[1:]):
+        steps.append(f"  {a} -> {b}: " + "; ".join(edges[a, b][:3]))
+    return " -> ".join(cycle) + "\n" + "\n".join(steps)
+
+
+def test_the_graph_sees_function_level_and_relative_imports(tmp_path):
+    """The parser itself: a relative import inside a function is found and resolved to its module."""
+    source = tmp_path / "omnieqa" / "engines" / "x.py"
+    source.parent.mkdir(parents=True)
+    source.write_text("def f():\n    from ..evaluation.runs import W\n    from . import work\n")
+    known = {"omnieqa.evaluation.runs", "omnieqa.engines.work"}
+    found = imported("omnieqa.engines.x", source, known)
+    assert found == [("omnieqa.evaluation.runs", 2), ("omnieqa.engines.work", 3)]
+
+
+def test_find_cycle_names_the_chain():
+    edges = {("a", "b"): ["omnieqa.a:1 -> omnieqa.b"], ("b", "c"): ["omnieqa.b.x:4 -> omnieqa.c"],
+             ("c", "a"): ["omnieqa.c:9 -> omnieqa.a"]}
+    assert find_cycle(edges) == ["a", "b", "c", "a"]
+    assert "omnieqa.b.x:4 -> omnieqa.c" in describe_chain(find_cycle(edges), edges)
+    assert find_cycle({("a", "b"): ["x"]}) is None
+
+
+def test_no_import_cycle_between_top_level_parts():
+    """The top-level subpackages and modules (engines, evaluation, service, models, pipeline, memory, cli, ...)
+    form no cycle, counting imports made inside functions."""
+    edges = import_edges()
+    cycle = find_cycle(edges)
+    assert cycle is None, "import cycle between parts of omnieqa: " + describe_chain(cycle, edges)
+
+
+@pytest.mark.parametrize("upper", ENGINES_NEVER_IMPORT)
+def test_engines_never_import_what_drives_them(upper):
+    chain = import_edges().get(("engines", upper), [])
+    assert not chain, f"the engines import {upper}: " + "; ".join(chain)
+
+
+def test_no_module_over_the_limit():
+    counts = {path.relative_to(SRC): len(path.read_text().splitlines()) for path in modules().values()}
+    long = [f"{path}: {n} lines" for path, n in counts.items() if n > MAX_MODULE_LINES]
+    assert not long, f"modules over {MAX_MODULE_LINES} lines: " + ", ".join(long)
+
+
+def test_no_function_over_the_limit():
+    long = []
+    for path in modules().values():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    long.append(f"{path.relative_to(SRC)}:{node.lineno} {node.name}: {lines} lines")
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines: " + ", ".join(long)
