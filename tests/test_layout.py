@@ -7,6 +7,7 @@ as module-level ones: an import inside a function is still a dependency, only a 
 from __future__ import annotations
 
 import ast
+import re
 from collections import defaultdict
 from pathlib import Path
 
@@ -155,3 +156,12 @@ def test_no_function_over_the_limit():
                 if lines > MAX_FUNCTION_LINES:
                     long.append(f"{path.relative_to(SRC)}:{node.lineno} {node.name}: {lines} lines")
     assert not long, f"functions over {MAX_FUNCTION_LINES} lines: " + ", ".join(long)
+
+
+def test_the_docs_pages_module_docstrings_name_exist():
+    """A module docstring that sends its reader to a docs/ page (its history, its rules in detail) names one that
+    is there."""
+    named = {(path.relative_to(SRC), page) for path in modules().values()
+             for page in re.findall(r"docs/[\w./-]+\.md", ast.get_docstring(ast.parse(path.read_text())) or "")}
+    missing = [f"{path}: {page}" for path, page in sorted(named) if not (SRC.parent / page).is_file()]
+    assert named and not missing, f"docs pages named but missing: {missing}"

@@ -1,35 +1,12 @@
 """Question-conditioned view refinement: move each selected view towards where the question's evidence is.
 
-The six fixed faces split objects at their seams and rarely point where a question needs to look (the paper's
-stated limitation). After selection, each chosen view's yaw, pitch and field of view are searched near where it
-looks, coarse to fine (`RefineConfig`): each view is first set into `fov_range` (60 degrees by default, where a
-view's probability says best where the evidence is); then at every step size s of `steps` it is turned by -s, 0
-or +s in yaw and in pitch (8 turns), then its fov narrowed or widened by s within the range. Each round's moved
-views of all K are encoded in one batch (kept in the memory's view store, so a view is encoded once per memory)
-and scored against the question, and each view takes its best move when that raises its match probability by
-more than `min_gain`. Then each view is framed: widened to `frame_fov` (120 degrees by default) where it looks.
-
-Refinement never loses what the selector chose: each chosen view's region, the cone of `keep_deg` (25 degrees by
-default, at most its half fov) around its axis, stays inside the view it becomes once framed. A move that would
-turn the region out of the framed view is never probed, whatever the model's probability says, so an object
-whole in the middle of a chosen face stays whole however badly the model locates it. With the defaults (a
-120-degree frame, 25 degrees kept) a framed view may look at most about 35 degrees away from its chosen face's
-axis, so the 45-degree turns are never probed and the search settles within one 15-degree turn of the chosen
-view (enough for a framed view to hold whole an object of 25 degrees on the seam beside the face); the 45-degree
-step serves searches that keep less (`keep_deg` None or smaller).
-
-Views that the search brings to one place are merged (`merge_deg`, 40 degrees): of two views of one frame whose
-axes end at most merge_deg apart, the more probable stays, in the earlier slot, when it holds the regions of
-both; the freed slot goes to the next candidate in the selector's relevance order (the `Reserve` the pipeline
-passes) that looks at no place a view already looks at and passes DAGS's test (similarity below tau to every
-view), searched the same way; at most K - 1 slots are refilled, and if the reserve runs dry the merged views come
-back.
-
-A move, entering the range and framing included, is taken only if it keeps DAGS's diversity constraint among the
-refined views: the moved view's cosine similarity to every other chosen view stays below tau, or at least no
-higher than it was (a relaxed DAGS selection may start above tau). The one exception is framing a view whose
-kept region only its framed view holds: it is framed whatever tau says. Whole perspective frames cannot turn, and
-are kept as they are.
+Why: the six fixed faces split objects at their seams and rarely point where a question needs to look (the
+paper's stated limitation). What: after selection, each chosen view's yaw, pitch and field of view are searched
+near where it looks, coarse to fine (`RefineConfig`), by the match probability of the question; views that end
+looking at one place are merged and their freed slots refilled from the selector's reserve; each view is then
+framed wider. Two guarantees bound the search: each chosen view's central region stays in the view it becomes,
+and every move keeps DAGS's diversity constraint among the refined views. docs/refine.md gives the rules step
+by step and how they were chosen.
 """
 
 from __future__ import annotations
@@ -109,84 +86,122 @@ def refine_views(views: Sequence[CandidateView], relevance: np.ndarray, embeddin
     With `config.keep_deg`, every view given keeps its region (`kept_region`) in some returned view of its frame,
     whatever `score` says: moves that would lose a slot's regions are never probed, and two views merge only when
     the one that stays holds both's regions."""
-    views, origins = list(views), list(views)
-    kept = [[v] for v in views]  # the views whose regions each slot must keep in sight
-    relevance = np.asarray(relevance, np.float64).copy()
-    embeddings = np.asarray(embeddings, np.float64).copy()
-    moves = probed = 0
+    slots = _Slots(list(views), list(views), [[v] for v in views], np.asarray(relevance, np.float64).copy(),
+                   np.asarray(embeddings, np.float64).copy(), score, config, tau)
+    slots.search(range(len(views)))
+    if config.merge_deg is not None and reserve is not None and len(views) > 1:
+        slots.merge(reserve)
+    slots.frame()
+    return Refinement(tuple(slots.views), slots.relevance, slots.embeddings, slots.moves, slots.probed,
+                      tuple(slots.origins))
 
-    def keeps(spec: ViewSpec, slot: list[CandidateView], framed: bool = True) -> bool:
-        return all(keeps_region(spec, origin, config, framed) for origin in slot)
 
-    def round_(moved, gain: float | None, movable: Sequence[int], forced: frozenset[int] = frozenset()) -> None:
+@dataclass
+class _Slots:
+    """The K slots being refined: each slot's view, the view it came from (`origins`), the views whose regions it
+    must keep in sight (`kept`), its relevance (K,) and embedding (K, D); and the moves taken and views probed."""
+
+    views: list[CandidateView]
+    origins: list[CandidateView]
+    kept: list[list[CandidateView]]
+    relevance: np.ndarray
+    embeddings: np.ndarray
+    score: Scorer
+    config: RefineConfig
+    tau: float
+    moves: int = 0
+    probed: int = 0
+
+    def keeps(self, spec: ViewSpec, slot: list[CandidateView], framed: bool = True) -> bool:
+        return all(keeps_region(spec, origin, self.config, framed) for origin in slot)
+
+    def joinable(self, i: int, j: int) -> bool:
+        """Whether slots i and j may merge: each one's view keeps the other's regions."""
+        return self.keeps(self.views[i].spec, self.kept[j]) and self.keeps(self.views[j].spec, self.kept[i])
+
+    def probe(self, moved: Callable[[ViewSpec], list[ViewSpec]], gain: float | None, movable: Sequence[int],
+              forced: frozenset[int] = frozenset()) -> None:
         """Probe the `movable` views' `moved` views in one batch; each takes its best admissible one (a `forced`
         view its best, whatever DAGS's diversity constraint says)."""
-        nonlocal moves, probed
-        probes = {i: [CandidateView.looking(views[i].frame, s) for s in moved(views[i].spec) if keeps(s, kept[i])]
-                  for i in movable if views[i].face is not None}
+        probes = {i: [CandidateView.looking(self.views[i].frame, s) for s in moved(self.views[i].spec)
+                      if self.keeps(s, self.kept[i])]
+                  for i in movable if self.views[i].face is not None}
         flat = [p for i in probes for p in probes[i]]
         if not flat:
             return
-        probe_relevance, probe_embeddings = score(flat)
+        probe_relevance, probe_embeddings = self.score(flat)
         probe_embeddings = np.asarray(probe_embeddings, np.float64)
         start = 0
         for i, candidates in probes.items():
             rows = range(start, start + len(candidates))
             start += len(candidates)
-            best = _best_move(i, rows, relevance, embeddings, probe_relevance, probe_embeddings, gain,
-                              np.inf if i in forced else tau)
+            best = _best_move(i, rows, self.relevance, self.embeddings, probe_relevance, probe_embeddings, gain,
+                              np.inf if i in forced else self.tau)
             if best is not None:
-                views[i] = candidates[best - rows.start]
-                relevance[i] = probe_relevance[best]
-                embeddings[i] = probe_embeddings[best]
-                moves += 1
-        probed += len(flat)
+                self.views[i] = candidates[best - rows.start]
+                self.relevance[i] = probe_relevance[best]
+                self.embeddings[i] = probe_embeddings[best]
+                self.moves += 1
+        self.probed += len(flat)
 
-    def search(movable: Sequence[int]) -> None:
+    def search(self, movable: Sequence[int]) -> None:
+        """The coarse-to-fine search of the `movable` slots: into the range, then turns and zooms per step."""
+        config = self.config
         # the search compares views of fov_range only: its start is set into the range whatever its probability
-        round_(lambda v: into_range(v, config.fov_range), None, movable)
+        self.probe(lambda v: into_range(v, config.fov_range), None, movable)
         for step in config.steps:
-            round_(lambda v: turns(v, step), config.min_gain, movable)
-            round_(lambda v: zooms(v, step, config.fov_range), config.min_gain, movable)
+            self.probe(lambda v: turns(v, step), config.min_gain, movable)
+            self.probe(lambda v: zooms(v, step, config.fov_range), config.min_gain, movable)
 
-    def joinable(i: int, j: int) -> bool:
-        return keeps(views[i].spec, kept[j]) and keeps(views[j].spec, kept[i])
-
-    search(range(len(views)))
-    if config.merge_deg is not None and reserve is not None and len(views) > 1:
-        k, offered, spare = len(views), iter(reserve.order), []
-        budget = k - 1  # slots refilled in all, each searched once: probes at most double
+    def merge(self, reserve: Reserve) -> None:
+        """Merge the slots that look at one place and refill the freed ones from `reserve`, each refill searched;
+        at most K - 1 refills in all (probes at most double); when the reserve runs dry the merged views return."""
+        k, offered, spare = len(self.views), iter(reserve.order), []
+        budget = k - 1
         while budget > 0:
-            groups = _merged(views, relevance, config.merge_deg, joinable)
-            if len(groups) == len(views):
+            groups = _merged(self.views, self.relevance, self.config.merge_deg, self.joinable)
+            if len(groups) == len(self.views):
                 break
-            keep = list(groups)
-            spare += [(views[i], relevance[i], embeddings[i], origins[i], kept[i]) for i in range(len(views))
-                      if i not in groups]
-            kept = [[o for m in groups[i] for o in kept[m]] for i in keep]
-            views, origins = [views[i] for i in keep], [origins[i] for i in keep]
-            relevance, embeddings = relevance[keep], embeddings[keep]
-            added = _refill(views, embeddings, offered, reserve, min(k - len(views), budget), config.merge_deg, tau)
+            spare += self._keep_groups(groups)
+            added = _refill(self.views, self.embeddings, offered, reserve, min(k - len(self.views), budget),
+                            self.config.merge_deg, self.tau)
             if not added:
                 break
             budget -= len(added)
-            views += [reserve.views[c] for c in added]
-            origins += [reserve.views[c] for c in added]
-            kept += [[reserve.views[c]] for c in added]
-            relevance = np.concatenate([relevance, reserve.relevance[added]])
-            embeddings = np.vstack([embeddings, reserve.embeddings[added]])
-            search(range(len(views) - len(added), len(views)))
-        for view, rel, emb, origin, slot in spare[:k - len(views)]:  # the reserve ran dry: merged views come back
-            views.append(view)
-            origins.append(origin)
-            kept.append(slot)
-            relevance = np.append(relevance, rel)
-            embeddings = np.vstack([embeddings, emb])
-    # a view whose kept regions only its framed view holds is framed whatever its similarity to the others: what
-    # the selector chose outranks the diversity constraint among refined views
-    unframed = frozenset(i for i in range(len(views)) if not keeps(views[i].spec, kept[i], framed=False))
-    round_(lambda v: [framed] if (framed := final_view(v, config)) != v else [], None, range(len(views)), unframed)
-    return Refinement(tuple(views), relevance, embeddings, moves, probed, tuple(origins))
+            for c in added:
+                self._append(reserve.views[c], reserve.views[c], [reserve.views[c]], reserve.relevance[c],
+                             reserve.embeddings[c])
+            self.search(range(len(self.views) - len(added), len(self.views)))
+        for view, relevance, embedding, origin, kept in spare[:k - len(self.views)]:
+            self._append(view, origin, kept, relevance, embedding)
+
+    def _keep_groups(self, groups: dict[int, list[int]]) -> list[tuple]:
+        """Keep one slot per merged group (`_merged`), holding its group's regions; returns the dropped slots as
+        (view, relevance, embedding, origin, kept)."""
+        keep = list(groups)
+        dropped = [(self.views[i], self.relevance[i], self.embeddings[i], self.origins[i], self.kept[i])
+                   for i in range(len(self.views)) if i not in groups]
+        self.kept = [[o for m in groups[i] for o in self.kept[m]] for i in keep]
+        self.views, self.origins = [self.views[i] for i in keep], [self.origins[i] for i in keep]
+        self.relevance, self.embeddings = self.relevance[keep], self.embeddings[keep]
+        return dropped
+
+    def _append(self, view: CandidateView, origin: CandidateView, kept: list[CandidateView], relevance: float,
+                embedding: np.ndarray) -> None:
+        self.views.append(view)
+        self.origins.append(origin)
+        self.kept.append(kept)
+        self.relevance = np.append(self.relevance, relevance)
+        self.embeddings = np.vstack([self.embeddings, embedding])
+
+    def frame(self) -> None:
+        """Widen every view to its framed view (`final_view`)."""
+        # a view whose kept regions only its framed view holds is framed whatever its similarity to the others:
+        # what the selector chose outranks the diversity constraint among refined views
+        unframed = frozenset(i for i in range(len(self.views))
+                             if not self.keeps(self.views[i].spec, self.kept[i], framed=False))
+        self.probe(lambda v: [framed] if (framed := final_view(v, self.config)) != v else [], None,
+                   range(len(self.views)), unframed)
 
 
 def final_view(spec: ViewSpec, config: RefineConfig) -> ViewSpec:
