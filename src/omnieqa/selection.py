@@ -178,47 +178,64 @@ def dags(scores, embeddings, k: int, gamma: float = 0.1, tau: float = 0.97, fram
         return Selection(uniform(scores.size, k, frames, horizontal).indices,
                          "uniform-index" if layout is None else "uniform-temporal")
     rank = _tie_rank(scores.size, k, layout)
-    chosen: list[int] = []
+    kept = _DiverseSet(emb)
     rejected: list[int] = []
-    turned_away: list[tuple[int, int]] = []  # (candidate, the chosen one it resembled): what tau did, for reports
-    # max_sim[i]: the largest cosine similarity of candidate i to any member of S, kept up to date as S grows,
-    # so each diversity test is one lookup instead of a product with all of S.
-    max_sim = np.full(scores.size, -np.inf)
-
-    def add(i: int) -> None:
-        chosen.append(i)
-        np.maximum(max_sim, emb @ emb[i], out=max_sim)
-
-    def turn_away(i: int) -> None:
-        turned_away.append((i, chosen[int(np.argmax(emb[chosen] @ emb[i]))]))
-
     for i in _by_score(scores, rank, high):
-        if not chosen or max_sim[i] < tau:
-            add(i)
+        if not kept.chosen or kept.max_sim[i] < tau:
+            kept.add(i)
         else:
             rejected.append(i)
-            turn_away(i)
-        if len(chosen) >= k:
-            return Selection(tuple(chosen), None, tuple(turned_away))
+            kept.turn_away(i)
+        if len(kept.chosen) >= k:
+            return kept.selection(None)
+    return kept.selection(_dags_fallbacks(kept, rejected, scores, rank, gamma, tau, k))
+
+
+class _DiverseSet:
+    """S of DAGS as it grows, over L2-normalised embeddings (N, D): the chosen candidates; `max_sim` (N,), each
+    candidate's largest cosine similarity to any member of S, kept up to date as S grows so that each diversity
+    test is one lookup instead of a product with all of S; and what tau did, for reports: (candidate, the chosen
+    one it resembled) for each candidate turned away."""
+
+    def __init__(self, emb: np.ndarray):
+        self.emb = emb
+        self.chosen: list[int] = []
+        self.turned_away: list[tuple[int, int]] = []
+        self.max_sim = np.full(emb.shape[0], -np.inf)
+
+    def add(self, i: int) -> None:
+        self.chosen.append(i)
+        np.maximum(self.max_sim, self.emb @ self.emb[i], out=self.max_sim)
+
+    def turn_away(self, i: int) -> None:
+        self.turned_away.append((i, self.chosen[int(np.argmax(self.emb[self.chosen] @ self.emb[i]))]))
+
+    def selection(self, fallback: str | None) -> Selection:
+        return Selection(tuple(self.chosen), fallback, tuple(self.turned_away))
+
+
+def _dags_fallbacks(kept: _DiverseSet, rejected: list[int], scores: np.ndarray, rank: np.ndarray, gamma: float,
+                    tau: float, k: int) -> str | None:
+    """Fill S up to k after the walk over C_high left it short (see `dags`); returns the last fallback used."""
     fallback = None
     if rejected:
-        for i in rejected[:k - len(chosen)]:
-            add(i)
+        for i in rejected[:k - len(kept.chosen)]:
+            kept.add(i)
         fallback = "relaxed"
-    if len(chosen) < k:
+    if len(kept.chosen) < k:
         for i in _by_score(scores, rank, np.flatnonzero(scores < gamma)):
-            if len(chosen) >= k:
+            if len(kept.chosen) >= k:
                 break
-            if max_sim[i] < tau:
-                add(i)
+            if kept.max_sim[i] < tau:
+                kept.add(i)
                 fallback = "low"
             else:
-                turn_away(i)
-    if len(chosen) < k:
-        taken = set(chosen)
-        chosen += [i for i in _by_score(scores, rank) if i not in taken][:k - len(chosen)]
+                kept.turn_away(i)
+    if len(kept.chosen) < k:
+        taken = set(kept.chosen)
+        kept.chosen += [i for i in _by_score(scores, rank) if i not in taken][:k - len(kept.chosen)]
         fallback = "fill"
-    return Selection(tuple(chosen), fallback, tuple(turned_away))
+    return fallback
 
 
 def mmr(scores, embeddings, k: int, lam: float = 0.5, frames=None, horizontal=None, redundancy=None) -> Selection:
