@@ -195,57 +195,77 @@ def write_selection_report(out: str | Path, episode: Episode, result, pixels: Se
     explanation = payload.get("explanation")  # about the selector's choice: refined views name their origin
     gamma = None if explanation is None else explanation["gamma"]
     by_index = {f.index: f for f in episode.frames}
-    cards = []
-    for rank, (view, image, row) in enumerate(zip(result.selected, pixels, payload["selected"]), 1):
-        stem = f"{rank:02d}_{view.id.replace('/', '_')}"
-        write_image(out / f"view_{stem}.png", image)
-        frame = by_index[view.frame]
-        write_image(out / f"where_{stem}.png", footprint_thumbnail(read_frame(frame, THUMB_W // 4), view.face))
-        numbers = [f'<span class="{key}">{key} {row[key]:.4f}</span>' for key in ("score", "probability")
-                   if row[key] is not None]
-        lines = [" &middot; ".join(numbers)] if numbers else []
-        if "refined_from" in row:
-            lines.append(f"refined from {html.escape(row['refined_from'])} (what follows is about that view)")
-        origin = row.get("refined_from", row["view"])  # the selector chose the candidate a view was refined from
-        chosen = explanation and next((c for c in explanation["chosen"] if c["view"] == origin), None)
-        if explanation and chosen is None:
-            lines.append("took a slot that refinement freed by merging two views (the next candidate by relevance)")
-        lines += _why(chosen, gamma)
-        cards.append(f"""<div class="card" data-view="{view.id}"><div class="rank">{rank}</div>
-<img class="view" src="view_{stem}.png" alt="{view.id}">
-<div class="meta"><b>{view.id}</b> &middot; {html.escape(frame.path.name)}<br>{'<br>'.join(lines)}</div>
-<img class="where" src="where_{stem}.png" alt="where {view.id} looks in its frame"></div>""")
-    plots = legend = ""
-    if result.relevance is not None:
-        label = "match probability" if result.relevance_on == "probability" else "relevance score"
-        score_distribution_plot(out / "scores.png", result.relevance, result.selection.indices, label, gamma)
-        timeline_plot(out / "timeline.png", result.views, result.relevance, result.selection.indices, label, gamma)
-        plots = """<h2>Relevance of every candidate</h2><img class="plot" src="scores.png" alt="score distribution">
-<img class="plot" src="timeline.png" alt="scores over the episode">"""
-        model = result.config["model"]
-        raw = RAW_SCORES.get(model["description"].get("kind")) if model else None
-        used = "match probability" if result.relevance_on == "probability" else "raw score"
-        legend = (f'<p class="legend"><b>score</b>: the model\'s raw score, {html.escape(raw or "on its own scale")}.'
-                  + (f" <b>probability</b>: {html.escape(PROBABILITY)}." if result.probability is not None else "")
-                  + f" The selector uses the {used}.</p>")
+    cards = [_card(out, rank, view, by_index[view.frame], image, row, explanation, gamma)
+             for rank, (view, image, row) in enumerate(zip(result.selected, pixels, payload["selected"]), 1)]
+    plots, legend = _plots(out, result, gamma) if result.relevance is not None else ("", "")
     rows = {**_header_rows(episode, result, result.config, explanation),
             **{key: value for key, value in (extra or {}).items() if isinstance(value, (str, int, float))}}
+    path = out / "report.html"
+    path.write_text(_page(result, rows, legend, cards, plots))
+    return path
+
+
+def _card(out: Path, rank: int, view: CandidateView, frame, image: np.ndarray, row: dict,
+          explanation: dict | None, gamma: float | None) -> str:
+    """One selected view's card (HTML): writes its view and footprint PNGs into `out`; `row` is its row of
+    `selected` in the `--json` object, `image` its pixels (H, W, 3 uint8)."""
+    stem = f"{rank:02d}_{view.id.replace('/', '_')}"
+    write_image(out / f"view_{stem}.png", image)
+    write_image(out / f"where_{stem}.png", footprint_thumbnail(read_frame(frame, THUMB_W // 4), view.face))
+    numbers = [f'<span class="{key}">{key} {row[key]:.4f}</span>' for key in ("score", "probability")
+               if row[key] is not None]
+    lines = [" &middot; ".join(numbers)] if numbers else []
+    if "refined_from" in row:
+        lines.append(f"refined from {html.escape(row['refined_from'])} (what follows is about that view)")
+    origin = row.get("refined_from", row["view"])  # the selector chose the candidate a view was refined from
+    chosen = explanation and next((c for c in explanation["chosen"] if c["view"] == origin), None)
+    if explanation and chosen is None:
+        lines.append("took a slot that refinement freed by merging two views (the next candidate by relevance)")
+    lines += _why(chosen, gamma)
+    return f"""<div class="card" data-view="{view.id}"><div class="rank">{rank}</div>
+<img class="view" src="view_{stem}.png" alt="{view.id}">
+<div class="meta"><b>{view.id}</b> &middot; {html.escape(frame.path.name)}<br>{'<br>'.join(lines)}</div>
+<img class="where" src="where_{stem}.png" alt="where {view.id} looks in its frame"></div>"""
+
+
+def _plots(out: Path, result, gamma: float | None) -> tuple[str, str]:
+    """Writes scores.png and timeline.png into `out`; returns (their HTML, the legend saying what the scores
+    mean)."""
+    label = "match probability" if result.relevance_on == "probability" else "relevance score"
+    score_distribution_plot(out / "scores.png", result.relevance, result.selection.indices, label, gamma)
+    timeline_plot(out / "timeline.png", result.views, result.relevance, result.selection.indices, label, gamma)
+    plots = """<h2>Relevance of every candidate</h2><img class="plot" src="scores.png" alt="score distribution">
+<img class="plot" src="timeline.png" alt="scores over the episode">"""
+    model = result.config["model"]
+    raw = RAW_SCORES.get(model["description"].get("kind")) if model else None
+    used = "match probability" if result.relevance_on == "probability" else "raw score"
+    legend = (f'<p class="legend"><b>score</b>: the model\'s raw score, {html.escape(raw or "on its own scale")}.'
+              + (f" <b>probability</b>: {html.escape(PROBABILITY)}." if result.probability is not None else "")
+              + f" The selector uses the {used}.</p>")
+    return plots, legend
+
+
+_STYLE = """body { font-family: system-ui, sans-serif; margin: 24px; background: #fafafa; color: #222; }
+h1 { font-size: 1.4em; } table { border-collapse: collapse; margin-bottom: 16px; }
+th { text-align: left; padding: 2px 12px 2px 0; color: #555; font-weight: 600; }
+.cards { display: grid; grid-template-columns: repeat(auto-fill, minmax(min(100%, 320px), 1fr)); gap: 16px; }
+.card { background: white; border: 1px solid #ddd; border-radius: 6px; padding: 8px; position: relative; }
+.rank { position: absolute; top: 12px; left: 12px; background: #e67e22; color: white; border-radius: 50%;
+        width: 28px; height: 28px; text-align: center; line-height: 28px; font-weight: bold; }
+.view, .where { width: 100%; height: auto; display: block; } .where { margin-top: 6px; }
+.meta { font-size: 0.9em; margin-top: 4px; } .plot { max-width: 100%; display: block; margin: 8px 0; }
+.seconds, .legend { color: #777; font-size: 0.85em; }"""
+
+
+def _page(result, rows: dict, legend: str, cards: Sequence[str], plots: str) -> str:
+    """report.html: the summary table (`rows`), the cards in selection order, the plots and the timings."""
     table = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>" for k, v in rows.items())
     seconds = " &middot; ".join(f"{k} {v:.3f} s" for k, v in result.seconds.items())
-    page = f"""<!DOCTYPE html>
+    return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
 <title>omnieqa: {html.escape(result.question)}</title>
 <style>
-body {{ font-family: system-ui, sans-serif; margin: 24px; background: #fafafa; color: #222; }}
-h1 {{ font-size: 1.4em; }} table {{ border-collapse: collapse; margin-bottom: 16px; }}
-th {{ text-align: left; padding: 2px 12px 2px 0; color: #555; font-weight: 600; }}
-.cards {{ display: grid; grid-template-columns: repeat(auto-fill, minmax(min(100%, 320px), 1fr)); gap: 16px; }}
-.card {{ background: white; border: 1px solid #ddd; border-radius: 6px; padding: 8px; position: relative; }}
-.rank {{ position: absolute; top: 12px; left: 12px; background: #e67e22; color: white; border-radius: 50%;
-        width: 28px; height: 28px; text-align: center; line-height: 28px; font-weight: bold; }}
-.view, .where {{ width: 100%; height: auto; display: block; }} .where {{ margin-top: 6px; }}
-.meta {{ font-size: 0.9em; margin-top: 4px; }} .plot {{ max-width: 100%; display: block; margin: 8px 0; }}
-.seconds, .legend {{ color: #777; font-size: 0.85em; }}
+{_STYLE}
 </style></head><body>
 <h1>{html.escape(result.question)}</h1>
 <table>{table}</table>
@@ -256,6 +276,3 @@ th {{ text-align: left; padding: 2px 12px 2px 0; color: #555; font-weight: 600; 
 <p class="seconds">{seconds}</p>
 </body></html>
 """
-    path = out / "report.html"
-    path.write_text(page)
-    return path
