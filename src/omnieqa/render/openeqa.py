@@ -88,6 +88,10 @@ def episode_scene_id(folder: Path) -> str | None:
     return None
 
 
+#: frames by scene: scene file -> [(episode, [(frame number, 4x4 camera-to-world pose)])]
+SceneJobs = dict[Path, list[tuple[str, list]]]
+
+
 def render_openeqa(states_root: str | Path, scenes_root: str | Path, out_root: str | Path, spec: FrameSpec,
                    episodes: Sequence[str] | None = None, shard: tuple[int, int] = (0, 1), up: str = "z",
                    gpu: bool = False, show_progress: bool = True,
@@ -110,27 +114,9 @@ def render_openeqa(states_root: str | Path, scenes_root: str | Path, out_root: s
     if unknown:
         raise RenderError(states_root, f"episode {unknown[0]} is neither in OpenEQA's HM3D question set nor a "
                                        "folder here (episodes look like hm3d-v0/000-hm3d-BFRyYbPCCPE)")
-    index = index_scenes(scenes_root)
     summary = OpenEQASummary()
-    jobs: dict[Path, list[tuple[str, list]]] = {}
-    for episode in shard_episodes(wanted, shard):
-        scene_id = episode_scene_id(states_root / episode)
-        if scene_id is None:
-            summary.missing_states.append(episode)
-            continue
-        scene = find_scene(index, scene_id)
-        if scene is None:
-            summary.missing_scenes.setdefault(scene_name(scene_id), []).append(episode)
-            continue
-        jobs.setdefault(scene, []).append((episode, read_pose_folder(states_root / episode)))
-    for name, eps in summary.missing_scenes.items():
-        n_questions = sum(len(questions.get(e, [])) for e in eps)
-        report(f"scene {name} not found under {scenes_root}: skipping {len(eps)} episodes ({', '.join(eps)}), "
-               f"{n_questions} questions")
-    if summary.missing_states:
-        n_questions = sum(len(questions.get(e, [])) for e in summary.missing_states)
-        report(f"no state or pose files under {states_root} for {len(summary.missing_states)} episodes "
-               f"({', '.join(summary.missing_states)}), {n_questions} questions")
+    jobs = _scene_jobs(shard_episodes(wanted, shard), states_root, index_scenes(scenes_root), summary)
+    _report_missing(summary, questions, states_root, scenes_root, report)
     if not jobs:
         raise RenderError(scenes_root, "none of the selected episodes has both its state files and its scene here")
     settings = {scene: render_settings(spec, up, scene_files(scene)) for scene in jobs}
@@ -141,12 +127,52 @@ def render_openeqa(states_root: str | Path, scenes_root: str | Path, out_root: s
             todo += [(scene, episode, number, pose) for number, pose in pending(out_root / episode, poses, overwrite)]
     summary.episodes = sum(len(eps) for eps in jobs.values())
     summary.skipped = sum(len(poses) for eps in jobs.values() for _, poses in eps) - len(todo)
+    summary.written = _render_frames(todo, jobs, settings, out_root, spec, up, gpu, overwrite, show_progress, report)
+    return summary
+
+
+def _scene_jobs(episodes: Sequence[str], states_root: Path, index: dict[str, Path],
+                summary: OpenEQASummary) -> SceneJobs:
+    """The episodes' poses grouped by scene file; episodes without states or scene are noted in `summary`."""
+    jobs: SceneJobs = {}
+    for episode in episodes:
+        scene_id = episode_scene_id(states_root / episode)
+        if scene_id is None:
+            summary.missing_states.append(episode)
+            continue
+        scene = find_scene(index, scene_id)
+        if scene is None:
+            summary.missing_scenes.setdefault(scene_name(scene_id), []).append(episode)
+            continue
+        jobs.setdefault(scene, []).append((episode, read_pose_folder(states_root / episode)))
+    return jobs
+
+
+def _report_missing(summary: OpenEQASummary, questions: dict, states_root: Path, scenes_root: str | Path,
+                    report: Callable[[str], None]) -> None:
+    """One line per missing scene and one for the episodes without state files, with the questions affected."""
+    for name, eps in summary.missing_scenes.items():
+        n_questions = sum(len(questions.get(e, [])) for e in eps)
+        report(f"scene {name} not found under {scenes_root}: skipping {len(eps)} episodes ({', '.join(eps)}), "
+               f"{n_questions} questions")
+    if summary.missing_states:
+        n_questions = sum(len(questions.get(e, [])) for e in summary.missing_states)
+        report(f"no state or pose files under {states_root} for {len(summary.missing_states)} episodes "
+               f"({', '.join(summary.missing_states)}), {n_questions} questions")
+
+
+def _render_frames(todo: Sequence[tuple], jobs: SceneJobs, settings: dict[Path, dict], out_root: Path,
+                   spec: FrameSpec, up: str, gpu: bool, overwrite: bool, show_progress: bool,
+                   report: Callable[[str], None]) -> int:
+    """Render the `todo` frames (scene, episode, number, pose), grouped by scene so each scene loads once;
+    returns how many were written."""
     rasterizer: Rasterizer | None = None
     current: Path | None = None
     started: set[str] = set()
+    written = 0
     try:
         for scene, episode, number, pose in progress_bar(todo, len(todo), "rendering", show_progress):
-            if scene != current:  # frames are grouped by scene: each scene is loaded once
+            if scene != current:
                 if rasterizer is not None:
                     rasterizer.release()
                 loaded = load_scene(scene, up)
@@ -159,11 +185,11 @@ def render_openeqa(states_root: str | Path, scenes_root: str | Path, out_root: s
                 start_folder(out, settings[scene], overwrite)
                 started.add(episode)
             write_frame(out, number, pose, lambda p: spec.render(rasterizer, p))
-            summary.written += 1
+            written += 1
     finally:
         if rasterizer is not None:
             rasterizer.release()
-    return summary
+    return written
 
 
 def render_scene(scene: str | Path, poses: str | Path, out: str | Path, spec: FrameSpec, up: str = "z",
