@@ -111,10 +111,21 @@ def create_app(service: Service, token: str | None = None, max_upload_bytes: int
 
     app = FastAPI(title="omnieqa", version="0.1.0", lifespan=lifespan,
                   description="Stream 360-degree frames into episodes; ask questions about them any time.")
-    page = resources.files("omnieqa.service").joinpath("page")
     app.add_middleware(BodyLimit, limit=max_upload_bytes)
+    _require_token(app, token)  # added last, so it runs first: no body is read for a request without the token
+    _error_replies(app)
+    _info_routes(app, service, max_upload_bytes)
+    _episode_routes(app, service)
+    _image_routes(app, service)
+    _question_routes(app, service)
+    return app
 
-    @app.middleware("http")  # added last, so it runs first: no body is read for a request without the token
+
+def _require_token(app: FastAPI, token: str | None) -> None:
+    """Refuse (401) every request but PUBLIC ones that lacks the token (header or cookie); a GET with
+    `?token=<token>` sets the cookie and redirects to the same URL without it."""
+
+    @app.middleware("http")
     async def require_token(request: Request, call_next):
         if token is None or request.url.path in PUBLIC:
             return await call_next(request)
@@ -132,6 +143,11 @@ def create_app(service: Service, token: str | None = None, max_upload_bytes: int
                                       "/?token=<token> once in a browser)"}, status_code=401,
                             headers={"WWW-Authenticate": "Bearer"})
 
+
+def _error_replies(app: FastAPI) -> None:
+    """The project's errors as JSON replies: a ServiceError with its status, an answerer's failure 502, any other
+    bad input 422."""
+
     @app.exception_handler(ServiceError)
     async def service_error(_request, exc: ServiceError):
         return JSONResponse({"error": str(exc)}, status_code=exc.status)
@@ -143,6 +159,11 @@ def create_app(service: Service, token: str | None = None, max_upload_bytes: int
     @app.exception_handler(OmniEQAError)
     async def user_error(_request, exc: OmniEQAError):
         return JSONResponse({"error": str(exc)}, status_code=422)
+
+
+def _info_routes(app: FastAPI, service: Service, max_upload_bytes: int) -> None:
+    """/healthz, /info and the web page."""
+    page = resources.files("omnieqa.service").joinpath("page")
 
     @app.get("/healthz")
     def healthz() -> dict:
@@ -168,6 +189,10 @@ def create_app(service: Service, token: str | None = None, max_upload_bytes: int
             raise NotFound(f"no page file {name!r}")
         return Response(page.joinpath(name).read_bytes(), media_type=types[name])
 
+
+def _episode_routes(app: FastAPI, service: Service) -> None:
+    """Listing, opening and describing episodes, and adding frames to them."""
+
     @app.get("/episodes")
     def list_episodes() -> list[dict]:
         """Every episode with its frame counts."""
@@ -191,6 +216,10 @@ def create_app(service: Service, token: str | None = None, max_upload_bytes: int
         """Store one frame durably (the reply comes once it is on disk) and queue it for encoding."""
         parsed = parse_pose(pose)
         return service.add_frame(episode_id, image.file.read(), parsed, timestamp)
+
+
+def _image_routes(app: FastAPI, service: Service) -> None:
+    """A frame, a view at answer resolution and a view's footprint, as images."""
 
     @app.get("/episodes/{episode_id}/frames/{index}.jpg")
     def frame_image(episode_id: str, index: int, width: int = Query(320, ge=16, le=4096)):
@@ -222,6 +251,10 @@ def create_app(service: Service, token: str | None = None, max_upload_bytes: int
         _, view, stored = _view(episode_id, frame, face)
         return _image(footprint_thumbnail(read_frame(stored, THUMB_W // 4), view.face))
 
+
+def _question_routes(app: FastAPI, service: Service) -> None:
+    """select and ask."""
+
     @app.post("/episodes/{episode_id}/select")
     def select(episode_id: str, body: Question) -> dict:
         """The views `omnieqa select --json` chooses over the frames encoded so far (`frames` says how many)."""
@@ -236,8 +269,6 @@ def create_app(service: Service, token: str | None = None, max_upload_bytes: int
         return {**selection_json(result, episode_id, len(episode), body.scores), "answer": reply.text,
                 "answerer": service.answerer.spec, "prompt_tokens": reply.prompt_tokens,
                 "completion_tokens": reply.completion_tokens}
-
-    return app
 
 
 def _frame(service: Service, episode_id: str, index: int):
