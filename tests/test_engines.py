@@ -508,3 +508,26 @@ def test_local_engine_decodes_a_bounded_number_of_chunks_ahead(episodes, tiny_bl
     ahead = np.cumsum(events)
     assert events.count(-1) == 9 and ahead[-1] == 0
     assert ahead.max() <= 3 and ahead.max() >= 2  # the chunk being encoded and two decoded ahead, never more
+
+
+class _Scaled:
+    """A worker that is not the evaluation's: what `WorkerJob` builds, counting how many were built."""
+
+    built = 0
+
+    def __init__(self, factor: int):
+        _Scaled.built += 1
+        self.factor = factor
+
+    def run(self, group: int) -> int:
+        return self.factor * group
+
+
+def test_the_local_engine_runs_the_worker_it_is_handed_built_once():
+    """The engines know no worker of their own: `run_groups` builds the one its `WorkerJob` names, once, and
+    yields each group's result in order (the evaluation hands in its EpisodeWorker the same way)."""
+    from omnieqa.engines import WorkerJob
+
+    _Scaled.built = 0
+    assert list(LocalEngine().run_groups(WorkerJob(_Scaled, 3), [1, 2, 5])) == [3, 6, 15]
+    assert _Scaled.built == 1

@@ -4,72 +4,25 @@ Two layouts load:
 - a folder of frames (png, jpg, jpeg, webp) in time order by natural sort of the file names ("f2" before "f10");
 - an OpenEQA episode folder: `NNNNN-rgb.png` frames, each with its 4x4 camera-to-world pose in `NNNNN.txt`
   (depth images `NNNNN-depth.png` are ignored).
-A video file or a ROS bag loads too (`load_episode`, through `omnieqa.recordings`).
+A video file or a ROS bag loads too (`load_episode`, through `omnieqa.recordings`). The types (`Episode`, `Frame`,
+`Pose`) live in `episode_types`, below both this module and the recordings that build them too.
 Whether frames are equirectangular (2:1) or perspective is detected from the file headers and can be overridden.
 """
 
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Iterator, Literal
 
 import numpy as np
 
 from .checks import check_at_least, check_choice
-from .errors import EpisodeError, ImageError, ParameterError
+from .episode_types import Episode, Frame, FrameKind, Pose, classify_frame
+from .errors import EpisodeError, ImageError
 from .images import IMAGE_SUFFIXES, image_size
 
-FrameKind = Literal["equirect", "perspective"]
 _OPENEQA_RGB = re.compile(r"^(\d+)-rgb\.png$")
-_ASPECT_TOLERANCE = 0.01  # relative: 2048x1024 and 2047x1024 both count as 2:1
-
-
-@dataclass(frozen=True, eq=False)
-class Pose:
-    """Camera pose: position (3,) in metres and rotation (3, 3) camera-to-world, both float64."""
-
-    position: np.ndarray
-    rotation: np.ndarray
-
-    @classmethod
-    def from_matrix(cls, matrix: np.ndarray) -> "Pose":
-        """From a (4, 4) homogeneous camera-to-world matrix."""
-        matrix = np.asarray(matrix, dtype=np.float64)
-        if matrix.shape != (4, 4):
-            raise ParameterError(f"a pose matrix must be 4x4, got shape {matrix.shape}")
-        return cls(position=matrix[:3, 3].copy(), rotation=matrix[:3, :3].copy())
-
-
-@dataclass(frozen=True)
-class Frame:
-    """One recorded frame: its index in the episode (time order), image file, optional pose and time (s)."""
-
-    index: int
-    path: Path
-    pose: Pose | None = None
-    timestamp: float | None = None
-
-
-@dataclass(frozen=True)
-class Episode:
-    """An ordered, non-empty sequence of frames of one kind (all equirectangular or all perspective)."""
-
-    name: str
-    root: Path
-    frames: tuple[Frame, ...]
-    kind: FrameKind
-    size: tuple[int, int] = field(default=(0, 0))  # (width, height) of the frames
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def __iter__(self) -> Iterator[Frame]:
-        return iter(self.frames)
-
-    def __getitem__(self, index: int) -> Frame:
-        return self.frames[index]
 
 
 @dataclass(frozen=True)
@@ -90,12 +43,6 @@ class RotationFilterResult:
 
 def _natural_key(name: str) -> list:
     return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]
-
-
-def classify_frame(size: tuple[int, int]) -> FrameKind:
-    """'equirect' when width / height is 2 within 1%, else 'perspective'."""
-    w, h = size
-    return "equirect" if abs(w / h - 2.0) <= 2.0 * _ASPECT_TOLERANCE else "perspective"
 
 
 def _resolve_kind(paths: list[Path], kind: str) -> tuple[FrameKind, tuple[int, int]]:

@@ -139,7 +139,7 @@ class LiteRelevance:
     def __init__(self, device=None, encode_batch: int = 8, tau: float = TAU, cache_dir: str | Path | None = None,
                  backend: str = "auto", calibration: Calibration | None = None, input_size: int = INPUT_SIZE,
                  redundancy: Calibration | None = None):
-        from ..memory import default_cache_dir
+        from ..hashing import default_cache_dir
 
         self.device = pick_device(device)
         self.tau = tau

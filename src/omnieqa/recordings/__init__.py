@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from ..checks import check_choice
-from ..episode import Episode, Frame, Pose, classify_frame
+from ..episode_types import Episode, Frame, Pose, classify_frame
 from ..errors import EpisodeError, ParameterError
 from ..hashing import HashLedger, atomic_write, default_cache_dir, remove_orphans
 from .video import VIDEO_SUFFIXES

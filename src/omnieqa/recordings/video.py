@@ -23,7 +23,7 @@ from ..errors import EpisodeError, MissingPackageError
 
 Stereo = Literal["mono", "top-bottom"]
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".mkv", ".webm", ".avi")
-_ASPECT_TOLERANCE = 0.01  # as episode.classify_frame: 3840x1920 and 3840x1922 both count as 2:1
+_ASPECT_TOLERANCE = 0.01  # as episode_types.classify_frame: 3840x1920 and 3840x1922 both count as 2:1
 # AVSphericalProjection (libavutil/spherical.h), the first int32 of FFmpeg's spherical side data
 _PROJECTIONS = {0: "equirectangular", 1: "cubemap", 2: "equirectangular (tiled)", 3: "half equirectangular",
                 4: "rectilinear", 5: "fisheye", 6: "parametric immersive"}
