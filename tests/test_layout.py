@@ -7,6 +7,7 @@ as module-level ones: an import inside a function is still a dependency, only a 
 from __future__ import annotations
 
 import ast
+import itertools
 import re
 from collections import defaultdict
 from pathlib import Path
@@ -67,8 +68,9 @@ def import_edges() -> dict[tuple[str, str], list[str]]:
     for name, path in found.items():
         for target, line in imported(name, path, known):
             a, b = top(name), top(target)
-            if a != b and "omnieqa" not in (a, b):  # the package's __init__ re-exports; it is no layer
-                edges[a, b].append(f"{name}:{line} -> {target}")
+            step = f"{name}:{line} -> {target}"
+            if a != b and "omnieqa" not in (a, b) and step not in edges[a, b]:  # the package root is no layer
+                edges[a, b].append(step)
     return edges
 
 
@@ -104,7 +106,7 @@ def find_cycle(edges: dict[tuple[str, str], list[str]]) -> list[str] | None:
 
 def describe_chain(cycle: list[str], edges: dict[tuple[str, str], list[str]]) -> str:
     steps = []
-    for a, b in zip(cycle, cycle[1:]):
+    for a, b in itertools.pairwise(cycle):
         steps.append(f"  {a} -> {b}: " + "; ".join(edges[a, b][:3]))
     return " -> ".join(cycle) + "\n" + "\n".join(steps)
 
