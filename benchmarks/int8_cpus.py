@@ -76,7 +76,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from omnieqa.memory import default_cache_dir
+    from omnieqa.store import default_cache_dir
     from omnieqa.models.lite_vision import INPUT_SIZE, calibration_pixels, files_digest, load_vision, weights_path
 
     cache, digest = default_cache_dir(), files_digest([weights_path()])

@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from omnieqa.hashing import atomic_write
+from omnieqa.store import atomic_write
 from omnieqa.projection import FACE_ANGLES, FACES, cubemap_to_equirect
 from omnieqa.projection.geometry import camera_rotation, equirect_directions
 from omnieqa.projection.maps import SamplingMap, _build, cube_to_equirect_map

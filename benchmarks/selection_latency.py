@@ -7,7 +7,7 @@ Sections:
 1. a 170-frame synthetic episode (1020 cube faces) and the tiny BLIP-2 of the test suite: time per question with
    the memory (Q-Former + ITM over kept vision states) and recomputing everything per question (decode, project,
    preprocess, vision encoder, Q-Former), and their ratio; and the time to re-open the complete memory when the
-   manifest's hash records are trusted (`omnieqa.hashing`'s rule) against hashing every frame again;
+   manifest's hash records are trusted (`omnieqa.store.hashes`' rule) against hashing every frame again;
 2. peak RSS of ingest (a fresh process each) for 170 and 340 frames: streaming keeps it flat;
 3. the memory's size on disk, and what the real model keeps per view (677 x 1408 fp16 + a 768-d embedding);
 4. FLOPs per view (vision encoder) and per view-question pair (Q-Former + ITM) of the real-size

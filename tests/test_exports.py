@@ -8,7 +8,8 @@ import sys
 
 import pytest
 
-PACKAGES = ("omnieqa.training", "omnieqa.evaluation", "omnieqa.answer", "omnieqa.models", "omnieqa.projection")
+PACKAGES = ("omnieqa.training", "omnieqa.evaluation", "omnieqa.answer", "omnieqa.models", "omnieqa.projection",
+            "omnieqa.store")
 
 
 @pytest.mark.parametrize("package", PACKAGES)

@@ -180,3 +180,28 @@ def test_unreachable_hub_loads_a_cached_checkpoint_and_keys_its_commit(tiny_blip
     model = load_model("blip2:org/tiny-blip2", device="cpu")
     assert model.describe()["weights"] == {"hub": "org/tiny-blip2", "commit": commit, "adapter": None}
     assert _key(model) != base_key
+
+
+class _Described:
+    """Only what `settings_key` reads of a model: its description."""
+
+    def describe(self) -> dict:
+        return {"backend": "blip2", "weights": {"model.safetensors": "0123456789abcdef0123456789abcdef"},
+                "dtype": "float32", "device": "cpu", "features": 3, "scoring": {"matmul": "highest"}}
+
+
+@pytest.mark.parametrize("settings, keep, key", [
+    (ProjectionSettings("cube", 32, "bilinear"), "all", "c55da70f110ef0d2"),
+    (ProjectionSettings("cube", 32, "bilinear"), "embeddings", "57a689fb8de87fe2"),
+    (ProjectionSettings("frames"), "all", "c64f106b3132c384"),
+    (ProjectionSettings("ring:8", 64, "nearest"), "embeddings", "54cff3f11abde5eb"),
+])
+def test_keys_and_frame_hashes_are_those_the_code_before_the_store_package_computed(settings, keep, key, tmp_path):
+    """Values computed by the code of commit 1b49b0d (before `omnieqa.store`): a memory built then keeps its key,
+    and its frames their hashes, so it opens without re-encoding."""
+    from omnieqa.store import file_hash
+
+    assert settings_key(_Described(), settings, keep) == key
+    frame = tmp_path / "frame.bin"
+    frame.write_bytes(bytes(range(256)) * 3)
+    assert file_hash(frame) == "e0892860f9fc0da273b9db57e857c19a"

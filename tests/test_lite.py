@@ -260,9 +260,9 @@ lite_vision.export_onnx(Head(), Path(sys.argv[1]), 32)
 """
 _KILLED_QUANTISER = """import os, sys
 from pathlib import Path
-from omnieqa import hashing
+from omnieqa import store
 
-with hashing.scratch_folder(Path(sys.argv[1])) as tmp:
+with store.scratch_folder(Path(sys.argv[1])) as tmp:
     (tmp / "prepared.onnx").write_bytes(b"x")
     os._exit(9)
 """
@@ -272,7 +272,7 @@ def test_what_killed_lite_writers_left_is_swept_when_lite_uses_its_folder(tmp_pa
     import subprocess
     import sys
 
-    from omnieqa.hashing import replacing
+    from omnieqa.store import replacing
 
     folder = tmp_path / "lite"
     for script, name in ((_KILLED_EXPORT, "export.onnx"), (_KILLED_QUANTISER, "int8.onnx")):

@@ -15,7 +15,8 @@ import torch
 
 from omnieqa.episode import load_episode
 from omnieqa.images import read_image, write_image
-from omnieqa.memory import FrameStore, ProjectionSettings, build_memory
+from omnieqa.memory import ProjectionSettings, build_memory
+from omnieqa.store.frames import FrameStore
 from omnieqa.models import load_model
 from omnieqa.views import candidate_views, materialize
 
@@ -131,18 +132,18 @@ def test_killed_build_resumes_and_equals_uninterrupted(blip2, episode_dir, tmp_p
         torch.testing.assert_close(resumed.features()[key], clean.features()[key], rtol=0, atol=0)
 
 
-# A child process that writes `path` with atomic_write and dies (or says so on its stdout and waits on its stdin)
+# A child process that writes `path` with store.atomic_write and dies (or says so on its stdout and waits on its stdin)
 # between writing its temporary file and renaming it into place, as a SIGKILL mid-write leaves it.
 _WRITER = """import os, sys
 from pathlib import Path
-from omnieqa import hashing
+from omnieqa import store
 os.replace = lambda a, b: os._exit(9) if sys.argv[2] == "die" else (print("renaming", flush=True), sys.stdin.read())
-hashing.atomic_write(Path(sys.argv[1]), b"x" * 4096)
+store.atomic_write(Path(sys.argv[1]), b"x" * 4096)
 """
 
 
 def test_writers_killed_mid_write_leave_files_that_only_they_own(tmp_path):
-    from omnieqa.hashing import remove_orphans
+    from omnieqa.store import remove_orphans
 
     folder = tmp_path / "frames"
     folder.mkdir()
@@ -253,9 +254,9 @@ def _rewrite_keeping_size_and_mtime(path, seed):
 def test_rewrite_restoring_size_and_mtime_is_re_encoded(blip2, tmp_path, monkeypatch, resolution_ns):
     # With resolution 0 every record is trusted as soon as it is written: only the inode and ctime can then tell.
     if resolution_ns is not None:
-        from omnieqa import hashing
+        from omnieqa.store import hashes
 
-        monkeypatch.setattr(hashing, "RESOLUTION_NS", resolution_ns)
+        monkeypatch.setattr(hashes, "RESOLUTION_NS", resolution_ns)
     folder = _uncompressed_png_episode(tmp_path / "ep")
     settings = ProjectionSettings(face_size=32)
     before = build_memory(load_episode(folder), blip2, tmp_path / "cache", settings, show_progress=False)
@@ -272,15 +273,15 @@ def test_rewrite_restoring_size_and_mtime_is_re_encoded(blip2, tmp_path, monkeyp
 
 
 def test_trusted_records_spare_rereading_unchanged_frames(blip2, tmp_path, monkeypatch):
-    from omnieqa import hashing
+    from omnieqa.store import hashes
 
-    monkeypatch.setattr(hashing, "RESOLUTION_NS", 0)
+    monkeypatch.setattr(hashes, "RESOLUTION_NS", 0)
     folder = _uncompressed_png_episode(tmp_path / "ep")
     build_memory(load_episode(folder), blip2, tmp_path / "cache", ProjectionSettings(face_size=32),
                  show_progress=False)
     reads = []
-    original = hashing.file_hash
-    monkeypatch.setattr(hashing, "file_hash", lambda path: reads.append(path) or original(path))
+    original = hashes.file_hash
+    monkeypatch.setattr(hashes, "file_hash", lambda path, *size: reads.append(path) or original(path, *size))
     build_memory(load_episode(folder), blip2, tmp_path / "cache", ProjectionSettings(face_size=32),
                  show_progress=False)
     assert reads == []
@@ -333,7 +334,7 @@ def test_a_frame_file_with_a_corrupt_header_is_re_encoded(tiny_blip2, episode_di
 
 @pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)], ids=["022", "077", "002"])
 def test_written_files_get_the_mode_the_umask_gives_a_new_file(tmp_path, umask, mode):
-    from omnieqa.hashing import atomic_write
+    from omnieqa.store import atomic_write
 
     before = os.umask(umask)
     try:
@@ -345,7 +346,7 @@ def test_written_files_get_the_mode_the_umask_gives_a_new_file(tmp_path, umask, 
 
 
 def test_a_write_syncs_the_file_then_its_folder_after_the_rename(tmp_path, monkeypatch):
-    from omnieqa.hashing import atomic_write
+    from omnieqa.store import atomic_write
 
     events = []
     real_fsync, real_replace = os.fsync, os.replace
@@ -355,3 +356,17 @@ def test_a_write_syncs_the_file_then_its_folder_after_the_rename(tmp_path, monke
     atomic_write(target, b"data")
     folder = target.parent.stat().st_ino
     assert events == [("fsync", target.stat().st_ino), ("replace",), ("fsync", folder)]
+
+
+def test_a_frame_file_written_before_the_store_package_is_read_as_it_was():
+    """tests/data/old_store/frames holds a frame file the code before `omnieqa.store` wrote (its SOURCES.md): it
+    is complete and read, bit for bit, so memories built then open without re-encoding."""
+    from pathlib import Path
+
+    store = FrameStore(Path(__file__).parent / "data" / "old_store")
+    frame_hash, key = "0123456789abcdef0123456789abcdef", "c55da70f110ef0d2"
+    assert store.looks_complete(frame_hash, key) and not store.looks_complete(frame_hash, "another key")
+    got = store.read(frame_hash, key, ["embedding", "vision"])
+    rng = np.random.default_rng(0)
+    assert torch.equal(got["embedding"], torch.from_numpy(rng.standard_normal((6, 8)).astype(np.float16)))
+    assert torch.equal(got["vision"], torch.from_numpy(rng.standard_normal((6, 3, 4)).astype(np.float32)))

@@ -185,7 +185,7 @@ def test_a_second_ingest_encodes_nothing_and_a_denser_grid_reuses_frames(panoram
 def test_a_killed_extraction_resumes_with_the_frames_it_wrote(panoramas, tmp_path):
     import subprocess
 
-    from omnieqa import hashing
+    from omnieqa.store import files
 
     video = encode(tmp_path / "walk.mp4", *held(panoramas[:3]))
     cache = tmp_path / "cache"
@@ -197,7 +197,7 @@ def test_a_killed_extraction_resumes_with_the_frames_it_wrote(panoramas, tmp_pat
     first.frames[2].path.unlink()
     dead = subprocess.Popen(["true"])
     dead.wait()
-    orphan = first.frames[2].path.with_name(f".{first.frames[2].path.name}.w{dead.pid}@{hashing._host()}.x.tmp")
+    orphan = first.frames[2].path.with_name(f".{first.frames[2].path.name}.w{dead.pid}@{files._host()}.x.tmp")
     orphan.write_bytes(b"torn")
     again = load_recording(video, cache_dir=cache)
     assert [f.path for f in again] == [f.path for f in first] and index.is_file()

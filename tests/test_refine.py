@@ -365,11 +365,11 @@ def test_pipeline_refines_with_stored_views(lite_pipeline, sample_episode_dir, m
     calls = []
     encode = type(model).encode
     monkeypatch.setattr(type(model), "encode", lambda self, views: calls.append(len(views)) or encode(self, views))
-    from omnieqa.view_store import ViewStore
+    from omnieqa.store.views import ViewStore
 
-    reads = []
-    read = ViewStore._pread
-    monkeypatch.setattr(ViewStore, "_pread", lambda self, *a: reads.append(a) or read(self, *a))
+    reads = []  # the views looked up in the store on disk
+    read = ViewStore.read
+    monkeypatch.setattr(ViewStore, "read", lambda self, names: reads.extend(names) or read(self, names))
     again = pipeline.select(episode, "Where is the bathtub?")
     assert calls == [] and again.selected == result.selected
     assert reads == []  # and, in this process, no probed view is read from disk again

@@ -228,11 +228,11 @@ def test_a_changed_pose_file_renders_just_its_frame_again(rooms, tmp_path):
     np.testing.assert_allclose(np.loadtxt(out / "00001.txt"), moved, atol=1e-6)
 
 
-# A writer of `hashing.atomic_write` stopped between writing its temporary file and renaming it into place: "die"
+# A writer of `store.atomic_write` stopped between writing its temporary file and renaming it into place: "die"
 # exits there (as a SIGKILL mid-write leaves it), "wait" says so on stdout and blocks until its stdin closes.
 _WRITER = """import os, sys
 from pathlib import Path
-from omnieqa import hashing
+from omnieqa import store
 def stop(a, b):
     if sys.argv[2] == "die":
         os._exit(9)
@@ -240,7 +240,7 @@ def stop(a, b):
     sys.stdin.read()
     os._exit(0)
 os.replace = stop
-hashing.atomic_write(Path(sys.argv[1]), b"x" * 4096)
+store.atomic_write(Path(sys.argv[1]), b"x" * 4096)
 """
 
 

@@ -20,7 +20,7 @@ from chat_server import ChatServer, completion  # noqa: E402
 from omnieqa.answer import load_answerer  # noqa: E402
 from omnieqa.cli import app as cli  # noqa: E402
 from omnieqa.episode import load_episode  # noqa: E402
-from omnieqa.hashing import write_temp  # noqa: E402
+from omnieqa.store import write_temp  # noqa: E402
 from omnieqa.models import load_model  # noqa: E402
 from omnieqa.service import ServeConfig, Service, create_app  # noqa: E402
 from omnieqa.service.store import EpisodeStore  # noqa: E402

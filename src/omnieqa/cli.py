@@ -108,11 +108,11 @@ def _quiet_libraries() -> None:
 def user_errors(command):
     """Print a user's error (an OmniEQAError) on one line and exit with code 2 instead of a traceback; anything
     else is a bug and keeps its traceback. A command's --cache folder (its `cache` argument) holds everything it
-    writes (`hashing.cache_scope`)."""
+    writes (`store.cache_scope`)."""
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
-        from .hashing import cache_scope
+        from .store import cache_scope
 
         try:
             with cache_scope(kwargs.get("cache")):
@@ -874,7 +874,7 @@ def serve(
     from .service.auth import check_token
 
     check_token(token, host)  # before the banner and the imports of the serving stack
-    from .memory import default_cache_dir
+    from .store import default_cache_dir
     from .service import ServeConfig, serve as run_server
 
     config = ServeConfig(model=model, method=method, face_size=face_size, cache=cache or default_cache_dir(),

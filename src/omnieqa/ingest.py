@@ -28,7 +28,8 @@ from .errors import EpisodeError, OmniEQAError
 from .images import IMAGE_SUFFIXES
 from .images import write_image
 from .layouts import parse_layout
-from .memory import KEEPS, ProjectionSettings, build_memory, default_cache_dir
+from .memory import KEEPS, ProjectionSettings, build_memory
+from .store import default_cache_dir
 from .models.spec import parse_spec
 from .progress import progress_bar
 from .projection.maps import check_interpolation

@@ -1,24 +1,13 @@
 """Episodic memory: the question-independent features of an episode's candidate views, computed once, kept on disk.
 
-Layout under the cache folder (content-addressed, so frames shared by episodes or re-recorded unchanged are
-encoded once):
-
-    <cache>/<settings key>/settings.json                 model spec and description, projection settings, keep
-    <cache>/<settings key>/frames/<frame hash>.safetensors one file per frame: its views' features
-    <cache>/<settings key>/episodes/<episode id>.json      the manifest: frames in order with their hash records
-    <cache>/<settings key>/views/store.data, store.index   views outside the layout (refined ones), appended as
-                                                          probed (`omnieqa.view_store`)
-
-The settings key hashes the model's description (`RelevanceModel.describe`: weights and adapter by content or hub
+A memory is one settings key's folder of the cache (its files and their guarantees are `omnieqa.store`'s: frame
+files in `store.frames`, refined views in `store.views`, settings and manifests in `store.manifests`). The
+settings key hashes the model's description (`RelevanceModel.describe`: weights and adapter by content or hub
 commit, the dtype and device type it encodes with, its feature-format version), the projection settings and what
-is kept; a frame's hash is its file content's, re-read unless `omnieqa.hashing`'s rule shows the file cannot have
-changed since the manifest recorded it (a rewrite that restores size and mtime, as `cp -p` does, is re-read). So a
-changed frame re-encodes that frame only, added frames encode only the new ones, and a changed model, adapter,
-dtype, device type or face size uses another key, i.e. rebuilds. Every other file is written to a
-temporary name and renamed into place, so a killed build leaves no corrupt file and the next build resumes from
-the frames already written, removing the temporary files its killed writers left (`hashing.remove_orphans`; the
-engines do so after each run); the view store is appended under a lock, and what a killed writer left is dropped.
-Each frame file carries a checksum of its tensors: a corrupt file is detected when read and re-encoded. With
+is kept; a frame is known by its file content's hash, re-read unless `store.hashes`' rule shows the file cannot
+have changed since the manifest recorded it. So a changed frame re-encodes that frame only, added frames encode
+only the new ones, and a changed model, adapter, dtype, device type or face size uses another key, i.e. rebuilds.
+A killed build resumes from the frames already written; a corrupt frame file is re-encoded when read. With
 keep="embeddings" (a disk budget) the heavy `state_keys` of the model (BLIP-2's vision states, about 1.9 MB per
 view in fp16) are not stored and are recomputed from the frames when a question needs them.
 """
@@ -26,29 +15,27 @@ view in fp16) are not stored and are recomputed from the frames when a question 
 from __future__ import annotations
 
 import hashlib
-import json
 from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, Sequence
 
 import numpy as np
-import torch
-from safetensors import SafetensorError, safe_open
-from safetensors.torch import save as save_safetensors
 
 from .checks import check_at_least, check_choice, check_face_size
 from .episode import Episode, Frame
 from .errors import EpisodeError, OmniEQAError, resumable
-from .hashing import atomic_write, default_cache_dir, hash_recorded, remove_orphans
 from .models.base import Features, RelevanceModel, Scores, concat_features, description_key
 from .progress import progress_bar
 from .layouts import Layout, check_candidates, parse_layout
 from .projection.maps import check_interpolation
-from .view_store import ViewStore
+from .store import default_cache_dir, hash_recorded
+from .store.frames import FORMAT, FrameStore
+from .store.manifests import (episode_id, existing_settings, known_hashes, manifest_path, write_manifest,
+                              write_settings)
+from .store.views import ViewStore
 from .views import CandidateView, auto_face_size, candidate_views, materialize
 
-FORMAT = "omnieqa-memory-2"
 Keep = Literal["all", "embeddings"]
 KEEPS: tuple[str, ...] = ("all", "embeddings")
 
@@ -89,67 +76,10 @@ class ProjectionSettings:
         return min([90.0, *(v.fov_deg for v in self.layout.views)]) if self.layout else 90.0
 
 
-def _tensor_checksum(tensors: dict[str, torch.Tensor]) -> str:
-    h = hashlib.blake2b(digest_size=16)
-    for key in sorted(tensors):
-        t = tensors[key].detach().cpu().contiguous()
-        h.update(f"{key}:{t.dtype}:{tuple(t.shape)}".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
-
 def _frame_views(frame: Frame, settings: ProjectionSettings) -> list[CandidateView]:
     if settings.candidates == "frames":
         return [CandidateView(frame.index)]
     return [CandidateView(frame.index, name) for name in settings.layout.names]
-
-
-class FrameStore:
-    """The frame files of one settings key: write, check and read per-frame features."""
-
-    def __init__(self, root: Path):
-        self.root = root
-
-    def path(self, frame_hash: str) -> Path:
-        return self.root / "frames" / f"{frame_hash}.safetensors"
-
-    def remove_orphans(self) -> list[Path]:
-        """Remove what writers of this memory killed mid-write on this host left (`hashing.remove_orphans`)."""
-        return [p for folder in (self.root, self.root / "frames", self.root / "episodes")
-                for p in remove_orphans(folder)]
-
-    def write(self, frame_hash: str, features: Features, settings_key: str) -> None:
-        tensors = {k: v.contiguous() for k, v in features.items()}
-        metadata = {"format": FORMAT, "settings_key": settings_key, "frame_hash": frame_hash,
-                    "checksum": _tensor_checksum(tensors)}
-        atomic_write(self.path(frame_hash), save_safetensors(tensors, metadata=metadata))
-
-    def read(self, frame_hash: str, settings_key: str, keys: Sequence[str]) -> Features | None:
-        """The frame's features, or None when the file is missing, unreadable, foreign or fails its checksum."""
-        try:
-            with safe_open(self.path(frame_hash), framework="pt") as f:
-                metadata = f.metadata() or {}
-                if not _belongs(metadata, settings_key, frame_hash) or set(f.keys()) != set(keys):
-                    return None
-                tensors = {k: f.get_tensor(k) for k in f.keys()}
-        except (OSError, SafetensorError):
-            return None
-        return tensors if metadata.get("checksum") == _tensor_checksum(tensors) else None
-
-    def looks_complete(self, frame_hash: str, settings_key: str) -> bool:
-        """Cheap check at build time (the header only): the file exists, belongs to this key, and its header
-        parses and covers the file exactly (both checked by safetensors' own reader)."""
-        try:
-            with safe_open(self.path(frame_hash), framework="pt") as f:
-                return _belongs(f.metadata() or {}, settings_key, frame_hash)
-        except (OSError, SafetensorError):
-            return False
-
-
-def _belongs(metadata: dict, settings_key: str, frame_hash: str) -> bool:
-    """Whether a frame file's metadata names this format, settings key and frame."""
-    return (metadata.get("format") == FORMAT and metadata.get("settings_key") == settings_key
-            and metadata.get("frame_hash") == frame_hash)
 
 
 @dataclass
@@ -233,7 +163,7 @@ class EpisodeMemory:
     def view_features(self, views: Sequence[CandidateView]) -> Features:
         """All features (`model.feature_keys`) of views of this episode's frames that need not be in the layout
         (refined views), in the given order. Each is taken from RAM (`_keep_view`), read from the memory's view
-        store (`omnieqa.view_store`), or encoded and stored there when missing (what the disk budget keeps, as
+        store (`store.views`), or encoded and stored there when missing (what the disk budget keeps, as
         for layout views), at the memory's face size, interpolation and decoding resolution. Views are known by
         content (frame hash and view name), so identical frames share their views."""
         if self._hash_of is None:
@@ -284,8 +214,8 @@ class EpisodeMemory:
                 if not store.looks_complete(h, self.key)]
 
     def disk_bytes(self) -> int:
-        store = FrameStore(self.root)
-        return sum(store.path(h).stat().st_size for h in set(self.frame_hashes))
+        """Bytes of this memory's frame files."""
+        return FrameStore(self.root).disk_bytes(self.frame_hashes)
 
 
 def _stored_keys(model: RelevanceModel, keep: Keep) -> tuple[str, ...]:
@@ -324,35 +254,8 @@ def settings_key(model: RelevanceModel, settings: ProjectionSettings, keep: Keep
                             "keep": keep})
 
 
-def _known_hashes(manifest_path: Path, key: str) -> dict[str, dict]:
-    """Hash records of an earlier build by resolved frame path (`omnieqa.hashing` says when one is trusted). A
-    manifest that is unreadable or of other settings is ignored, so everything is hashed anew."""
-    try:
-        manifest = json.loads(manifest_path.read_text())
-        if manifest.get("format") != FORMAT or manifest.get("settings_key") != key:
-            return {}
-        return {f["resolved"]: f for f in manifest["frames"]}
-    except (OSError, ValueError, KeyError, TypeError):
-        return {}
-
-
-def _episode_id(episode: Episode) -> str:
-    where = hashlib.sha256(str(episode.root.resolve()).encode()).hexdigest()[:8]
-    return f"{episode.name}-{where}"
-
-
-def existing_memories(episode: Episode, cache_dir: str | Path | None = None) -> list[dict]:
-    """The settings of every memory of this episode in the cache (complete or not)."""
-    found = []
-    for manifest in sorted(Path(cache_dir or default_cache_dir()).glob(f"*/episodes/{_episode_id(episode)}.json")):
-        try:
-            found.append(json.loads((manifest.parent.parent / "settings.json").read_text()))
-        except (OSError, ValueError):
-            continue
-    return found
-
-
 def _describe(settings: dict) -> str:
+    """A memory's settings (as settings.json holds them) in words, for the error that lists them."""
     projection = settings.get("projection", {})
     size = f"{projection.get('face_size')}px {projection.get('interpolation')}"
     where = {"frames": "whole frames", "cube": f"{size} faces"}.get(projection.get("candidates"),
@@ -360,6 +263,46 @@ def _describe(settings: dict) -> str:
     model = settings.get("description", {})
     return (f"{settings.get('model')} ({where}, keep {settings.get('keep')}, "
             f"{model.get('dtype')} on {model.get('device')})")
+
+
+def _missing_memory(episode: Episode, model: RelevanceModel, settings: ProjectionSettings, keep: Keep,
+                    cache: Path) -> MemoryNotFoundError:
+    """The error for a memory that lacks frames when building is not allowed, naming the memories there are."""
+    others = [_describe(m) for m in existing_settings(episode_id(episode.name, episode.root), cache)
+              if m.get("format") == FORMAT]
+    wanted = _describe({"model": model.spec, "description": model.describe(), "projection": asdict(settings),
+                        "keep": keep})
+    have = "; it has " + ", ".join(others) if others else "; it has none for this episode"
+    return MemoryNotFoundError(f"no complete memory of {episode.root} for {wanted} in {cache}{have}. "
+                               f"Run `omnieqa ingest {episode.root} --model {model.spec}` with these settings, "
+                               "or allow building")
+
+
+def _encode_missing(episode: Episode, model: RelevanceModel, settings: ProjectionSettings, keep: Keep,
+                    store: FrameStore, key: str, todo: Sequence[tuple[Frame, str]], batch_frames: int,
+                    show_progress: bool) -> None:
+    """Encode and store the frames of `todo` ((frame, hash)), each distinct content once, `batch_frames` at a
+    time."""
+    store.remove_orphans()  # a build killed mid-write, now resumed
+    unique = list({h: f for f, h in todo}.items())  # identical frames are encoded once
+    chunks = list(_batched_frames([f for _, f in unique], batch_frames))
+    hash_of = {id(f): h for h, f in unique}
+    for chunk in progress_bar(chunks, len(chunks), f"encoding {len(unique)} frames ({model.spec})",
+                              enabled=show_progress):
+        for frame, features in zip(chunk, _encode_frames(model, episode, chunk, settings, _stored_keys(model, keep))):
+            store.write(hash_of[id(frame)], features, key)
+
+
+def _write_records(memory: EpisodeMemory, manifest: Path, resolved: Sequence[str], records: Sequence[dict]) -> None:
+    """The memory's settings.json and the episode's manifest (once every frame is stored)."""
+    model = memory.model
+    write_settings(memory.root, {"model": model.spec, "fingerprint": description_key(_model_description(model)),
+                                 "description": model.describe(), "projection": asdict(memory.settings),
+                                 "keep": memory.keep, "stored_keys": list(memory.stored_keys)})
+    frames = [{**record, "index": f.index, "path": str(f.path), "resolved": r}
+              for f, r, record in zip(memory.episode.frames, resolved, records)]
+    write_manifest(manifest, memory.key, {"episode": memory.episode.name, "root": str(memory.episode.root)},
+                   frames, memory.view_ids)
 
 
 @resumable()  # what it wrote stays: a rerun encodes only the rest
@@ -380,42 +323,22 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     if settings.candidates != "frames" and episode.kind != "equirect":
         raise EpisodeError(episode.root, f"frames are perspective; {settings.candidates} candidates need "
                                          "equirectangular frames (use candidates='frames')")
+    cache = Path(cache_dir or default_cache_dir())
     key = settings_key(model, settings, keep)
-    root = Path(cache_dir or default_cache_dir()) / key
-    store = FrameStore(root)
-    manifest_path = root / "episodes" / f"{_episode_id(episode)}.json"
-    known = _known_hashes(manifest_path, key)
+    store = FrameStore(cache / key)
+    manifest = manifest_path(store.root, episode_id(episode.name, episode.root))
+    known = known_hashes(manifest, key)
     resolved = [str(f.path.resolve()) for f in episode.frames]
     records = [hash_recorded(f.path, known.get(r)) for f, r in
                zip(progress_bar(episode.frames, len(episode), "hashing frames", enabled=show_progress), resolved)]
     hashes = [r["hash"] for r in records]
     todo = [(f, h) for f, h in zip(episode.frames, hashes) if not store.looks_complete(h, key)]
     if must_exist and todo:
-        others = [_describe(m) for m in existing_memories(episode, cache_dir) if m.get("format") == FORMAT]
-        wanted = _describe({"model": model.spec, "description": model.describe(), "projection": asdict(settings),
-                            "keep": keep})
-        have = "; it has " + ", ".join(others) if others else "; it has none for this episode"
-        raise MemoryNotFoundError(f"no complete memory of {episode.root} for {wanted} in {root.parent}{have}. "
-                                  f"Run `omnieqa ingest {episode.root} --model {model.spec}` with these settings, "
-                                  "or allow building")
-    if encode and todo:
-        store.remove_orphans()  # a build killed mid-write, now resumed
-    unique = list({h: f for f, h in todo}.items())  # identical frames are encoded once
-    chunks = list(_batched_frames([f for _, f in unique], batch_frames))
-    hash_of = {id(f): h for h, f in unique}
-    for chunk in progress_bar(chunks if encode else [], len(chunks), f"encoding {len(unique)} frames ({model.spec})",
-                              enabled=show_progress and bool(chunks) and encode):
-        for frame, features in zip(chunk, _encode_frames(model, episode, chunk, settings, _stored_keys(model, keep))):
-            store.write(hash_of[id(frame)], features, key)
-    views = candidate_views(episode, settings.candidates)
-    if encode:  # only once every frame is encoded: a failed build leaves its finished frames, nothing else
-        atomic_write(root / "settings.json", json.dumps(
-            {"format": FORMAT, "model": model.spec, "fingerprint": description_key(_model_description(model)),
-             "description": model.describe(), "projection": asdict(settings),
-             "keep": keep, "stored_keys": list(_stored_keys(model, keep))}, indent=2).encode())
-        manifest = {"format": FORMAT, "settings_key": key, "episode": episode.name, "root": str(episode.root),
-                    "frames": [{**record, "index": f.index, "path": str(f.path), "resolved": r}
-                               for f, r, record in zip(episode.frames, resolved, records)],
-                    "views": [v.id for v in views]}
-        atomic_write(manifest_path, json.dumps(manifest, indent=1).encode())
-    return EpisodeMemory(episode, model, settings, keep, key, root, views, hashes)
+        raise _missing_memory(episode, model, settings, keep, cache)
+    memory = EpisodeMemory(episode, model, settings, keep, key, store.root,
+                           candidate_views(episode, settings.candidates), hashes)
+    if encode:  # the records only once every frame is encoded: a failed build leaves its finished frames
+        if todo:
+            _encode_missing(episode, model, settings, keep, store, key, todo, batch_frames, show_progress)
+        _write_records(memory, manifest, resolved, records)
+    return memory

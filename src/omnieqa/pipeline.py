@@ -20,7 +20,8 @@ from .checks import check_choice, check_device, check_folder
 from .config import MethodConfig, PresetError, SelectorConfig, load_method
 from .episode import Episode
 from .errors import OmniEQAError, counted
-from .memory import KEEPS, EpisodeMemory, ProjectionSettings, build_memory, default_cache_dir
+from .memory import KEEPS, EpisodeMemory, ProjectionSettings, build_memory
+from .store import default_cache_dir
 from .models import Scores, load_model
 from .models.base import description_key
 from .refine import Reserve, refine_views

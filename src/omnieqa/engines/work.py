@@ -20,8 +20,9 @@ import numpy as np
 
 from ..episode import Frame
 from ..episode import Episode
-from ..memory import EpisodeMemory, FrameStore, Keep, ProjectionSettings, split_per_frame
+from ..memory import EpisodeMemory, Keep, ProjectionSettings, split_per_frame
 from ..models.base import Features, RelevanceModel
+from ..store.frames import FrameStore
 from ..views import project_views, read_equirect_frame, read_frame
 
 

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from ..answer.openai_api import OpenAIAnswerer
-from ..jsonl import append_jsonl, read_jsonl
+from ..store import append_jsonl, read_jsonl
 from ..progress import progress_bar
 
 _MARKUP = re.compile(r"[*_`]+|^[ \t]*(?:#+|>)", re.MULTILINE)  # emphasis, code, heading and quote marks

@@ -26,8 +26,9 @@ from ..answer import Answerer
 from ..config import MethodConfig, load_method
 from ..checks import check_at_least, check_choice, check_device, check_folder, check_output_file
 from ..errors import EpisodeError, ParameterError
-from ..jsonl import append_jsonl, read_jsonl
-from ..memory import KEEPS, default_cache_dir
+from ..store import append_jsonl, read_jsonl
+from ..memory import KEEPS
+from ..store import default_cache_dir
 from ..models import Scores, load_model
 from ..pipeline import MemoryPool, Pipeline
 from ..progress import progress_bar

@@ -13,7 +13,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..hashing import HashLedger
+from ..store import HashLedger
 from .base import Features, Scores, l2_normalise
 from .minilm import MiniLM
 

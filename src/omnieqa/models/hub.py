@@ -17,7 +17,7 @@ import transformers
 from packaging.version import Version
 
 from ..errors import MissingPackageError, OmniEQAError
-from ..hashing import HashLedger
+from ..store import HashLedger
 from .base import description_key
 
 _WEIGHT_SUFFIXES = (".safetensors", ".bin")
@@ -141,7 +141,7 @@ def checkpoint_identity(source: str, commit: str | None = None) -> dict:
     """What identifies the checkpoint a source loads, for cache keys.
 
     Local folders: the content hash of every file from_pretrained reads (config, weights, tokenizer, preprocessor;
-    weights are re-read only when `omnieqa.hashing` cannot vouch for a recorded hash). Hub ids: the id and the
+    weights are re-read only when `omnieqa.store.hashes` cannot vouch for a recorded hash). Hub ids: the id and the
     commit, `commit` if the loaded config told it (`config._commit_hash`), else the local cache's ref or its only
     snapshot; a ModelLoadError when no commit can be told (never a key shared by different revisions).
     """

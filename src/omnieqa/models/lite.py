@@ -50,7 +50,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..hashing import atomic_write
+from ..store import atomic_write
 from .base import Features, Scores, batches, l2_normalise, pick_device
 from .calibration import Calibration, calibration_for
 from .lite_vision import (HEAD, INPUT_SIZE, files_digest, lite_folder, load_vision, preprocess, quantisation_key,
@@ -139,7 +139,7 @@ class LiteRelevance:
     def __init__(self, device=None, encode_batch: int = 8, tau: float = TAU, cache_dir: str | Path | None = None,
                  backend: str = "auto", calibration: Calibration | None = None, input_size: int = INPUT_SIZE,
                  redundancy: Calibration | None = None):
-        from ..memory import default_cache_dir
+        from ..store import default_cache_dir
 
         self.device = pick_device(device)
         self.tau = tau

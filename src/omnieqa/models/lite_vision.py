@@ -13,7 +13,7 @@ kept in fp32 (quantising the 1000-way classifier alone quadrupled the error in t
 everything it depends on (weights, size, head, recipe, calibration images, ONNX Runtime version) and checked
 against the fp32 export on those views before it is used (a wrong file is never used); `tests/test_lite.py` checks
 every path against eager torch on real views. Both are written under writer-named temporary names
-(`hashing.replacing`, `hashing.scratch_folder`) and renamed into place; what a killed writer left is removed the
+(`store.replacing`, `store.scratch_folder`) and renamed into place; what a killed writer left is removed the
 next time lite uses the folder (`lite_folder`).
 """
 
@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from ..errors import OmniEQAError
-from ..hashing import publish, remove_orphans, replacing, scratch_folder
+from ..store import publish, remove_orphans, replacing, scratch_folder
 from ..onnx_cpu import OnnxSession, cpu_features, saturating_int8_cpu  # noqa: F401 (lite's names for them)
 
 # 448 px, not the 224 px Lite0 was trained at: objects in a 90-degree face are small, and on the evidence set's fit
@@ -233,7 +233,7 @@ def calibration_pixels(size: int) -> np.ndarray:
 
 def lite_folder(cache_dir: Path) -> Path:
     """cache_dir/lite, where lite keeps its exports and label embeddings, rid of what writers of it killed on this
-    host left (`hashing.remove_orphans`: an export's or a quantiser's temporary files)."""
+    host left (`store.remove_orphans`: an export's or a quantiser's temporary files)."""
     folder = Path(cache_dir) / "lite"
     remove_orphans(folder)
     return folder

@@ -32,7 +32,7 @@ import numpy as np
 from ..checks import check_choice
 from ..episode import Episode, Frame, Pose, classify_frame
 from ..errors import EpisodeError, ParameterError
-from ..hashing import HashLedger, atomic_write, default_cache_dir, remove_orphans
+from ..store import HashLedger, atomic_write, default_cache_dir, remove_orphans
 from .video import VIDEO_SUFFIXES
 
 RecordingKind = Literal["video", "bag"]
@@ -88,9 +88,9 @@ def _content_files(path: Path) -> list[Path]:
 
 def content_key(path: Path, cache_dir: Path) -> str:
     """16 hex digits of a hash of the recording's bytes (every file of a bag folder), re-read only when the
-    cache's hash ledger cannot vouch for the files (`omnieqa.hashing`)."""
+    cache's hash ledger cannot vouch for the files (`omnieqa.store.hashes`)."""
     files = _content_files(path)
-    hashes = HashLedger(cache_dir / "file-hashes.json").hashes(files)
+    hashes = HashLedger(cache_dir).hashes(files)
     names = [str(f.relative_to(path)) if path.is_dir() else "" for f in files]
     return hashlib.sha256(json.dumps([names, hashes]).encode()).hexdigest()[:16]
 

@@ -1,11 +1,11 @@
 """Rendered episodes on disk: `NNNNN-rgb.png` frames with their `NNNNN.txt` poses, the layout `load_episode` reads,
 and `render.json`, the settings they were rendered with.
 
-Every file is written by `hashing.atomic_write` (a temporary name beside it, then a rename), the pose before the
+Every file is written by `store.atomic_write` (a temporary name beside it, then a rename), the pose before the
 frame. A frame is finished when its PNG exists and the pose beside it is the one asked for now, so a re-run
 resumes where it stopped and re-renders only frames whose pose changed. A re-run with other settings than
 `render.json` records is refused (`overwrite` renders the folder again); the temporary files of a killed renderer
-are removed by the next run (`hashing.remove_orphans`).
+are removed by the next run (`store.remove_orphans`).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from ..hashing import atomic_write, file_hash, remove_orphans
+from ..store import atomic_write, file_hash, remove_orphans
 from .errors import RenderError
 from .rasterizer import FrameSpec
 

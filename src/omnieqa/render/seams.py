@@ -28,7 +28,7 @@ import numpy as np
 from ..errors import FileError, ParameterError
 from ..projection import contains_whole, equirect_to_perspective, face_fractions, visible_fraction
 from ..projection.geometry import camera_rotation
-from ..hashing import atomic_write
+from ..store import atomic_write
 from .episode_writer import pose_text
 from .openeqa import render_scene
 from .rasterizer import FrameSpec

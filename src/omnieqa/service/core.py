@@ -23,7 +23,8 @@ import numpy as np
 
 from ..config import MethodConfig, load_method
 from ..errors import OmniEQAError
-from ..memory import EpisodeMemory, default_cache_dir
+from ..memory import EpisodeMemory
+from ..store import default_cache_dir
 from ..pipeline import MemoryPool, Pipeline, SelectionResult
 from ..views import CandidateView
 from .store import (Conflict, EpisodeStore, NotFound, Snapshot, Upload, check_id, check_timestamp, inside,

@@ -12,7 +12,7 @@ A frame is acknowledged only once its file is on disk: written to a temporary na
 and the folder fsynced, so a kill -9 after the reply cannot lose it. An upload is checked completely (its pose and
 timestamp, and its bytes decoded) before anything is renamed into place or an episode is created, so a refused
 upload changes nothing: a file that is not an image, is truncated or has another size than the episode's frames,
-a timestamp that is not finite. Temporary files are named after their writer (`hashing.write_temp`), and a
+a timestamp that is not finite. Temporary files are named after their writer (`store.write_temp`), and a
 starting service removes those whose writer was killed (`remove_orphan_writes`).
 """
 
@@ -30,7 +30,7 @@ from PIL import Image
 
 from ..episode import Episode, Frame, Pose, classify_frame, load_episode
 from ..errors import ImageError, OmniEQAError
-from ..hashing import atomic_write, fsync_path, publish, remove_orphans, write_temp
+from ..store import atomic_write, fsync_path, publish, remove_orphans, write_temp
 from ..images import read_image
 
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
@@ -137,7 +137,7 @@ class Upload:
 
 
 def remove_orphan_writes(episodes_dir: Path) -> list[Path]:
-    """Remove what writers killed mid-write left (`hashing.remove_orphans`): uploads staged in the episodes folder
+    """Remove what writers killed mid-write left (`store.remove_orphans`): uploads staged in the episodes folder
     (never acknowledged) and metadata files in each episode's folder. Returns what it removed."""
     folders = [episodes_dir, *(p for p in sorted(episodes_dir.iterdir()) if p.is_dir())]
     return [removed for folder in folders for removed in remove_orphans(folder)]

@@ -14,7 +14,7 @@ import re
 from pathlib import Path
 from typing import Iterable, Sequence
 
-from ..jsonl import append_jsonl, read_jsonl
+from ..store import append_jsonl, read_jsonl
 from ..progress import progress_bar
 
 PROMPT = """You sort visual questions for training an image-question relevance model.

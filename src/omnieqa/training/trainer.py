@@ -36,7 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import OmniEQAError
 from ..images import read_image
-from ..jsonl import append_jsonl
+from ..store import append_jsonl
 from ..models.base import batches, pick_device
 from ..models.blip2 import DEFAULT_CHECKPOINT, itm_logits, lavis_text
 from ..models.hub import load_pretrained

@@ -1,4 +1,4 @@
-"""JSON Lines that survive being killed: every record is flushed and fsynced; a torn last line is skipped."""
+"""JSON Lines that survive being killed: every record is flushed and fsynced; a torn last line is skipped or cut."""
 
 from __future__ import annotations
 
@@ -29,3 +29,16 @@ def append_jsonl(path: str | Path, *records: dict) -> None:
             f.write(json.dumps(record) + "\n")
         f.flush()
         os.fsync(f.fileno())
+
+
+def cut_torn_line(path: Path) -> bytes:
+    """The complete lines of a JSONL file that a killed writer may have left with a torn last line (b"" when there
+    is no file): the torn line is cut off the file, so the next append starts a line of its own."""
+    if not path.exists():
+        return b""
+    data = path.read_bytes()
+    good = data.rfind(b"\n") + 1
+    if good < len(data):
+        with path.open("r+b") as f:
+            f.truncate(good)
+    return data[:good]
