@@ -285,6 +285,24 @@ def test_what_killed_lite_writers_left_is_swept_when_lite_uses_its_folder(tmp_pa
                                                                              folder.glob("labels-*.npy"))])
 
 
+def test_a_warm_start_reads_no_weight_bytes_and_keeps_the_digests(lite, monkeypatch):
+    """The packaged weights' digests come from the cache's hash ledger: a second load hashes nothing (issue 24,
+    start-up), and the digests are those of the files' bytes (hashlib over the files, the way it was computed)."""
+    import hashlib
+
+    weights = lite_vision.weights_path()
+    hashed = {weights, *(f for f in lite.minilm.files if f.suffix == ".safetensors")}  # 5 MB and 91 MB
+    reads = []
+    original = Path.open
+    monkeypatch.setattr(Path, "open", lambda self, *a, **k: reads.append(self) or original(self, *a, **k))
+    again = load_model("lite", device="cpu")
+    assert not hashed & set(reads) and again.describe() == lite.describe()
+    monkeypatch.undo()
+    h = hashlib.blake2b(digest_size=16)
+    h.update(weights.name.encode() + b"\0" + hashlib.blake2b(weights.read_bytes()).digest())
+    assert again.weights_digest == h.hexdigest()
+
+
 def test_fingerprint_follows_weight_bytes_vocabulary_and_calibration(lite, tmp_path, monkeypatch):
     # the fingerprint does not depend on the embeddings' values: skip recomputing them for each variant
     monkeypatch.setattr(lite_module, "cached_text_embeddings", lambda texts, *a: torch.zeros(len(texts), 384))

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 from dataclasses import dataclass
 from importlib import resources
@@ -34,7 +33,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from ..answer.openai_api import OpenAIAnswerer
-from ..store import append_jsonl, read_jsonl
+from ..store import append_jsonl, read_jsonl, replacing
 from ..progress import progress_bar
 
 _MARKUP = re.compile(r"[*_`]+|^[ \t]*(?:#+|>)", re.MULTILINE)  # emphasis, code, heading and quote marks
@@ -145,15 +144,11 @@ def judge_predictions(records: Sequence[dict], judge: LLMMatchJudge, out: str | 
     "openeqa_truncation" (whether the judge saw the prediction cut after its last period), to `out`.
     Returns counts: judged, failed, cached."""
     counts = {"judged": 0, "failed": 0, "cached": 0}
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    with tmp.open("w") as f:
+    with replacing(Path(out)) as tmp, tmp.open("w") as f:  # a killed judge leaves the old file, or none
         for record in progress_bar(records, len(records), f"judging with {judge.model}", enabled=show_progress):
             verdict = judge.judge(record)
             counts["cached"] += verdict.cached
             counts["judged" if verdict.mark is not None else "failed"] += 1
             f.write(json.dumps({**record, "mark": verdict.mark, "judge": judge.model,
                                 "judge_reply": verdict.reply, "openeqa_truncation": judge.truncation}) + "\n")
-    os.replace(tmp, out)
     return counts

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -26,9 +25,8 @@ from ..answer import Answerer
 from ..config import MethodConfig, load_method
 from ..checks import check_at_least, check_choice, check_device, check_folder, check_output_file
 from ..errors import EpisodeError, ParameterError
-from ..store import append_jsonl, read_jsonl
 from ..memory import KEEPS
-from ..store import default_cache_dir
+from ..store import append_jsonl, cut_torn_line, default_cache_dir, read_jsonl, write_json
 from ..models import Scores, load_model
 from ..pipeline import MemoryPool, Pipeline
 from ..progress import progress_bar
@@ -45,18 +43,12 @@ class PredictionLog:
         self.path = Path(path)
         self.keys: set[Key] = set()
         self.answerers: set[str] = set()  # every answerer a prediction here names
-        if self.path.exists():
-            data = self.path.read_bytes()
-            good = data.rfind(b"\n") + 1
-            if good < len(data):  # a torn last line from a kill: drop it, it will be redone
-                with self.path.open("r+b") as f:
-                    f.truncate(good)
-            for line in data[:good].splitlines():
-                if line.strip():
-                    record = json.loads(line)
-                    self.keys.add(record_key(record))
-                    if record.get("answerer") is not None:
-                        self.answerers.add(record["answerer"])
+        for line in cut_torn_line(self.path).splitlines():  # a torn last line from a kill: it will be redone
+            if line.strip():
+                record = json.loads(line)
+                self.keys.add(record_key(record))
+                if record.get("answerer") is not None:
+                    self.answerers.add(record["answerer"])
         self.path.parent.mkdir(parents=True, exist_ok=True)
 
     def __contains__(self, key: Key) -> bool:
@@ -110,10 +102,7 @@ class ScoreStore:
         table = self._table(key)
         table[self._id(question)] = {"score": scores.score[0].tolist(), "probability":
                                      None if scores.probability is None else scores.probability[0].tolist()}
-        self.root.mkdir(parents=True, exist_ok=True)
-        tmp = self.root / f".{key}.json.tmp"
-        tmp.write_text(json.dumps(table))
-        os.replace(tmp, self.root / f"{key}.json")
+        write_json(self.root / f"{key}.json", table)
 
 
 @dataclass
@@ -370,4 +359,4 @@ def _write_manifest(path: Path, questions, methods, ks, settings, shard, answere
                 "settings": list(settings), "shard": list(shard), "answerer": answerer,
                 "configuration": configuration,
                 "categories": {q.question_id: q.category for q in questions}}
-    path.write_text(json.dumps(manifest))
+    write_json(path, manifest)

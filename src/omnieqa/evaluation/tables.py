@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from ..selection import FALLBACKS
+from ..store import atomic_write, replacing
 from .judge import llm_match
 from .openeqa import CATEGORIES, load_questions
 from .runs import Key, record_key
@@ -160,7 +161,8 @@ def figure_vs_k(res: Results, path: Path) -> Path:
     ax.set_xticks(ks)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.savefig(path)
+    with replacing(path) as tmp:
+        fig.savefig(tmp, format=path.suffix.lstrip(".") or "png")
     return path
 
 
@@ -181,17 +183,16 @@ def read_manifests(manifests: Sequence[Path]) -> tuple[set[Key], dict[str, str]]
 def write_report(records: Sequence[dict], out: str | Path, k: int = 5, manifests: Sequence[Path] = ()) -> dict:
     """Write every table (Markdown and CSV), the figure and missing.txt into `out`; returns a summary."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     res = Results(records, *read_manifests(manifests))
     tables = {"table2": table2(res), "table3": table3(res), "table4": table4(res, k), "table_s3": table_s3(res, k),
               "table_s4": table_s4(res, k)}
     markdown = []
     for name, table in tables.items():
-        (out / f"{name}.csv").write_text(table.csv())
-        (out / f"{name}.md").write_text(table.markdown())
+        atomic_write(out / f"{name}.csv", table.csv().encode())
+        atomic_write(out / f"{name}.md", table.markdown().encode())
         markdown.append(table.markdown())
-    (out / "report.md").write_text("\n".join(markdown))
+    atomic_write(out / "report.md", "\n".join(markdown).encode())
     figure_vs_k(res, out / "llm_match_vs_k.png")
-    (out / "missing.txt").write_text("".join(f"{q}\t{m}\tk={kk}\t{s}\n" for q, m, kk, s in res.missing))
+    atomic_write(out / "missing.txt", "".join(f"{q}\t{m}\tk={kk}\t{s}\n" for q, m, kk, s in res.missing).encode())
     return {"predictions": len(res.by_key), "missing": len(res.missing), "judge_failures": len(res.failures),
             "tables": {name: t for name, t in tables.items()}}

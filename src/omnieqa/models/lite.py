@@ -154,8 +154,8 @@ class LiteRelevance:
         self.has_probability = self.calibration is not None
         self.redundancy = redundancy if redundancy is not None else calibration_for("lite", what="redundancy")
         self._vision = None
-        self.weights_digest = files_digest([weights_path()])
-        minilm_digest = files_digest(self.minilm.files, self.minilm.path)
+        self.weights_digest = files_digest([weights_path()], cache_dir=self.cache_dir)
+        minilm_digest = files_digest(self.minilm.files, self.minilm.path, self.cache_dir)
         self.names, self.owner = vocabulary()
         self.name_embeddings = cached_text_embeddings(self.names, minilm_digest, self.embed_text, self.cache_dir)
         prior, reference_digest = reference_prior()

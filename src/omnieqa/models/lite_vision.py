@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from ..errors import OmniEQAError
-from ..store import publish, remove_orphans, replacing, scratch_folder
+from ..store import HashLedger, publish, remove_orphans, replacing, scratch_folder
 from ..onnx_cpu import OnnxSession, cpu_features, saturating_int8_cpu  # noqa: F401 (lite's names for them)
 
 # 448 px, not the 224 px Lite0 was trained at: objects in a 90-degree face are small, and on the evidence set's fit
@@ -61,13 +61,14 @@ class ExportError(OmniEQAError, RuntimeError):
     """The ONNX export does not reproduce the torch model."""
 
 
-def files_digest(paths: Sequence[Path], root: Path | None = None) -> str:
-    """blake2b-128 over the files' names (relative to `root`) and bytes, in the order given."""
+def files_digest(paths: Sequence[Path], root: Path | None = None, cache_dir: Path | None = None) -> str:
+    """blake2b-128 over the files' names (relative to `root`) and their bytes' blake2b-512, in the order given.
+    The files' digests come from the hash ledger of `cache_dir` (default: the default cache), so a warm start
+    reads no weight bytes (`store.hashes` says when a recorded digest is trusted)."""
     h = hashlib.blake2b(digest_size=16)
-    for path in paths:
+    for path, digest in zip(paths, HashLedger(cache_dir).hashes(paths, digest_size=64)):
         h.update(str(path.relative_to(root) if root else path.name).encode() + b"\0")
-        with path.open("rb") as f:
-            h.update(hashlib.file_digest(f, "blake2b").digest())
+        h.update(bytes.fromhex(digest))
     return h.hexdigest()
 
 
