@@ -269,7 +269,7 @@ def test_a_store_of_the_older_format_is_migrated_once_and_reads_the_same_tensors
     assert set(got) == set(OLD_NAMES) and len(migrations) == 1
     for name, seed in OLD_NAMES.items():  # y20 was written twice: the later write wins, as it did
         assert _same(got[name], _old_fixture_tensors(seed, 1))
-    assert sorted(p.name for p in folder.iterdir() if not p.name.startswith("views.sqlite")) == []
+    assert not (folder / "store.index").exists() and not (folder / "store.data").exists()
     again = ViewStore(folder, OLD_KEY)
     assert set(again.read(list(OLD_NAMES))) == set(OLD_NAMES) and len(migrations) == 1, "migrated once"
     again.write([("new", _old_fixture_tensors(7, 1))])

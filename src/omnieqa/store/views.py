@@ -106,6 +106,8 @@ class ViewStore:
             try:
                 con = self._connection(create=True)
                 with _transaction(con):
+                    for statement in _SCHEMA:
+                        con.execute(statement)
                     if not self._ours(con):
                         _claim(con, self.settings_key)
                     con.executemany(f"{verb} INTO views VALUES (?, ?, ?, ?)", rows())
@@ -116,6 +118,10 @@ class ViewStore:
                 self._replace_damaged()
 
     def _ours(self, con: sqlite3.Connection) -> bool:
+        """Whether the database is a views store of this format and settings key (a reader may find a database
+        whose first writer has not made its tables yet)."""
+        if con.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'meta'").fetchone() is None:
+            return False
         meta = dict(con.execute("SELECT key, value FROM meta"))
         return meta == {"format": VIEW_FORMAT, "settings_key": self.settings_key}
 
@@ -135,9 +141,6 @@ class ViewStore:
         try:
             con.execute("PRAGMA journal_mode=WAL")
             con.execute("PRAGMA synchronous=FULL")  # a view is on disk when `write` returns, as a frame file is
-            with _transaction(con):
-                for statement in _SCHEMA:
-                    con.execute(statement)
         except BaseException:
             con.close()
             raise
@@ -152,9 +155,9 @@ class ViewStore:
             self._con = None
 
     def _migrate(self) -> None:
-        """Move the views of the older store into the database, once (under the folder's lock, so one process
+        """Move the views of the older store into the database, once (under the old index's lock, so one process
         does it), then remove the old files. Views written since win over migrated ones."""
-        with locked(self.path):
+        with locked(self.folder / OLD_FILES[1]):
             if not (self.folder / OLD_FILES[1]).exists():
                 return
             self._insert(lambda: (_row(digest, None, features) for digest, features in
@@ -163,7 +166,7 @@ class ViewStore:
                 (self.folder / name).unlink(missing_ok=True)
 
     def _replace_damaged(self) -> None:
-        """Remove a database file SQLite finds damaged (under the folder's lock, and only if no other writer
+        """Remove a database file SQLite finds damaged (under the database's lock, and only if no other writer
         replaced it first); readers holding it open notice the new file by its inode."""
         with locked(self.path):
             self._close()
