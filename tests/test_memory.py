@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -361,8 +362,6 @@ def test_a_write_syncs_the_file_then_its_folder_after_the_rename(tmp_path, monke
 def test_a_frame_file_written_before_the_store_package_is_read_as_it_was():
     """tests/data/old_store/frames holds a frame file the code before `omnieqa.store` wrote (its SOURCES.md): it
     is complete and read, bit for bit, so memories built then open without re-encoding."""
-    from pathlib import Path
-
     store = FrameStore(Path(__file__).parent / "data" / "old_store")
     frame_hash, key = "0123456789abcdef0123456789abcdef", "c55da70f110ef0d2"
     assert store.looks_complete(frame_hash, key) and not store.looks_complete(frame_hash, "another key")
@@ -370,3 +369,25 @@ def test_a_frame_file_written_before_the_store_package_is_read_as_it_was():
     rng = np.random.default_rng(0)
     assert torch.equal(got["embedding"], torch.from_numpy(rng.standard_normal((6, 8)).astype(np.float16)))
     assert torch.equal(got["vision"], torch.from_numpy(rng.standard_normal((6, 3, 4)).astype(np.float32)))
+
+
+def test_the_hash_ledger_keeps_the_records_of_a_process_that_wrote_while_it_hashed(tmp_path, monkeypatch):
+    """Two processes sharing a cache: one records file `a` while the other is hashing `b` (after it read the
+    ledger); the later write merges, under the ledger's lock, what is on disk by then, so both records stay."""
+    from omnieqa.store import HashLedger, hashes
+
+    a, b = tmp_path / "a.bin", tmp_path / "b.bin"
+    a.write_bytes(b"a" * 100)
+    b.write_bytes(b"b" * 100)
+    original = hashes.hash_recorded
+
+    def meanwhile(path, *args):
+        if path == b:
+            HashLedger(tmp_path / "cache").hashes([a])  # the other process, done before this one writes
+        return original(path, *args)
+
+    monkeypatch.setattr(hashes, "hash_recorded", meanwhile)
+    HashLedger(tmp_path / "cache").hashes([b])
+    records = json.loads((tmp_path / "cache" / "file-hashes.json").read_text())
+    assert {Path(p).name: r["hash"] for p, r in records.items()} == {"a.bin": hashes.file_hash(a),
+                                                                     "b.bin": hashes.file_hash(b)}
