@@ -260,9 +260,9 @@ lite_vision.export_onnx(Head(), Path(sys.argv[1]), 32)
 """
 _KILLED_QUANTISER = """import os, sys
 from pathlib import Path
-from omnieqa import hashing
+from omnieqa import store
 
-with hashing.scratch_folder(Path(sys.argv[1])) as tmp:
+with store.scratch_folder(Path(sys.argv[1])) as tmp:
     (tmp / "prepared.onnx").write_bytes(b"x")
     os._exit(9)
 """
@@ -272,7 +272,7 @@ def test_what_killed_lite_writers_left_is_swept_when_lite_uses_its_folder(tmp_pa
     import subprocess
     import sys
 
-    from omnieqa.hashing import replacing
+    from omnieqa.store import replacing
 
     folder = tmp_path / "lite"
     for script, name in ((_KILLED_EXPORT, "export.onnx"), (_KILLED_QUANTISER, "int8.onnx")):
@@ -283,6 +283,24 @@ def test_what_killed_lite_writers_left_is_swept_when_lite_uses_its_folder(tmp_pa
         cached_text_embeddings(["bed"], "weights", lambda texts: torch.zeros(len(texts), 4), tmp_path)
         assert sorted(p.name for p in folder.iterdir()) == sorted([live.name, *(p.name for p in
                                                                              folder.glob("labels-*.npy"))])
+
+
+def test_a_warm_start_reads_no_weight_bytes_and_keeps_the_digests(lite, monkeypatch):
+    """The packaged weights' digests come from the cache's hash ledger: a second load hashes nothing (issue 24,
+    start-up), and the digests are those of the files' bytes (hashlib over the files, the way it was computed)."""
+    import hashlib
+
+    weights = lite_vision.weights_path()
+    hashed = {weights, *(f for f in lite.minilm.files if f.suffix == ".safetensors")}  # 5 MB and 91 MB
+    reads = []
+    original = Path.open
+    monkeypatch.setattr(Path, "open", lambda self, *a, **k: reads.append(self) or original(self, *a, **k))
+    again = load_model("lite", device="cpu")
+    assert not hashed & set(reads) and again.describe() == lite.describe()
+    monkeypatch.undo()
+    h = hashlib.blake2b(digest_size=16)
+    h.update(weights.name.encode() + b"\0" + hashlib.blake2b(weights.read_bytes()).digest())
+    assert again.weights_digest == h.hexdigest()
 
 
 def test_fingerprint_follows_weight_bytes_vocabulary_and_calibration(lite, tmp_path, monkeypatch):

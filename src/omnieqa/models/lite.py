@@ -50,7 +50,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..hashing import atomic_write
+from ..store import atomic_write
 from .base import Features, Scores, batches, l2_normalise, pick_device
 from .calibration import Calibration, calibration_for
 from .lite_vision import (HEAD, INPUT_SIZE, files_digest, lite_folder, load_vision, preprocess, quantisation_key,
@@ -139,7 +139,7 @@ class LiteRelevance:
     def __init__(self, device=None, encode_batch: int = 8, tau: float = TAU, cache_dir: str | Path | None = None,
                  backend: str = "auto", calibration: Calibration | None = None, input_size: int = INPUT_SIZE,
                  redundancy: Calibration | None = None):
-        from ..hashing import default_cache_dir
+        from ..store import default_cache_dir
 
         self.device = pick_device(device)
         self.tau = tau
@@ -154,8 +154,8 @@ class LiteRelevance:
         self.has_probability = self.calibration is not None
         self.redundancy = redundancy if redundancy is not None else calibration_for("lite", what="redundancy")
         self._vision = None
-        self.weights_digest = files_digest([weights_path()])
-        minilm_digest = files_digest(self.minilm.files, self.minilm.path)
+        self.weights_digest = files_digest([weights_path()], cache_dir=self.cache_dir)
+        minilm_digest = files_digest(self.minilm.files, self.minilm.path, self.cache_dir)
         self.names, self.owner = vocabulary()
         self.name_embeddings = cached_text_embeddings(self.names, minilm_digest, self.embed_text, self.cache_dir)
         prior, reference_digest = reference_prior()
