@@ -110,8 +110,9 @@ def test_py360convert_grid_is_reproduced_to_opencv_rounding(path):
         assert diff.mean() < 0.01, f"{face}: {diff.mean():.4f} grey levels from py360convert on its own grid"
         assert (diff > 0).mean() < 0.001 and diff.max() <= 8, f"{face}: {(diff > 0).mean():.5f}, {diff.max()}"
         differing += int((diff > 0).sum())
-    stated = re.search(r"at\s+most\s+([\d.]+)%\s+of\s+pixels\s+differ", (REPO / "README.md").read_text())
-    assert stated, "README states the share of pixels that differ from py360convert"
+    conventions = (REPO / "docs" / "design.md").read_text()
+    stated = re.search(r"at\s+most\s+([\d.]+)%\s+of\s+pixels\s+differ", conventions)
+    assert stated, "docs/design.md's conventions state the share of pixels that differ from py360convert"
     assert differing / (6 * n * n) <= float(stated.group(1)) / 100, f"{differing / (6 * n * n):.5%} differ"
 
 
