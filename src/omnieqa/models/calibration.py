@@ -16,8 +16,8 @@ reliability table of the result on the held-out questions.
 
 A second map of the same form serves MMR: its redundancy, the probability that a candidate view shows the evidence
 a chosen view shows, as a logistic map of t = -log(1 - cosine) of the two views' embeddings ("log1m"), so that a
-view identical to a chosen one is fully redundant (p -> 1 as the cosine -> 1; on the identity of the cosine the
-fit reached only 0.29 there, and MMR took near-duplicate frames of a walk). It is fitted on pairs of faces of the
+view identical to a chosen one is fully redundant (p -> 1 as the cosine -> 1, so a near-duplicate
+frame of a walk brings MMR no new evidence). It is fitted on pairs of faces of the
 same labelled questions, one face showing a question's evidence, the pair matching when the other does too, at
 the set's own odds (a view shares its evidence with few others). Without it lam weighs a
 probability against a cosine whose spread depends on the embedding: lite's pooled features span cosines 0.17-0.75

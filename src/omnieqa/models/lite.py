@@ -15,12 +15,10 @@ the geometric mean, weighed by q, of how many times likelier than a typical indo
 the question may mean, p_ref being the mean class distribution of the cube faces of a fixed reference set of real
 indoor panoramas (`data/lite_reference.json`, made by `benchmarks/lite_reference.py`; never the episode's own
 views). A typical view scores 1 for every question, so every question is on one scale: a label such as "home
-theater" that the classifier gives every room no longer outscores the evidence of a rarer one. Each class is divided
+theater" that the classifier gives every room does not outscore the evidence of a rarer one. Each class is divided
 by its own reference probability, so the rarer of the labels a question may mean weigh more, and the geometric mean
-keeps one label's noise from outweighing the others. On the evidence set's fit half this ranks the evidence best
-(mean reciprocal rank of the first evidence face 0.661) of the arithmetic mean of the same ratios (0.653) and the
-ratio of the means, sum_c q(c) p(c | view) / sum_c q(c) p_ref(c) (0.634, the score before; it ranks each question's
-views as the plain label match does). The match probability is a logistic map of log(score) fitted on labelled
+keeps one label's noise from outweighing the others (docs/lite.md compares it with the other scores tried). The
+match probability is a logistic map of log(score) fitted on labelled
 evidence (`calibration.py`, `benchmarks/calibrate.py`), so presets' gamma, tau and lam mean for `lite` what they
 mean for BLIP-2. The view embedding is the L2-normalised pooled feature; MMR weighs its cosine through a second
 fitted map, the probability that one view shows what another shows (`calibration.py`), so that lam weighs two
@@ -28,8 +26,8 @@ probabilities.
 
 Good at: large furniture, fixtures and room types (bed, sofa, washbasin, refrigerator, stove, television,
 wardrobe). Bad at: small objects inside a view (ImageNet labels describe the whole view), things with no
-ImageNet class (mirror, painting, chandelier, trees), colours, counts and text. The README's "lite" section gives
-its evidence recall; use BLIP-2 for real work.
+ImageNet class (mirror, painting, chandelier, trees), colours, counts and text (its evidence recall:
+docs/benchmarks.md); use BLIP-2 for real work.
 
 Everything constant is cached by content under the cache folder: the class-name embeddings (keyed by the
 vocabulary and the MiniLM weights) and the ONNX exports (keyed by the weights, the input size, the head and, for
