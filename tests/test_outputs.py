@@ -40,8 +40,8 @@ def _select_json(args) -> dict:
 
 @pytest.mark.parametrize("spec", ["ours:uniform=index", "mmr:similarity=cosine"])
 def test_select_takes_the_method_specs_eval_run_takes(spec, base_args, sample_episode_dir, tiny_blip2, tmp_path):
-    """The README's variants run in `select`, as the same configuration `eval run` builds from them (both call
-    `load_method`), and choose what a pipeline of that configuration chooses."""
+    """The variants the README and docs/design.md name run in `select`, as the same configuration `eval run` builds
+    from them (both call `load_method`), and choose what a pipeline of that configuration chooses."""
     data = _select_json([*base_args, "--method", spec])
     model = f"blip2:{tiny_blip2}"
     expected = load_method(spec).override(model=model, face_size=64)
