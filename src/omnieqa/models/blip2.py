@@ -3,7 +3,11 @@
 Split so the vision encoder runs once per view:
 - `encode`: pixels -> ViT-g vision states (N, 677, 1408) at 364 px, kept in fp16 on a GPU; plus the view embedding,
   the mean of the 32 query outputs of an image-only Q-Former pass (N, 768), as the paper's diversity embedding;
-- `score`: per question only the Q-Former and the ITM head run over the kept states, in chunks of views.
+- `score`: per question only the Q-Former and the ITM head run over the kept states, in chunks of views. With a
+  `shortlist` of N, BLIP-2's two-stage retrieval: the contrastive (ITC) similarity ranks every view (the max over
+  the 32 query features against the question's, as `Blip2ForImageTextRetrieval` computes with
+  `use_image_text_matching_head=False`) and ITM runs on the N best only. ITC needs no Q-Former pass per
+  question and view, so a question over 20k views costs the ITM of N views plus one matrix product.
 Only the vision encoder runs in the vision dtype (fp16 on a GPU, as LAVIS runs it): everything after it (query
 tokens, Q-Former, text embeddings, layer norms, ITM head, projections) is loaded and kept in fp32, and the vision
 states are cast up before they enter the Q-Former, so `matmul_precision="highest"` is LAVIS's exact fp32. ITM logits are the mean of the ITM head over the 32 query outputs; the score is
@@ -63,6 +67,39 @@ def query_outputs(model, vision: torch.Tensor) -> torch.Tensor:
                          encoder_hidden_states=vision,
                          encoder_attention_mask=torch.ones(vision.shape[:-1], dtype=torch.long,
                                                            device=vision.device)).last_hidden_state
+
+
+def itc_image_features(model, vision: torch.Tensor) -> torch.Tensor:
+    """(N, 32, Dp) normalised ITC features of kept vision states (N, S, Dv): the image-only Q-Former's query
+    outputs through `vision_projection`."""
+    return projected_queries(model, query_outputs(model, vision))
+
+
+def projected_queries(model, queries: torch.Tensor) -> torch.Tensor:
+    """(N, 32, Dp) normalised `vision_projection` of image-only query outputs (N, 32, Dq)."""
+    queries = queries.to(model.vision_projection.weight.dtype)
+    return torch.nn.functional.normalize(model.vision_projection(queries), dim=-1)
+
+
+def itc_text_features(model, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
+    """(Q, Dp) normalised ITC features of tokenised questions: the text-only Q-Former's first token through
+    `text_projection`."""
+    device = model.query_tokens.device
+    hidden = model.qformer(query_embeds=model.embeddings(input_ids=input_ids.to(device)), query_length=0,
+                           attention_mask=attention_mask.to(device)).last_hidden_state
+    first = hidden[:, 0, :].to(model.text_projection.weight.dtype)
+    return torch.nn.functional.normalize(model.text_projection(first), dim=-1)
+
+
+def itc_similarity(image: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+    """(Q, N) ITC similarity: for each question (Q, Dp) the max over a view's query features (N, 32, Dp)."""
+    return torch.einsum("nkd,qd->qnk", image.to(text.dtype), text).amax(dim=-1)
+
+
+def shortlist_of(similarity: torch.Tensor, n: int) -> torch.Tensor:
+    """(Q, n) indices of each question's n most similar views, in view order (ties by the lower index)."""
+    order = torch.sort(-similarity, dim=1, stable=True).indices[:, :n]
+    return order.sort(dim=1).values
 
 
 def itm_logits(model, vision: torch.Tensor, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
@@ -139,14 +176,17 @@ class Blip2Relevance:
 
     @torch.inference_mode()
     def encode(self, views: Sequence[np.ndarray]) -> Features:
-        """{"vision": (N, S, Dv) in the vision dtype, "embedding": (N, Dq) float32}, on CPU."""
-        states, embeddings = [], []
+        """{"vision": (N, S, Dv) in the vision dtype, "embedding": (N, Dq) float32, "itc": (N, 32, Dp) float32},
+        on CPU."""
+        states, embeddings, itc = [], [], []
         for chunk in batches(len(views), self.encode_batch):
             pixels = self.transform(views[chunk], self.device, self.dtype)
             vision = self.model.vision_model(pixel_values=pixels).last_hidden_state
-            embeddings.append(query_outputs(self.model, vision).mean(dim=1).float().cpu())
+            queries = query_outputs(self.model, vision)
+            embeddings.append(queries.mean(dim=1).float().cpu())
+            itc.append(projected_queries(self.model, queries).float().cpu())
             states.append(vision.cpu())
-        return {"vision": torch.cat(states), "embedding": torch.cat(embeddings)}
+        return {"vision": torch.cat(states), "embedding": torch.cat(embeddings), "itc": torch.cat(itc)}
 
     def tokenize(self, questions: Sequence[str]) -> dict[str, torch.Tensor]:
         return self.tokenizer([lavis_text(q) for q in questions], padding="longest", truncation=True,
@@ -157,21 +197,58 @@ class Blip2Relevance:
         return {**features, "vision": features["vision"].to(self.device)}
 
     @torch.inference_mode()
-    def score(self, features: Features, questions: Sequence[str]) -> Scores:
+    def score(self, features: Features, questions: Sequence[str], shortlist: int | None = None) -> Scores:
+        """(Q, N) ITM scores of the views' features; with `shortlist` < N, ITM only on each question's `shortlist`
+        views of highest ITC similarity: the others get probability 0 and score -inf, and a shortlisted view's
+        probability is at least the smallest positive float32, so no view outside is ever preferred to one in."""
         with float32_matmul_precision(self.matmul_precision):
-            return self._score(features, questions)
+            n = features["vision"].shape[0] if "vision" in features else features["itc"].shape[0]
+            if shortlist is None or shortlist >= n:
+                return self._score(features, questions)
+            return self._score_shortlist(features, questions, shortlist)
+
+    def _question_tokens(self, tokens: dict[str, torch.Tensor], q: int) -> tuple[torch.Tensor, torch.Tensor]:
+        ids = tokens["input_ids"][q:q + 1, : int(tokens["attention_mask"][q].sum())]
+        return ids, torch.ones_like(ids)
+
+    def _itm(self, vision: torch.Tensor, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(N, 2) ITM logits of one question against vision states (N, S, Dv), in chunks of `score_batch`."""
+        logits = torch.empty(vision.shape[0], 2)
+        for chunk in batches(vision.shape[0], self.score_batch):
+            logits[chunk] = itm_logits(self.model, vision[chunk].to(self.device), ids, mask).cpu()
+        return logits
 
     def _score(self, features: Features, questions: Sequence[str]) -> Scores:
         vision = features["vision"]
         tokens = self.tokenize(questions)
-        logits = torch.empty(len(questions), vision.shape[0], 2)
-        for q in range(len(questions)):
-            ids = tokens["input_ids"][q:q + 1, : int(tokens["attention_mask"][q].sum())]
-            mask = torch.ones_like(ids)
-            for chunk in batches(vision.shape[0], self.score_batch):
-                logits[q, chunk] = itm_logits(self.model, vision[chunk].to(self.device), ids, mask).cpu()
+        logits = torch.stack([self._itm(vision, *self._question_tokens(tokens, q)) for q in range(len(questions))])
         score = (logits[..., 1] - logits[..., 0]).numpy()
         probability = logits.softmax(dim=-1)[..., 1].numpy()
+        return Scores(score=score, probability=probability)
+
+    @torch.inference_mode()
+    def itc(self, features: Features, questions: Sequence[str]) -> np.ndarray:
+        """(Q, N) ITC similarity of the questions to the views (`features["itc"]`, else from the vision states)."""
+        image = features.get("itc")
+        if image is None:
+            image = torch.cat([itc_image_features(self.model, features["vision"][c].to(self.device)).cpu()
+                               for c in batches(features["vision"].shape[0], self.score_batch)])
+        tokens = self.tokenize(questions)
+        text = itc_text_features(self.model, tokens["input_ids"], tokens["attention_mask"])
+        return itc_similarity(image.to(self.device), text).float().cpu().numpy()
+
+    def _score_shortlist(self, features: Features, questions: Sequence[str], n: int) -> Scores:
+        similarity = torch.from_numpy(self.itc(features, questions))
+        picked = shortlist_of(similarity, n)
+        tokens = self.tokenize(questions)
+        score = np.full(tuple(similarity.shape), -np.inf, dtype=np.float32)
+        probability = np.zeros(tuple(similarity.shape), dtype=np.float32)
+        for q in range(len(questions)):
+            rows = picked[q]
+            logits = self._itm(features["vision"][rows], *self._question_tokens(tokens, q))
+            score[q, rows.numpy()] = (logits[:, 1] - logits[:, 0]).numpy()
+            p = logits.softmax(dim=-1)[:, 1].numpy()
+            probability[q, rows.numpy()] = np.maximum(p, np.finfo(np.float32).tiny)
         return Scores(score=score, probability=probability)
 
     def embed(self, features: Features) -> np.ndarray:
