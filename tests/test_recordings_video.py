@@ -294,6 +294,19 @@ def test_spherical_metadata_refuses_a_cubemap_by_name(panoramas, tmp_path):
     assert len(json.loads(accepted.stdout)["frames"]) == 2
 
 
+def test_a_mesh_projection_eac_is_refused_by_name_though_ffmpeg_does_not_read_it(panoramas, tmp_path):
+    plain = encode(tmp_path / "plain.mp4", *held(panoramas[:2]), faststart=False).read_bytes()
+    eac = tmp_path / "eac.mp4"
+    eac.write_bytes(with_spherical_box(plain, b"mshp"))
+    cache = tmp_path / "cache"
+    for command in (["inspect", str(eac)], ["ingest", str(eac), "--model", "lite", "--cache", str(cache)]):
+        refused = runner.invoke(app, command)
+        assert refused.exit_code == 2 and refused.output.count("\n") == 1, refused.output
+        assert "eac.mp4: declares a mesh projection (sv3d mshp, how YouTube's equi-angular cubemap EAC" in \
+            refused.output
+    assert not cache.exists()
+
+
 def test_bad_recording_options_are_one_line(panoramas, tmp_path):
     video = encode(tmp_path / "walk.mp4", *held(panoramas[:1]))
     (tmp_path / "notes.mp4").write_text("not a video")

@@ -62,30 +62,60 @@ def open_video(path: Path):
     try:
         if not container.streams.video:
             raise EpisodeError(path, "holds no video stream")
+        if b"mshp" in _sv3d_projections(path):  # FFmpeg does not read this box: it would pass as plain video
+            raise EpisodeError(path, "declares a mesh projection (sv3d mshp, how YouTube's equi-angular cubemap EAC "
+                                     "is stored) in its spherical metadata; only equirectangular 360 videos can be "
+                                     "read (convert it, e.g. with FFmpeg's v360 filter)")
         yield container, container.streams.video[0]
     finally:
         container.close()
 
 
+def _boxes(f, start: int, end: int) -> Iterator[tuple[bytes, int, int]]:
+    """(type, offset of its body, end) of each ISO BMFF box between start and end of file f (32-bit size, 4-byte
+    type; size 1: a 64-bit size follows; size 0: to the end); stops at bytes that are not a box."""
+    position = start
+    while position + 8 <= end:
+        f.seek(position)
+        size, kind = struct.unpack(">I4s", f.read(8))
+        body = position + 8
+        if size == 1:
+            size, body = struct.unpack(">Q", f.read(8))[0], body + 8
+        if (size < 8 and size != 0) or not kind.isalnum():  # not a box: not an MP4 (or a damaged one)
+            return
+        yield kind, body, end if size == 0 else min(position + size, end)
+        if size == 0:
+            return
+        position += size
+
+
 def _top_level_boxes(path: Path) -> set[bytes]:
-    """The types of an MP4/MOV file's top-level boxes (ISO BMFF: 32-bit size, 4-byte type; size 1: a 64-bit size
-    follows; size 0: to the end); empty for a file of another kind."""
-    found: set[bytes] = set()
-    total = path.stat().st_size
+    """The types of an MP4/MOV file's top-level boxes; empty for a file of another kind."""
     with path.open("rb") as f:
-        position = 0
-        while position + 8 <= total:
-            f.seek(position)
-            size, kind = struct.unpack(">I4s", f.read(8))
-            if size == 1:
-                size = struct.unpack(">Q", f.read(8))[0]
-            if (size < 8 and size != 0) or not kind.isalnum():  # not a box: not an MP4 (or a damaged one)
-                return found
-            found.add(kind)
-            if size == 0:
-                break
-            position += size
-    return found
+        return {kind for kind, _, _ in _boxes(f, 0, path.stat().st_size)}
+
+
+# The boxes from the file down to Google's Spherical Video V2 projection box, and the bytes between each one's
+# header and its first child: stsd's version, flags and entry count; a visual sample entry (whatever its codec:
+# None) has 78 bytes of fixed fields (ISO 14496-12: reserved, data reference index, picture fields).
+_TO_PROJ = ((b"moov", 0), (b"trak", 0), (b"mdia", 0), (b"minf", 0), (b"stbl", 0), (b"stsd", 8), (None, 78),
+            (b"sv3d", 0), (b"proj", 0))
+
+
+def _sv3d_projections(path: Path) -> set[bytes]:
+    """The projection boxes (b"equi", b"cbmp", b"mshp") in the `sv3d/proj` box of any track's sample entry; empty
+    when the file declares none (or is not an MP4/MOV)."""
+    found: set[bytes] = set()
+    with path.open("rb") as f:
+        def walk(start: int, end: int, depth: int) -> None:
+            for kind, body, stop in list(_boxes(f, start, end)):
+                if depth == len(_TO_PROJ):
+                    found.add(kind)
+                elif _TO_PROJ[depth][0] in (None, kind):
+                    walk(body + _TO_PROJ[depth][1], stop, depth + 1)
+
+        walk(0, path.stat().st_size, 0)
+    return found - {b"prhd"}
 
 
 def _reason(exc) -> str:
