@@ -167,3 +167,24 @@ def test_the_docs_pages_module_docstrings_name_exist():
              for page in re.findall(r"docs/[\w./-]+\.md", ast.get_docstring(ast.parse(path.read_text())) or "")}
     missing = [f"{path}: {page}" for path, page in sorted(named) if not (SRC.parent / page).is_file()]
     assert named and not missing, f"docs pages named but missing: {missing}"
+
+
+# Calls that put bytes in a file; outside the store they would write without its atomic rename, fsync and orphan
+# sweeping. `open(path, "w")` is allowed only on a temporary path the store handed out (`replacing`).
+WRITERS = {"write_text", "write_bytes", "savefig", "imwrite", "replace", "rename", "move", "save_file"}
+
+
+def test_every_file_is_written_through_the_store():
+    """Outside `store/`, no module writes a file with a call of its own (`Path.write_text`, `savefig`,
+    `cv2.imwrite`, `os.replace`, ...): every byte the project keeps goes through the storage package."""
+    found = []
+    for path in modules().values():
+        if path.relative_to(PACKAGE).parts[0] == "store":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr in WRITERS:
+                if node.func.attr == "replace" and not (isinstance(node.func.value, ast.Name)
+                                                        and node.func.value.id == "os"):
+                    continue  # str.replace, dataclasses.replace
+                found.append(f"{path.relative_to(SRC)}:{node.lineno} .{node.func.attr}(")
+    assert not found, "files written outside omnieqa/store: " + ", ".join(found)

@@ -80,10 +80,16 @@ def read_image(path: str | Path, reduce: int = 1) -> np.ndarray:
 
 def write_image(path: str | Path, image: np.ndarray) -> Path:
     """Write a uint8 (H, W, 3) RGB array; the format follows the suffix (PNG, JPEG, WEBP)."""
+    from .store import atomic_write
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR)):
-        raise ImageError(path, "could not be written (unsupported suffix or unwritable folder)")
+    try:
+        ok, data = cv2.imencode(path.suffix, cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR))
+    except cv2.error:
+        ok = False
+    if not ok:
+        raise ImageError(path, "could not be written (unsupported suffix)")
+    atomic_write(path, data.tobytes())
     return path
 
 

@@ -29,7 +29,7 @@ from .images import IMAGE_SUFFIXES
 from .images import write_image
 from .layouts import parse_layout
 from .memory import KEEPS, ProjectionSettings, build_memory
-from .store import default_cache_dir
+from .store import atomic_write, default_cache_dir
 from .models.spec import parse_spec
 from .progress import progress_bar
 from .projection.maps import check_interpolation
@@ -121,7 +121,7 @@ def ingest(episode: Episode | str | Path, out: str | Path, face_size: int | None
                    no_rotation=no_rotation,
                    model=memory.model.spec if memory else None, memory_key=memory.key if memory else None,
                    keep=keep if memory else None, view_ids=[v.id for v in views], **(extra or {}))
-    (out / "ingest.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write(out / "ingest.json", (json.dumps(summary, indent=2) + "\n").encode())
     return result
 
 

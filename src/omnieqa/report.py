@@ -25,6 +25,7 @@ import numpy as np
 from .episode import Episode
 from .errors import counted
 from .images import write_image
+from .store import atomic_write, save_figure
 from .layouts import parse_view_name
 from .projection import in_view
 from .projection.geometry import equirect_directions
@@ -87,8 +88,7 @@ def score_distribution_figure(relevance: np.ndarray, chosen: Sequence[int], labe
 def score_distribution_plot(path: Path, relevance: np.ndarray, chosen: Sequence[int], label: str,
                             gamma: float | None) -> Path:
     """`score_distribution_figure` saved as a PNG at `path`."""
-    score_distribution_figure(relevance, chosen, label, gamma).savefig(path)
-    return path
+    return save_figure(score_distribution_figure(relevance, chosen, label, gamma), path)
 
 
 def timeline_plot(path: Path, views: Sequence[CandidateView], relevance: np.ndarray, chosen: Sequence[int],
@@ -111,8 +111,7 @@ def timeline_plot(path: Path, views: Sequence[CandidateView], relevance: np.ndar
     ax.set_ylabel(label)
     ax.margins(y=0.15)
     fig.legend(loc="outside upper center", fontsize=7, ncol=7, frameon=False)
-    fig.savefig(path)
-    return path
+    return save_figure(fig, path)
 
 
 # what a model's raw score is (`Scores.score`), by the kind its description names
@@ -191,7 +190,7 @@ def write_selection_report(out: str | Path, episode: Episode, result, pixels: Se
     payload = result.to_json(candidates=True)
     if extra:
         payload.update(extra)
-    (out / "selection.json").write_text(json.dumps(payload, indent=2) + "\n")
+    atomic_write(out / "selection.json", (json.dumps(payload, indent=2) + "\n").encode())
     explanation = payload.get("explanation")  # about the selector's choice: refined views name their origin
     gamma = None if explanation is None else explanation["gamma"]
     by_index = {f.index: f for f in episode.frames}
@@ -201,7 +200,7 @@ def write_selection_report(out: str | Path, episode: Episode, result, pixels: Se
     rows = {**_header_rows(episode, result, result.config, explanation),
             **{key: value for key, value in (extra or {}).items() if isinstance(value, (str, int, float))}}
     path = out / "report.html"
-    path.write_text(_page(result, rows, legend, cards, plots))
+    atomic_write(path, _page(result, rows, legend, cards, plots).encode())
     return path
 
 

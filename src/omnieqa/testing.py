@@ -271,9 +271,10 @@ def make_vqav2(root: Path, split: str = "train", n_images: int = 48, seed: int =
     image, question texts shared across images ("is there a red shape?" is asked of every red image, "what colour
     is the circle?" of every circle), one of them generic ("what is in the picture?"). Files named and laid out
     as the official ones."""
-    import json
-
     import cv2
+
+    from .images import write_image
+    from .store import write_json
 
     rng = np.random.default_rng(seed)
     images = root / f"{split}2014"
@@ -292,7 +293,7 @@ def make_vqav2(root: Path, split: str = "train", n_images: int = 48, seed: int =
             half = int(rng.integers(8, 13))
             cv2.rectangle(canvas, (centre[0] - half, centre[1] - half), (centre[0] + half, centre[1] + half),
                           VQA_COLOURS[colour], -1)
-        cv2.imwrite(str(images / f"COCO_{split}2014_{image_id:012d}.jpg"), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
+        write_image(images / f"COCO_{split}2014_{image_id:012d}.jpg", canvas)
         for k, (text, answer) in enumerate([(f"is there a {colour} shape?", "yes"),
                                             (f"what colour is the {shape}?", colour),
                                             (f"is the {shape} {colour}?", "yes"),
@@ -302,8 +303,8 @@ def make_vqav2(root: Path, split: str = "train", n_images: int = 48, seed: int =
             questions.append({"image_id": image_id, "question": text, "question_id": qid})
             annotations.append({"question_id": qid, "image_id": image_id, "multiple_choice_answer": answer,
                                 "answers": [{"answer": answer, "answer_id": 1}]})
-    (root / f"v2_OpenEnded_mscoco_{split}_questions.json").write_text(json.dumps({"questions": questions}))
-    (root / f"v2_mscoco_{split}_annotations.json").write_text(json.dumps({"annotations": annotations}))
+    write_json(root / f"v2_OpenEnded_mscoco_{split}_questions.json", {"questions": questions})
+    write_json(root / f"v2_mscoco_{split}_annotations.json", {"annotations": annotations})
     return root
 
 

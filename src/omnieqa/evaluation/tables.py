@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from ..selection import FALLBACKS
-from ..store import atomic_write, replacing
+from ..store import atomic_write, save_figure
 from .judge import llm_match
 from .openeqa import CATEGORIES, load_questions
 from .runs import Key, record_key
@@ -161,9 +161,7 @@ def figure_vs_k(res: Results, path: Path) -> Path:
     ax.set_xticks(ks)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    with replacing(path) as tmp:
-        fig.savefig(tmp, format=path.suffix.lstrip(".") or "png")
-    return path
+    return save_figure(fig, path)
 
 
 def read_manifests(manifests: Sequence[Path]) -> tuple[set[Key], dict[str, str]]:

@@ -159,4 +159,6 @@ def write_calibration(spec: str, calibration: Calibration, path: Path) -> None:
     """Store `calibration` under `spec` in the JSON table at `path` (other entries are kept)."""
     table = json.loads(path.read_text()) if path.is_file() else {}
     table[spec] = calibration.to_json()
-    path.write_text(json.dumps(table, indent=2, sort_keys=True) + "\n")
+    from ..store import atomic_write
+
+    atomic_write(path, (json.dumps(table, indent=2, sort_keys=True) + "\n").encode())

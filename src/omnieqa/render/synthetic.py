@@ -11,6 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ..store import atomic_write
 from .scene import UP_TO_WORLD
 
 #: the room: x and z in [-HALF, HALF] m, floor at y = 0, ceiling at y = HEIGHT (habitat's world, y up)
@@ -138,6 +139,5 @@ def save_glb(trimesh, meshes: list, path: str | Path, up: str = "z") -> Path:
     for mesh in meshes:
         mesh.vertices = mesh.vertices @ to_file.T
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(trimesh.Scene(meshes).export(file_type="glb"))
+    atomic_write(path, trimesh.Scene(meshes).export(file_type="glb"))
     return path

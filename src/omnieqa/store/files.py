@@ -97,6 +97,16 @@ def scratch_folder(path: Path) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+@contextmanager
+def replacing_folder(path: Path) -> Iterator[Path]:
+    """A `scratch_folder` to fill, which replaces the folder `path` (and all in it) when the block ends; a killed
+    writer leaves `path` as it was and its scratch folder to `remove_orphans`."""
+    with scratch_folder(path) as tmp:
+        yield tmp
+        shutil.rmtree(path, ignore_errors=True)
+        os.replace(tmp, path)
+
+
 def write_temp(folder: Path, name: str, data: bytes) -> Path:
     """`data` in a new temporary file of `folder`, named after `name` and this process as its writer (as
     `replacing` names them, so `remove_orphans` takes a killed writer's away); a failed write leaves nothing. The
@@ -120,6 +130,13 @@ def atomic_write(path: Path, data: bytes) -> None:
 def write_json(path: Path, document, indent: int | None = None) -> None:
     """`document` as JSON in `path`, through `atomic_write`."""
     atomic_write(path, json.dumps(document, indent=indent).encode())
+
+
+def save_figure(figure, path: Path) -> Path:
+    """A matplotlib figure saved at `path` (its format from the suffix, PNG without one), through `replacing`."""
+    with replacing(path) as tmp:
+        figure.savefig(tmp, format=path.suffix.lstrip(".") or "png")
+    return path
 
 
 def remove_orphans(folder: Path) -> list[Path]:

@@ -14,7 +14,7 @@ import re
 from pathlib import Path
 from typing import Iterable, Sequence
 
-from ..store import append_jsonl, read_jsonl
+from ..store import append_jsonl, atomic_write, read_jsonl
 from ..progress import progress_bar
 
 PROMPT = """You sort visual questions for training an image-question relevance model.
@@ -64,7 +64,7 @@ def _ask(chunk: Sequence[str], llm, retries: int) -> dict[str, str]:
 def write_generic(labels: dict[str, str], path: str | Path) -> int:
     """The GENERIC questions, one a line, for a person to verify; returns how many."""
     generic = sorted(q for q, label in labels.items() if label == "GENERIC")
-    Path(path).write_text("".join(q + "\n" for q in generic))
+    atomic_write(Path(path), "".join(q + "\n" for q in generic).encode())
     return len(generic)
 
 

@@ -23,9 +23,7 @@ the data order), from which a restart resumes exactly, and finally `adapter/`, w
 from __future__ import annotations
 
 import math
-import os
 import random
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -36,7 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import OmniEQAError
 from ..images import read_image
-from ..store import append_jsonl
+from ..store import append_jsonl, remove_orphans, replacing_folder
 from ..models.base import batches, pick_device
 from ..models.blip2 import DEFAULT_CHECKPOINT, itm_logits, lavis_text
 from ..models.hub import load_pretrained
@@ -206,13 +204,10 @@ class Trainer:
 
     def save_checkpoint(self) -> Path:
         final = self._checkpoint_dir(self.step)
-        tmp = final.with_name(final.name + ".tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        self.model.save_pretrained(tmp / "adapter")
-        torch.save({"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                    "step": self.step}, tmp / "state.pt")
-        shutil.rmtree(final, ignore_errors=True)
-        os.replace(tmp, final)
+        with replacing_folder(final) as tmp:
+            self.model.save_pretrained(tmp / "adapter")
+            torch.save({"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                        "step": self.step}, tmp / "state.pt")
         return final
 
     def resume(self) -> bool:
@@ -220,8 +215,9 @@ class Trainer:
         from peft import set_peft_model_state_dict
         from safetensors.torch import load_file
 
-        found = sorted(p for p in (self.out / "checkpoints").glob("step-*") if not p.name.endswith(".tmp")
-                       and (p / "state.pt").is_file()) if (self.out / "checkpoints").is_dir() else []
+        folder = self.out / "checkpoints"
+        remove_orphans(folder)  # what a killed run was writing
+        found = sorted(p for p in folder.glob("step-*") if (p / "state.pt").is_file()) if folder.is_dir() else []
         if not found:
             return False
         latest = found[-1]
@@ -301,6 +297,6 @@ class Trainer:
             if stop_after is not None and done_here >= stop_after:
                 return self._checkpoint_dir(self.step) / "adapter"
         adapter = self.out / "adapter"
-        shutil.rmtree(adapter, ignore_errors=True)
-        self.model.save_pretrained(adapter)
+        with replacing_folder(adapter) as tmp:
+            self.model.save_pretrained(tmp)
         return adapter
