@@ -364,3 +364,35 @@ def test_inspect_and_select_take_a_bag(panoramas, tmp_path):
         shutil.copy(frame.path, folder / f"{frame.index:04d}.png")
     on_folder = runner.invoke(app, ["select", str(folder), *args, "--cache", str(tmp_path / "c2")])
     assert json.loads(on_bag.stdout)["candidates"] == json.loads(on_folder.stdout)["candidates"]
+
+
+def test_eval_run_takes_an_episode_that_is_a_video_as_the_folder_of_its_frames(panoramas, tmp_path):
+    """A frames root may hold an episode as `<episode history>.mp4`: its predictions are those of the folder of the
+    frames it samples, and the run's check counts it as present."""
+    from omnieqa.testing import make_tiny_qwen_vl
+
+    history = "hm3d-v0/000-hm3d-walk"
+    (tmp_path / "videos" / "hm3d-v0").mkdir(parents=True)
+    video = encode(tmp_path / "videos" / "hm3d-v0" / "000-hm3d-walk.mp4", *held(panoramas[:3]))
+    folder = tmp_path / "folders" / history
+    folder.mkdir(parents=True)
+    sampled = load_recording(video, cache_dir=tmp_path / "cache")
+    for frame in sampled.frames:  # the very files the recording extracted, so the memory knows them as the same
+        shutil.copy(frame.path, folder / f"{frame.index:05d}.png")
+    questions = tmp_path / "questions.json"
+    questions.write_text(json.dumps([{"question": q, "answer": "x", "category": "object recognition",
+                                      "question_id": f"q{i}", "episode_history": history}
+                                     for i, q in enumerate(["Where is the bed?", "What colour is the sofa?"])]))
+    qwen = make_tiny_qwen_vl(tmp_path / "qwen")
+    records = {}
+    for root in ("videos", "folders"):
+        out = tmp_path / f"{root}.jsonl"
+        result = runner.invoke(app, ["eval", "run", "--frames-root", str(tmp_path / root), "--questions",
+                                     str(questions), "--answerer", f"hf:{qwen}", "--out", str(out), "--k", "2",
+                                     "--setting", "original", "--cache", str(tmp_path / "cache"), "--device", "cpu",
+                                     "-q", "--method", "ours:model=lite,face_size=32"])
+        assert result.exit_code == 0, result.output
+        records[root] = [{k: v for k, v in json.loads(line).items() if k != "seconds"}
+                         for line in out.read_text().splitlines()]
+    assert len(records["videos"]) == 2 and records["videos"][0]["frames"] == len(sampled.frames) == 3
+    assert records["videos"] == records["folders"]

@@ -112,16 +112,24 @@ def category_counts(questions: Iterable[Question]) -> Counter:
     return Counter(q.category for q in questions)
 
 
-def episode_folder(frames_root: str | Path, episode_history: str) -> Path:
-    return Path(frames_root) / episode_history
+def episode_path(frames_root: str | Path, episode_history: str) -> Path | None:
+    """Where an episode lies under a frames root: its folder (of frames, or a ROS 2 bag), else a recording named
+    after it (`<episode history>.mp4`, `.bag`, `.mcap`, ...: `omnieqa.recordings`); None when there is neither."""
+    from ..recordings import RECORDING_SUFFIXES
+
+    path = Path(frames_root) / episode_history
+    if path.is_dir():
+        return path
+    return next((p for p in (path.with_name(path.name + s) for s in RECORDING_SUFFIXES) if p.is_file()), None)
 
 
-def load_setting(frames_root: str | Path, episode_history: str, setting: str,
-                 rotation_tolerance: float = 0.05) -> Episode:
-    """The episode in an observation setting; raises EpisodeError when its folder is missing."""
+def load_setting(frames_root: str | Path, episode_history: str, setting: str, rotation_tolerance: float = 0.05,
+                 recording=None, cache_dir: str | Path | None = None) -> Episode:
+    """The episode in an observation setting; raises EpisodeError when it is not under the frames root. A recording
+    is sampled as `recording` (RecordingOptions) says and extracted under `cache_dir`."""
     check_choice(setting, SETTINGS, "setting")
-    folder = episode_folder(frames_root, episode_history)
-    if not folder.is_dir():
-        raise EpisodeError(folder, "episode folder not found")
-    episode = load_episode(folder)
+    path = episode_path(frames_root, episode_history)
+    if path is None:
+        raise EpisodeError(Path(frames_root) / episode_history, "episode folder (or recording) not found")
+    episode = load_episode(path, recording=recording, cache_dir=cache_dir)
     return drop_rotation_frames(episode, rotation_tolerance).episode if setting == "no-rotation" else episode

@@ -32,7 +32,7 @@ from ..models import Scores, load_model
 from ..pipeline import MemoryPool, Pipeline
 from ..progress import progress_bar
 from ..projection.maps import check_interpolation
-from .openeqa import SETTINGS, Question, by_episode, load_setting, shard_episodes
+from .openeqa import SETTINGS, Question, by_episode, episode_path, load_setting, shard_episodes
 
 Key = tuple[str, str, int, str]  # question_id, method, k, setting
 
@@ -139,10 +139,10 @@ def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequenc
     done = PredictionLog(out)
     if done.keys:
         check_resumable(done, answerer, run_configuration(configs, keep))
-    if not any((root / e).is_dir() for e in episodes) and not done.keys:
+    if not any(episode_path(root, e) is not None for e in episodes) and not done.keys:
         problem = ("folder not found" if not root.is_dir() else
-                   f"none of the {len(episodes)} episodes of this run is in it (expected folders such as "
-                   f"{root / episodes[0]})" if episodes else "this shard has no episodes")
+                   f"none of the {len(episodes)} episodes of this run is in it (expected folders or recordings "
+                   f"such as {root / episodes[0]} or {root / episodes[0]}.mp4)" if episodes else "this shard has no episodes")
         raise EpisodeError(root, f"frames root: {problem}; nothing to predict")
     return configs
 
@@ -250,6 +250,7 @@ class SelectionJob:
     device: str | None = None
     keep: str = "all"
     interpolation: str | None = None  # None: each method's own
+    recording: object = None  # RecordingOptions of the episodes that are recordings (None: the defaults)
 
     def worker_job(self) -> WorkerJob:
         """This job as an engine runs it: each process or actor builds one `EpisodeWorker` of it."""
@@ -262,7 +263,7 @@ class EpisodeWorker:
 
     def __init__(self, job: SelectionJob):
         self.configs = [load_method(m).override(interpolation=job.interpolation) for m in job.methods]
-        self.frames_root, self.device = job.frames_root, job.device
+        self.job = job
         models: dict[str, object] = {}
         pool = MemoryPool(size=2 * len(job.settings))  # one episode's memories in every setting, shared by methods
         self.pipelines = []
@@ -278,7 +279,8 @@ class EpisodeWorker:
         out = GroupResult(group.episode_id, [])
         for setting, pending in group.pending.items():
             try:
-                episode = load_setting(self.frames_root, group.episode_id, setting)
+                episode = load_setting(self.job.frames_root, group.episode_id, setting, recording=self.job.recording,
+                                       cache_dir=self.job.cache_dir)
             except EpisodeError as exc:
                 out.missing = (str(exc.path), exc.problem)
                 return out
@@ -301,11 +303,12 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
                    settings: Sequence[str], frames_root: str | Path, answerer: Answerer, out: str | Path,
                    shard: tuple[int, int] = (0, 1), strict: bool = False, cache_dir: str | Path | None = None,
                    device: str | None = None, show_progress: bool = True, report=print, keep: str = "all",
-                   interpolation: str | None = None, engine=None) -> RunSummary:
+                   interpolation: str | None = None, engine=None, recording=None) -> RunSummary:
     """Run (or resume) an evaluation; see the module docstring. `report(message)` receives warnings such as a
     missing episode folder (once per episode, with the number of questions it affects). `keep` and
     `interpolation` (None: each method's own) are the memory settings of `omnieqa.memory.build_memory`. `engine`
-    (an `omnieqa.engines` engine, default local) runs the selections; answers and the predictions file stay here."""
+    (an `omnieqa.engines` engine, default local) runs the selections; answers and the predictions file stay here.
+    `recording` (RecordingOptions) samples the episodes that are recordings (a video or a ROS bag)."""
     here = engine is None or engine.local_device  # a Ray engine checks its actors' device on the cluster
     configs = {c.name: c for c in check_run(questions, methods, ks, settings, frames_root, out, shard, cache_dir,
                                             device if here else None, keep, interpolation, answerer.spec)}
@@ -333,7 +336,7 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
                 pending[setting] = keys
         if pending:
             work.append(EpisodeGroup(episode_id, qs, list(ks), pending))
-    job = SelectionJob(tuple(methods), tuple(settings), frames_root, cache_dir, device, keep, interpolation)
+    job = SelectionJob(tuple(methods), tuple(settings), frames_root, cache_dir, device, keep, interpolation, recording)
     for outcome in progress_bar(engine.run_groups(job.worker_job(), work), len(work), "episodes",
                                 enabled=show_progress):
         for item in outcome.selected:

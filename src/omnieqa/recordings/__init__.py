@@ -36,6 +36,7 @@ from ..store import HashLedger, atomic_write, default_cache_dir, remove_orphans
 from .video import VIDEO_SUFFIXES
 
 RecordingKind = Literal["video", "bag"]
+RECORDING_SUFFIXES = (*VIDEO_SUFFIXES, ".bag", ".mcap")  # of a recording file (a ROS 2 bag may be a folder)
 _FORMAT = 1  # of the frames index; a change re-extracts
 _PENDING = 4  # frames waiting for their PNG to be written
 
