@@ -138,7 +138,7 @@ def model_spec(spec: str, root: Path) -> tuple[str, str]:
         return spec, spec
     from omnieqa.testing import make_tiny_blip2
 
-    return f"blip2:{make_tiny_blip2(root / 'tiny_blip2')}", "tiny BLIP-2"
+    return f"blip2:local:{make_tiny_blip2(root / 'tiny_blip2')}", "tiny BLIP-2"
 
 
 def first_question_seconds(spec: str, method: str, episode, question: str, cache: Path, memory_root: Path,

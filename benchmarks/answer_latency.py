@@ -121,7 +121,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = make_tiny_qwen_vl(Path(tmp) / "q") if args.arch == "tiny" else \
             qwen2_vl_folder(Path(tmp) / "q", "2b" if args.arch == "real" else "7b", device)
-        answerer = load_answerer(f"hf:{folder}", device=device)
+        answerer = load_answerer(f"hf:local:{folder}", device=device)
         m = measure(answerer, args.views, args.size)
         name = torch.cuda.get_device_name() if device == "cuda" else "CPU"
         print(f"{args.arch} Qwen2-VL, random weights, {answerer.dtype}, on {name}")

@@ -377,7 +377,7 @@ def selection_rows(ctx: Context) -> dict:
     from selection_latency import real_size_flops, synthetic_episode
 
     frames, width = (6, 512) if ctx.smoke else (170, 2048)
-    spec = f"blip2:{ctx.blip2()}"
+    spec = f"blip2:local:{ctx.blip2()}"
     model = load_model(spec, device=ctx.device)
     episode = load_episode(synthetic_episode(ctx.work / "selection-episode", frames, width))
     pool, cache = MemoryPool(), ctx.work / "selection-cache"
@@ -434,7 +434,7 @@ def ingest_rows(ctx: Context) -> dict:
     frames, width = (8, 512) if ctx.smoke else (96, 2048)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 2
     episode = synthetic_episode(ctx.work / "ingest-episode", frames, width)
-    rates = measure(f"blip2:{ctx.blip2()}", episode, width // 4, ctx.device, cores, 16 if not ctx.smoke else 4, 1)
+    rates = measure(f"blip2:local:{ctx.blip2()}", episode, width // 4, ctx.device, cores, 16 if not ctx.smoke else 4, 1)
     bound = ""
     if not ctx.smoke:
         vision_gflop, _ = real_size_flops()
@@ -461,7 +461,7 @@ def answer_rows(ctx: Context) -> dict:
                          qwen2_vl_folder(folder, "7b", ctx.device), ctx.device)
     if ctx.device.startswith("cuda"):
         torch.cuda.empty_cache()
-    answerer, load_s = timed(lambda: load_answerer(f"hf:{folder}", device=ctx.device), ctx.device)
+    answerer, load_s = timed(lambda: load_answerer(f"hf:local:{folder}", device=ctx.device), ctx.device)
     shutil.rmtree(folder)  # 16 GB of the 7B's weights, loaded: the disk of a borrowed machine is not large
     m = measure(answerer, 5, 512, 128, runs=1 if ctx.smoke else 3)
     weights = sum(p.numel() * p.element_size() for p in answerer.model.parameters())

@@ -144,7 +144,7 @@ def main() -> None:
         face = args.width // 4
         print(f"{cores} cores, {face} px faces, best of {args.repeat}")
         tiny = make_tiny_blip2(tmp / "tiny")
-        for name, spec in (("lite (cpu)", "lite"), ("tiny BLIP-2 (cpu)", f"blip2:{tiny}")):
+        for name, spec in (("lite (cpu)", "lite"), ("tiny BLIP-2 (cpu)", f"blip2:local:{tiny}")):
             for budget, detail, threads, workers, shared in budgets:
                 print_rates(f"{name}, {budget} ({detail})", args.frames,
                             measure_with(threads, spec, episode, face, "cpu", workers, 8, args.repeat), shared)
@@ -154,7 +154,7 @@ def main() -> None:
             real = make_real_size_blip2(tmp / "real", dtype=torch.float16)
             gpu_episode = synthetic_episode(tmp / "episode_gpu", 4 * args.frames, 2048)
             print_rates(f"real-size BLIP-2 (cuda, fp16; {cores} decode threads)", 4 * args.frames,
-                        measure(f"blip2:{real}", gpu_episode, 512, "cuda", cores, 16, args.repeat))
+                        measure(f"blip2:local:{real}", gpu_episode, 512, "cuda", cores, 16, args.repeat))
 
 
 if __name__ == "__main__":

@@ -113,7 +113,7 @@ def tiny_section(tmp: Path, frames: int, face: int) -> None:
     model_dir = make_tiny_blip2(tmp / "tiny_blip2")
     episode_dir = synthetic_episode(tmp / "ep170", frames)
     episode = load_episode(episode_dir)
-    model = load_model(f"blip2:{model_dir}", device="cpu")
+    model = load_model(f"blip2:local:{model_dir}", device="cpu")
     settings = ProjectionSettings(face_size=face)
     start = time.perf_counter()
     memory = build_memory(episode, model, tmp / "cache", settings, show_progress=False)
@@ -187,7 +187,7 @@ def gpu_section(tmp: Path, views: int, arch: str) -> None:
     device = "cuda" if torch.cuda.is_available() else "cpu"
     folder = make_tiny_blip2(tmp / "gpu_tiny") if arch == "tiny" else \
         make_real_size_blip2(tmp / "real_size", torch.float16)
-    model = load_model(f"blip2:{folder}", device=device)
+    model = load_model(f"blip2:local:{folder}", device=device)
     rng = np.random.default_rng(0)
     pixels = [rng.integers(0, 256, (512, 512, 3), dtype=np.uint8) for _ in range(16)]
     batch = [pixels[i % 16] for i in range(views)]

@@ -81,7 +81,7 @@ def main() -> None:
     if spec == "tiny":
         from omnieqa.testing import make_tiny_blip2
 
-        spec = f"blip2:{make_tiny_blip2(tmp / 'tiny_blip2')}"
+        spec = f"blip2:local:{make_tiny_blip2(tmp / 'tiny_blip2')}"
     frames = sorted(synthetic_episode(tmp / "frames", args.frames + args.stream + args.load, args.width).iterdir())
     warm, streamed, load = (frames[:args.frames], frames[args.frames:args.frames + args.stream],
                             frames[args.frames + args.stream:])

@@ -19,7 +19,7 @@ def images():
 
 
 def test_prompt_has_one_numbered_image_block_per_image_in_order(tiny_qwen, images):
-    answerer = load_answerer(f"hf:{tiny_qwen}", device="cpu")
+    answerer = load_answerer(f"hf:local:{tiny_qwen}", device="cpu")
     parts = Prompt.named("gpt4v").parts("Where is the mug?", images)
     inputs = answerer.inputs(parts)
     tok = answerer.processor.tokenizer
@@ -44,14 +44,14 @@ def test_prompt_has_one_numbered_image_block_per_image_in_order(tiny_qwen, image
 
 
 def test_generation_is_deterministic_and_counts_tokens(tiny_qwen, images):
-    answerer = load_answerer(f"hf:{tiny_qwen}", device="cpu")
+    answerer = load_answerer(f"hf:local:{tiny_qwen}", device="cpu")
     first = answerer.answer("Where is the mug?", images)
     second = answerer.answer("Where is the mug?", images)
     assert first.text == second.text
     assert first.completion_tokens is not None and 1 <= first.completion_tokens <= 128
     assert first.prompt_tokens == answerer.inputs(Prompt.named("gpt4v").parts("Where is the mug?",
                                                                                images))["input_ids"].shape[1]
-    blind_answerer = load_answerer(f"blind:hf:{tiny_qwen}", device="cpu")
+    blind_answerer = load_answerer(f"blind:hf:local:{tiny_qwen}", device="cpu")
     blind = blind_answerer.answer("Where is the mug?", images)
     blind_inputs = answerer.inputs(blind_answerer.prompt.parts("Where is the mug?"))
     assert blind.prompt_tokens == blind_inputs["input_ids"].shape[1] and "pixel_values" not in blind_inputs
@@ -60,11 +60,11 @@ def test_generation_is_deterministic_and_counts_tokens(tiny_qwen, images):
 
 
 def test_pixel_bounds_resize(tiny_qwen, images):
-    answerer = load_answerer(f"hf:{tiny_qwen}", device="cpu", max_pixels=28 * 28 * 4)
+    answerer = load_answerer(f"hf:local:{tiny_qwen}", device="cpu", max_pixels=28 * 28 * 4)
     grid = answerer.inputs(["describe", images[2]])["image_grid_thw"][0].tolist()
     assert grid[1] * grid[2] <= 16, "max_pixels caps the visual tokens"
 
 
 def test_no_torchvision_imported(tiny_qwen, images):
-    load_answerer(f"hf:{tiny_qwen}", device="cpu").answer("q?", images[:1])
+    load_answerer(f"hf:local:{tiny_qwen}", device="cpu").answer("q?", images[:1])
     assert "torchvision" not in sys.modules

@@ -16,7 +16,7 @@ runner = CliRunner()
 def test_ask_json_with_a_server(sample_episode_dir, tiny_blip2, tmp_path):
     with ChatServer([(200, completion("On the sofa in the living room.", 40, 8), 0)]) as server:
         result = runner.invoke(app, ["ask", str(sample_episode_dir), "Where is the red sofa?", "--model",
-                                     f"blip2:{tiny_blip2}", "--face-size", "64", "-k", "3", "--answerer",
+                                     f"blip2:local:{tiny_blip2}", "--face-size", "64", "-k", "3", "--answerer",
                                      "openai:test-vlm", "--base-url", server.url, "--cache", str(tmp_path / "c"),
                                      "--json", "-q", "--out", str(tmp_path / "out")])
     assert result.exit_code == 0, result.output
@@ -34,9 +34,9 @@ def test_ask_json_with_a_server(sample_episode_dir, tiny_blip2, tmp_path):
 
 def test_ask_with_a_local_model(sample_episode_dir, tiny_qwen, tmp_path):
     result = runner.invoke(app, ["ask", str(sample_episode_dir), "Is there a bathtub?", "--method", "multi-frame",
-                                 "-k", "2", "--answerer", f"hf:{tiny_qwen}", "--device", "cpu", "-q"])
+                                 "-k", "2", "--answerer", f"hf:local:{tiny_qwen}", "--device", "cpu", "-q"])
     assert result.exit_code == 0, result.output
-    assert "answer" in result.output and f"hf:{tiny_qwen}" in result.output
+    assert "answer" in result.output and f"hf:local:{tiny_qwen}" in result.output
 
 
 def test_ask_errors(sample_episode_dir, tmp_path):

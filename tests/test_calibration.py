@@ -89,14 +89,14 @@ def test_clip_probability_is_its_calibrated_cosine(tiny_clip, tmp_path):
     shutil.copytree(tiny_clip, folder)
     rng = np.random.default_rng(1)
     views = [rng.integers(0, 256, (48, 48, 3), dtype=np.uint8) for _ in range(4)]
-    plain = load_model(f"clip:{folder}", device="cpu")
+    plain = load_model(f"clip:local:{folder}", device="cpu")
     assert not plain.has_probability and plain.score(plain.encode(views), ["a bed"]).probability is None
     cal = Calibration(8.0, 0.5)
     (folder / "omnieqa_calibration.json").write_text(json.dumps(cal.to_json()))
-    model = load_model(f"clip:{folder}", device="cpu")
+    model = load_model(f"clip:local:{folder}", device="cpu")
     scores = model.score(model.encode(views), ["a bed", "a sofa"])
     assert model.has_probability and model.describe() != plain.describe()
     np.testing.assert_allclose(scores.probability, 1 / (1 + np.exp(-(8.0 * scores.score + 0.5))), rtol=1e-5)
     assert plain.redundancy is None and model.redundancy is None  # MMR weighs the cosine ...
     (folder / "omnieqa_redundancy.json").write_text(json.dumps(Calibration(2.0, -4.0, "log1m").to_json()))
-    assert load_model(f"clip:{folder}", device="cpu").redundancy == Calibration(2.0, -4.0, "log1m")  # ... or its map
+    assert load_model(f"clip:local:{folder}", device="cpu").redundancy == Calibration(2.0, -4.0, "log1m")  # ... or its map

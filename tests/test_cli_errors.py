@@ -287,12 +287,12 @@ def test_sentencepiece_siglip_checkpoint_works(spm_siglip, tiny_episode, tmp_pat
     declared = {Requirement(r).name for r in
                 tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]}
     assert {"sentencepiece", "protobuf", "accelerate"} <= declared  # a clean install has them
-    model = load_model(f"siglip:{spm_siglip}", device="cpu")
+    model = load_model(f"siglip:local:{spm_siglip}", device="cpu")
     processor = spm.SentencePieceProcessor(model_file=str(spm_siglip / "spiece.model"))
     question = "where is the red sofa"
     ids = model.tokenizer([question])["input_ids"][0]
     assert ids == processor.encode(question) + [processor.piece_to_id("</s>")]
-    result = runner.invoke(app, ["select", str(tiny_episode), question, "--model", f"siglip:{spm_siglip}", "-k",
+    result = runner.invoke(app, ["select", str(tiny_episode), question, "--model", f"siglip:local:{spm_siglip}", "-k",
                                  "2", "--cache", str(tmp_path / "c"), "--device", "cpu", "--json", "-q"])
     assert result.exit_code == 0, result.output
     assert len(json.loads(result.stdout)["selected"]) == 2
@@ -305,7 +305,7 @@ def test_a_missing_package_is_one_line_naming_it(spm_siglip, tiny_episode, tmp_p
 
     _, message = import_utils.BACKENDS_MAPPING["protobuf"]
     monkeypatch.setitem(import_utils.BACKENDS_MAPPING, "protobuf", (lambda: False, message))
-    result = runner.invoke(app, ["select", str(tiny_episode), "where is the sofa?", "--model", f"siglip:{spm_siglip}",
+    result = runner.invoke(app, ["select", str(tiny_episode), "where is the sofa?", "--model", f"siglip:local:{spm_siglip}",
                                  "--cache", str(tmp_path / "c"), "--device", "cpu", "-q"])
     one_line_error(result, "'protobuf' package", "pip install protobuf", str(spm_siglip))
 
@@ -413,7 +413,7 @@ def test_ctrl_c_while_select_builds_a_memory_says_rerun_to_resume(tiny_episode, 
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
 
-    select = ["select", str(tiny_episode), "where is the bed?", "--model", f"siglip:{tiny_siglip}", "--cache",
+    select = ["select", str(tiny_episode), "where is the bed?", "--model", f"siglip:local:{tiny_siglip}", "--cache",
               str(tmp_path / "c"), "--device", "cpu", "-q"]
     with monkeypatch.context() as patch:
         patch.setattr(omnieqa.memory, "_encode_frames", interrupt)

@@ -152,7 +152,7 @@ def test_chunks_cover_every_missing_frame_once_in_order(todo_hashes, batch, keys
 @pytest.mark.parametrize("candidates", ["cube", "views:y30p10f60,front,y-120p-20f110"])
 def test_local_engine_memory_equals_serial_build(episodes, tiny_blip2, tmp_path, candidates):
     """Any layout: a narrower view makes both decode the frames at a larger size, the same for every view."""
-    model = load_model(f"blip2:{tiny_blip2}", device="cpu")
+    model = load_model(f"blip2:local:{tiny_blip2}", device="cpu")
     folders = [episodes / "site" / "walk0", episodes / "site" / "walk1"]
     eps = [load_episode(f) for f in folders]
     settings = ProjectionSettings(candidates, FACE)
@@ -174,7 +174,7 @@ def _ingest_args(folders, out, cache, spec, *extra):
 def test_ray_ingest_of_many_episodes_equals_local(ray_cluster, episodes, tiny_blip2, tmp_path, monkeypatch):
     import omnieqa.models
 
-    spec = f"blip2:{tiny_blip2}"
+    spec = f"blip2:local:{tiny_blip2}"
     local = runner.invoke(app, _ingest_args([], tmp_path / "out_local", tmp_path / "local", spec,
                                             "--episodes-root", str(episodes)))
     assert local.exit_code == 0, local.output
@@ -212,7 +212,7 @@ def test_ray_plans_memories_for_the_device_its_actors_encode_on(ray_cluster, epi
     from omnieqa.engines.ray_engine import RayEngine
     from omnieqa.errors import ParameterError
 
-    spec = f"blip2:{tiny_blip2}"
+    spec = f"blip2:local:{tiny_blip2}"
     eps = [load_episode(episodes / "site" / "walk0")]
     settings = [ProjectionSettings("cube", FACE)]
     card = RayEngine(spec, "cpu").describe_model()  # loaded in a task on the cluster, as the actors load it
@@ -253,7 +253,7 @@ def test_ray_ingest_reports_a_corrupt_frame_in_one_line_and_keeps_the_work_done(
     import subprocess
     import sys
 
-    spec = f"blip2:{tiny_blip2}"
+    spec = f"blip2:local:{tiny_blip2}"
     site = tmp_path / "site"
     shutil.copytree(episodes / "site", site)
     bad = site / "walk1" / "004.png"
@@ -331,7 +331,7 @@ def _kill_at_first_file(folder: Path, name: str) -> dict:
 def test_ray_ingest_redoes_the_work_of_a_killed_actor(ray_cluster, episodes, tiny_blip2, tmp_path):
     from omnieqa.engines.ray_engine import RayEngine
 
-    spec = f"blip2:{tiny_blip2}"
+    spec = f"blip2:local:{tiny_blip2}"
     model = load_model(spec, device="cpu")
     eps = [load_episode(episodes / "site" / w) for w in ("walk0", "walk1")]
     settings = [ProjectionSettings("cube", FACE)] * 2
@@ -372,8 +372,8 @@ def _eval_args(openeqa, tiny_blip2, url, out, *extra):
     return ["eval", "run", "--frames-root", str(openeqa / "frames"), "--questions", str(openeqa / "questions.json"),
             "--answerer", "openai:test-vlm", "--base-url", url, "--out", str(out), "--k", "1,2",
             "--setting", "original", "--setting", "no-rotation", "--cache", str(openeqa / "cache"),
-            "--device", "cpu", "-q", "--method", f"ours:model=blip2:{tiny_blip2},face_size={FACE}",
-            "--method", f"rag-blip-cube:model=blip2:{tiny_blip2},face_size={FACE}", *extra]
+            "--device", "cpu", "-q", "--method", f"ours:model=blip2:local:{tiny_blip2},face_size={FACE}",
+            "--method", f"rag-blip-cube:model=blip2:local:{tiny_blip2},face_size={FACE}", *extra]
 
 
 def _comparable(path):
@@ -485,7 +485,7 @@ def test_unreachable_cluster_and_misused_options_are_one_line_errors(episodes, t
 def test_local_engine_decodes_a_bounded_number_of_chunks_ahead(episodes, tiny_blip2, tmp_path, monkeypatch):
     import omnieqa.engines.local as local
 
-    model = load_model(f"blip2:{tiny_blip2}", device="cpu")
+    model = load_model(f"blip2:local:{tiny_blip2}", device="cpu")
     eps = [load_episode(episodes / "site" / w) for w in ("walk0", "walk1")]
     events, lock = [], threading.Lock()
     real_prepare, real_encode = local.prepare, local.encode_chunk

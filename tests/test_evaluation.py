@@ -75,10 +75,10 @@ def test_shipped_question_set():
 
 def _run_args(openeqa, tiny_blip2, tiny_qwen_path, out, methods=("ours", "rag-blip-cube"), extra=""):
     args = ["eval", "run", "--frames-root", str(openeqa / "frames"), "--questions", str(openeqa / "questions.json"),
-            "--answerer", f"hf:{tiny_qwen_path}", "--out", str(out), "--k", "1,3", "--setting", "original",
+            "--answerer", f"hf:local:{tiny_qwen_path}", "--out", str(out), "--k", "1,3", "--setting", "original",
             "--setting", "no-rotation", "--cache", str(openeqa / "cache"), "--device", "cpu", "-q"]
     for m in methods:
-        args += ["--method", f"{m}:model=blip2:{tiny_blip2},face_size=32{extra}"]
+        args += ["--method", f"{m}:model=blip2:local:{tiny_blip2},face_size=32{extra}"]
     return args
 
 
@@ -122,13 +122,13 @@ def test_run_writes_every_prediction_once_and_reports_the_missing_episode(full_r
     manifest_file = Path(f"{out}.run.json")
     manifest = json.loads(manifest_file.read_text())
     recorded = manifest["configuration"]
-    ours = f"ours:model=blip2:{tiny_blip2},face_size=32"
-    assert manifest["answerer"] == f"hf:{qwen_path}" and recorded["keep"] == "all"
-    assert set(recorded["methods"]) == {ours, f"rag-blip-cube:model=blip2:{tiny_blip2},face_size=32"}
+    ours = f"ours:model=blip2:local:{tiny_blip2},face_size=32"
+    assert manifest["answerer"] == f"hf:local:{qwen_path}" and recorded["keep"] == "all"
+    assert set(recorded["methods"]) == {ours, f"rag-blip-cube:model=blip2:local:{tiny_blip2},face_size=32"}
     method = recorded["methods"][ours]
     assert (method["candidates"], method["face_size"], method["interpolation"], method["model"], method["refine"],
             method["selector"]["gamma"], method["selector"]["tau"]) == ("cube", 32, "bilinear",
-                                                                        f"blip2:{tiny_blip2}", None, 0.1, 0.97)
+                                                                        f"blip2:local:{tiny_blip2}", None, 0.1, 0.97)
 
     def refused(extra, *fragments):
         before = manifest_file.read_bytes()
@@ -142,7 +142,7 @@ def test_run_writes_every_prediction_once_and_reports_the_missing_episode(full_r
     # resuming with other settings would count old predictions as done: refused before anything runs
     refused(["--interpolation", "nearest"], f"method {ours!r}: interpolation \"bilinear\"", "asks for \"nearest\"")
     refused(["--keep", "embeddings"], '--keep "all"', 'asks for "embeddings"')
-    refused(["--answerer", "openai:other"], f"--answerer hf:{qwen_path}", "openai:other")
+    refused(["--answerer", "openai:other"], f"--answerer hf:local:{qwen_path}", "openai:other")
     changed = json.loads(manifest_file.read_text())  # as if the preset's tau had changed since the run
     changed["configuration"]["methods"][ours]["selector"]["tau"] = 0.5
     manifest_file.write_text(json.dumps(changed))
@@ -384,10 +384,10 @@ def test_methods_of_one_model_share_one_memory(sample_episode_dir, tiny_blip2, t
     builds = []
     real = pipeline_module.build_memory
     monkeypatch.setattr(pipeline_module, "build_memory", lambda *a, **k: builds.append(1) or real(*a, **k))
-    model, pool, episode = load_model(f"blip2:{tiny_blip2}", device="cpu"), MemoryPool(), load_episode(
+    model, pool, episode = load_model(f"blip2:local:{tiny_blip2}", device="cpu"), MemoryPool(), load_episode(
         sample_episode_dir)
     for name in ("ours", "mmr", "rag-blip-cube"):
-        config = load_preset(name).override(model=f"blip2:{tiny_blip2}", face_size=32)
+        config = load_preset(name).override(model=f"blip2:local:{tiny_blip2}", face_size=32)
         Pipeline(config, model=model, cache_dir=tmp_path, memories=pool, show_progress=False).select(episode, "bed?")
     assert len(builds) == 1
 
@@ -395,8 +395,8 @@ def test_methods_of_one_model_share_one_memory(sample_episode_dir, tiny_blip2, t
 def test_eval_run_sets_the_memory_settings(openeqa, tiny_blip2, qwen_path, tmp_path):
     cache = tmp_path / "cache"
     args = ["eval", "run", "--frames-root", str(openeqa / "frames"), "--questions", str(openeqa / "questions.json"),
-            "--answerer", f"hf:{qwen_path}", "--out", str(tmp_path / "preds.jsonl"), "--k", "1", "--limit", "1",
-            "--method", f"ours:model=blip2:{tiny_blip2},face_size=32", "--cache", str(cache), "--device", "cpu",
+            "--answerer", f"hf:local:{qwen_path}", "--out", str(tmp_path / "preds.jsonl"), "--k", "1", "--limit", "1",
+            "--method", f"ours:model=blip2:local:{tiny_blip2},face_size=32", "--cache", str(cache), "--device", "cpu",
             "--interpolation", "bicubic", "--keep", "embeddings", "-q"]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output

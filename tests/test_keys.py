@@ -4,6 +4,7 @@ what changes only scores changes the score key, an unchanged setup keeps both; h
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import socket
 
@@ -14,6 +15,7 @@ from omnieqa.episode import load_episode
 from omnieqa.memory import ProjectionSettings, build_memory, settings_key
 from omnieqa.models import load_model
 from omnieqa.models.hub import ModelLoadError
+from omnieqa.models.spec import SpecError
 
 SMALL = ProjectionSettings("cube", 32, "bilinear")
 
@@ -24,7 +26,7 @@ def _key(model) -> str:
 
 @pytest.fixture(scope="module")
 def base_key(tiny_blip2):
-    return _key(load_model(f"blip2:{tiny_blip2}", device="cpu"))
+    return _key(load_model(f"blip2:local:{tiny_blip2}", device="cpu"))
 
 
 @pytest.fixture
@@ -33,8 +35,8 @@ def folder_copy(tiny_blip2, tmp_path):
 
 
 def test_unchanged_setup_keeps_the_key_wherever_the_folder_is(tiny_blip2, folder_copy, base_key):
-    assert _key(load_model(f"blip2:{tiny_blip2}", device="cpu")) == base_key
-    assert _key(load_model(f"blip2:{folder_copy}", device="cpu")) == base_key, "content, not the folder's path"
+    assert _key(load_model(f"blip2:local:{tiny_blip2}", device="cpu")) == base_key
+    assert _key(load_model(f"blip2:local:{folder_copy}", device="cpu")) == base_key, "content, not the folder's path"
 
 
 def _edit_json(path, change):
@@ -55,38 +57,38 @@ def test_each_checkpoint_file_is_in_the_key(folder_copy, base_key, change):
         weights = load_file(folder_copy / "model.safetensors")
         weights["itm_head.bias"] = weights["itm_head.bias"] + 1.0  # same size, other bytes
         save_file(weights, folder_copy / "model.safetensors", metadata={"format": "pt"})
-    assert _key(load_model(f"blip2:{folder_copy}", device="cpu")) != base_key
+    assert _key(load_model(f"blip2:local:{folder_copy}", device="cpu")) != base_key
 
 
 def test_dtype_device_and_feature_format_are_in_the_key(tiny_blip2, base_key, monkeypatch):
     from omnieqa.models import blip2
 
-    half = load_model(f"blip2:{tiny_blip2}", device="cpu", dtype=torch.float16)
+    half = load_model(f"blip2:local:{tiny_blip2}", device="cpu", dtype=torch.float16)
     assert _key(half) != base_key
-    model = load_model(f"blip2:{tiny_blip2}", device="cpu")
+    model = load_model(f"blip2:local:{tiny_blip2}", device="cpu")
     model.device = torch.device("cuda", 0)  # what a memory encoded on a GPU records
     gpu_key = _key(model)
     model.device = torch.device("cuda", 1)
     assert gpu_key != base_key and _key(model) == gpu_key, "the device type counts, not which GPU"
     monkeypatch.setattr(blip2, "FEATURE_FORMAT", blip2.FEATURE_FORMAT + 1)
-    assert _key(load_model(f"blip2:{tiny_blip2}", device="cpu")) != base_key
+    assert _key(load_model(f"blip2:local:{tiny_blip2}", device="cpu")) != base_key
 
 
 def test_scoring_precision_keys_scores_not_the_memory(tiny_blip2, sample_episode_dir, tmp_path):
     episode = load_episode(sample_episode_dir)
-    exact = build_memory(episode, load_model(f"blip2:{tiny_blip2}", device="cpu"), tmp_path, SMALL,
+    exact = build_memory(episode, load_model(f"blip2:local:{tiny_blip2}", device="cpu"), tmp_path, SMALL,
                          show_progress=False)
-    tf32 = build_memory(episode, load_model(f"blip2:{tiny_blip2}", device="cpu", matmul_precision="high"), tmp_path,
+    tf32 = build_memory(episode, load_model(f"blip2:local:{tiny_blip2}", device="cpu", matmul_precision="high"), tmp_path,
                         SMALL, show_progress=False)
     assert exact.key == tf32.key and exact.score_key != tf32.score_key
 
 
 def test_clip_key_has_dtype_and_tokenizer(tiny_clip, tmp_path):
-    base = _key(load_model(f"clip:{tiny_clip}", device="cpu"))
-    assert _key(load_model(f"clip:{tiny_clip}", device="cpu", dtype=torch.float16)) != base
+    base = _key(load_model(f"clip:local:{tiny_clip}", device="cpu"))
+    assert _key(load_model(f"clip:local:{tiny_clip}", device="cpu", dtype=torch.float16)) != base
     copy = shutil.copytree(tiny_clip, tmp_path / "clip")
     _edit_json(copy / "tokenizer.json", lambda d: d["model"]["vocab"].update({"zzz</w>": len(d["model"]["vocab"])}))
-    assert _key(load_model(f"clip:{copy}", device="cpu")) != base
+    assert _key(load_model(f"clip:local:{copy}", device="cpu")) != base
 
 
 def test_caption_key_has_the_answerers_endpoint_and_model():
@@ -158,8 +160,8 @@ def test_unreachable_hub_and_uncached_checkpoint_fail_at_once(tmp_path, monkeypa
 
 @pytest.mark.parametrize("spec", ["./no/such/folder", "no/such/folder", "~/no-such-checkpoint", "/no/such"])
 def test_a_missing_folder_is_named_as_a_folder(spec):
-    with pytest.raises(ModelLoadError, match=f"checkpoint folder '{spec}' does not exist"):
-        load_model(f"blip2:{spec}", device="cpu")
+    with pytest.raises(SpecError, match=f"^blip2 checkpoint local:{os.path.expanduser(spec)}: no such folder$"):
+        load_model(f"blip2:local:{spec}", device="cpu")
 
 
 def test_unreachable_hub_loads_a_cached_checkpoint_and_keys_its_commit(tiny_blip2, base_key, tmp_path, monkeypatch):

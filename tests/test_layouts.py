@@ -62,20 +62,20 @@ def test_bad_view_names(bad, words):
 def test_layout_files(tmp_path):
     listed = tmp_path / "list.json"
     listed.write_text(json.dumps([{"yaw_deg": 30, "pitch_deg": 0, "fov_deg": 100}, {"yaw_deg": -150}]))
-    layout = parse_layout(str(listed))
+    layout = parse_layout(f"local:{listed}")
     assert layout.names == ("y30p0f100", "y-150p0f90") and layout.spec == "views:y30p0f100,y-150p0f90"
     moved = tmp_path / "elsewhere" / "same.json"
     moved.parent.mkdir()
     moved.write_text(json.dumps({"name": "mine", "views": [{"yaw_deg": 30, "fov_deg": 100},
                                                            {"yaw_deg": 210, "pitch_deg": 0}]}))
     # a layout file's views, not its path or name, enter the memory key
-    assert check_candidates(str(moved)) == layout.spec
+    assert check_candidates(f"local:{moved}") == layout.spec
     class Model:
         def describe(self):
             return {"kind": "stub"}
 
     key = lambda c: settings_key(Model(), ProjectionSettings(c, 64), "all")  # noqa: E731
-    assert key(str(listed)) == key(str(moved)) == key(layout.spec) != key("cube")
+    assert key(f"local:{listed}") == key(f"local:{moved}") == key(layout.spec) != key("cube")
     assert key("ring:4") == key("cube")
 
 
@@ -90,11 +90,11 @@ def test_bad_layout_files_name_the_file(tmp_path, content, words):
     path = tmp_path / "layout.json"
     path.write_text(content)
     with pytest.raises(FileError, match=words) as info:
-        parse_layout(str(path))
+        parse_layout(f"local:{path}")
     assert str(path) in str(info.value)
 
 
-@pytest.mark.parametrize("spec", ["ring:", "ring:x", "ring:0", "hexagon", "missing.json", "views:"])
+@pytest.mark.parametrize("spec", ["ring:", "ring:x", "ring:0", "hexagon", "local:missing.json", "views:"])
 def test_bad_layout_spellings(spec):
     with pytest.raises(OmniEQAError):
         parse_layout(spec)

@@ -514,7 +514,7 @@ def test_cache_holds_everything_select_writes_when_home_is_unwritable(sample_epi
     shutil.copy(sample_episode_dir / "01_bedroom.jpg", episode)
     env = {k: v for k, v in os.environ.items() if k not in ("OMNIEQA_CACHE", "XDG_CACHE_HOME")}
     env["HOME"] = "/dev/null/home"  # every folder below it fails with NotADirectoryError
-    for model in ("lite", f"blip2:{tiny_blip2}"):
+    for model in ("lite", f"blip2:local:{tiny_blip2}"):
         done = subprocess.run([sys.executable, "-m", "omnieqa.cli", "select", str(episode), "Where is the bed?",
                                "--model", model, "--face-size", "32", "--cache", str(cache), "--json", "-q"],
                               cwd=work, env=env, capture_output=True, text=True)

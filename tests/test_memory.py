@@ -41,7 +41,7 @@ class CountingModel:
 
 @pytest.fixture(scope="module")
 def blip2(tiny_blip2):
-    return load_model(f"blip2:{tiny_blip2}", device="cpu")
+    return load_model(f"blip2:local:{tiny_blip2}", device="cpu")
 
 
 @pytest.fixture
@@ -104,9 +104,9 @@ def test_other_settings_rebuild(blip2, tiny_blip2, tiny_clip, episode_dir, tmp_p
 
         adapter = tmp_path / "adapter"
         get_peft_model(Blip2ForImageTextRetrieval.from_pretrained(tiny_blip2), lora_config()).save_pretrained(adapter)
-        model = load_model(f"blip2:{tiny_blip2}+{adapter}", device="cpu")
+        model = load_model(f"blip2:local:{tiny_blip2}+local:{adapter}", device="cpu")
     elif change == "model":
-        model = load_model(f"clip:{tiny_clip}", device="cpu")
+        model = load_model(f"clip:local:{tiny_clip}", device="cpu")
     else:
         keep = "embeddings"
     counting = CountingModel(model)
@@ -311,7 +311,7 @@ def test_a_frame_file_with_a_corrupt_header_is_re_encoded(tiny_blip2, episode_di
     from omnieqa.cli import app
 
     def select(cache):
-        args = [_SELECT[0], str(episode_dir), *_SELECT[1:], "--model", f"blip2:{tiny_blip2}", "--cache", str(cache)]
+        args = [_SELECT[0], str(episode_dir), *_SELECT[1:], "--model", f"blip2:local:{tiny_blip2}", "--cache", str(cache)]
         result = CliRunner().invoke(app, args)
         assert result.exit_code == 0, result.output
         return {k: v for k, v in json.loads(result.stdout).items() if k != "seconds"}

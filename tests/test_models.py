@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from omnieqa.models import SpecError, load_model, parse_spec
+from omnieqa.models import Source, SpecError, load_model, parse_spec
 from omnieqa.models.blip2 import lavis_text
 
 QUESTIONS = ["Where is the red sofa?", "how many people are in the kitchen", "Is there a (blue) car: yes or no!"]
@@ -29,7 +29,7 @@ def _reference_itm(model, views, question):
 
 
 def test_blip2_kept_states_equal_the_full_forward(tiny_blip2, views):
-    model = load_model(f"blip2:{tiny_blip2}", device="cpu")
+    model = load_model(f"blip2:local:{tiny_blip2}", device="cpu")
     features = model.encode(views)
     assert features["vision"].shape == (5, 17, 32) and features["embedding"].shape == (5, 32)
     scores = model.score(features, QUESTIONS)
@@ -42,7 +42,7 @@ def test_blip2_kept_states_equal_the_full_forward(tiny_blip2, views):
 
 
 def test_blip2_embedding_is_mean_of_query_outputs(tiny_blip2, views):
-    model = load_model(f"blip2:{tiny_blip2}", device="cpu")
+    model = load_model(f"blip2:local:{tiny_blip2}", device="cpu")
     captured = {}
     hook = model.model.vision_projection.register_forward_hook(lambda m, args, out: captured.update(q=args[0]))
     try:  # the image-only Q-Former pass of transformers' own ITC forward feeds vision_projection
@@ -60,11 +60,11 @@ def test_blip2_embedding_is_mean_of_query_outputs(tiny_blip2, views):
 
 
 def test_scoring_precision_is_scoped(tiny_blip2, views):
-    model = load_model(f"blip2:{tiny_blip2}", device="cpu", matmul_precision="high")
+    model = load_model(f"blip2:local:{tiny_blip2}", device="cpu", matmul_precision="high")
     before = torch.get_float32_matmul_precision()
     model.score(model.encode(views), QUESTIONS[:1])
     assert torch.get_float32_matmul_precision() == before and model.matmul_precision == "high"
-    assert load_model(f"blip2:{tiny_blip2}", device="cpu").matmul_precision == "highest"
+    assert load_model(f"blip2:local:{tiny_blip2}", device="cpu").matmul_precision == "highest"
 
 
 def test_blip2_text_follows_lavis():
@@ -77,7 +77,7 @@ def test_blip2_text_follows_lavis():
 def test_blip2_question_tokens_are_not_dropped(tiny_blip2, views):
     # The pitfall: a model that slices off num_query_tokens text positions would make every question score the
     # same as the empty one. Different questions must score differently.
-    model = load_model(f"blip2:{tiny_blip2}", device="cpu")
+    model = load_model(f"blip2:local:{tiny_blip2}", device="cpu")
     scores = model.score(model.encode(views), ["red sofa", "kitchen window", ""])
     assert not np.allclose(scores.score[0], scores.score[2]) and not np.allclose(scores.score[1], scores.score[2])
 
@@ -104,8 +104,8 @@ def test_lora_adapter_changes_scores_and_equals_merged_model(tiny_blip2, tmp_pat
     peft_model.save_pretrained(adapter)
     merged = peft_model.merge_and_unload().eval()
 
-    plain = load_model(f"blip2:{tiny_blip2}", device="cpu")
-    adapted = load_model(f"blip2:{tiny_blip2}+{adapter}", device="cpu")
+    plain = load_model(f"blip2:local:{tiny_blip2}", device="cpu")
+    adapted = load_model(f"blip2:local:{tiny_blip2}+local:{adapter}", device="cpu")
     assert adapted.describe()["weights"] != plain.describe()["weights"]
     features = adapted.encode(views)  # the vision tower is frozen: its states are the base model's
     torch.testing.assert_close(features["vision"], plain.encode(views)["vision"])
@@ -123,7 +123,7 @@ def test_lora_adapter_changes_scores_and_equals_merged_model(tiny_blip2, tmp_pat
 @pytest.mark.parametrize("kind", ["clip", "siglip"])
 def test_dual_encoders_equal_their_forward(kind, tiny_clip, tiny_siglip, views):
     folder = tiny_clip if kind == "clip" else tiny_siglip
-    model = load_model(f"{kind}:{folder}", device="cpu")
+    model = load_model(f"{kind}:local:{folder}", device="cpu")
     features = model.encode(views)
     scores = model.score(features, QUESTIONS)
     pixels = model.transform(views, model.device)
@@ -165,16 +165,20 @@ def test_torch_preprocessing_follows_the_checkpoint_processor(kind, tiny_blip2, 
     assert (ours - theirs).abs().mean() < 0.02
 
 
-def test_spec_parsing():
+def test_spec_parsing(tmp_path):
     assert str(parse_spec("blip2:Salesforce/blip2-itm-vit-g-coco")) == "blip2:Salesforce/blip2-itm-vit-g-coco"
-    spec = parse_spec("blip2:/models/base+/adapters/ft")
-    assert (spec.backend, spec.source, spec.adapter) == ("blip2", "/models/base", "/adapters/ft")
-    assert parse_spec("blip2").source == "Salesforce/blip2-itm-vit-g-coco"
-    assert parse_spec("lite").backend == "lite"
-    assert parse_spec("siglip:google/siglip-base-patch16-224").source == "google/siglip-base-patch16-224"
-    for bad, message in [("blip3:x", "unknown backend"), ("clip", "needs a checkpoint"),
-                         ("clip:a+b", "only blip2 takes"), ("lite:x", "takes no checkpoint"),
-                         ("blip2:+x", "empty checkpoint")]:
+    (tmp_path / "base+1").mkdir(), (tmp_path / "ft").mkdir()  # a '+' in a folder's name stays in it
+    spec = parse_spec(f"blip2:local:{tmp_path}/base+1+local:{tmp_path}/ft")
+    assert (spec.name, spec.source, spec.adapter) == ("blip2", Source("local", f"{tmp_path}/base+1"),
+                                                      Source("local", f"{tmp_path}/ft"))
+    assert parse_spec("blip2").source == parse_spec("blip2:hf:Salesforce/blip2-itm-vit-g-coco").source == \
+        Source("hf", "Salesforce/blip2-itm-vit-g-coco")
+    assert parse_spec("lite").name == "lite"
+    assert parse_spec("siglip:google/siglip-base-patch16-224").source.location == "google/siglip-base-patch16-224"
+    for bad, message in [("blip3:x", "^unknown relevance model 'blip3'; the registered relevance models are blip2, "
+                                     "clip, siglip, lite, caption$"),
+                         ("clip", "needs a checkpoint"), ("clip:a+b", "not a hub id"),
+                         ("lite:x", "takes no checkpoint"), ("blip2:x/y+/ad", r"is a folder: write \+local:/ad$")]:
         with pytest.raises(SpecError, match=message):
             parse_spec(bad)
 
@@ -182,15 +186,16 @@ def test_spec_parsing():
 def test_missing_checkpoint_names_it(tmp_path):
     from omnieqa.models.hub import ModelLoadError
 
+    (tmp_path / "empty").mkdir()  # a folder with no checkpoint in it (a missing one: test_keys)
     with pytest.raises(ModelLoadError, match="empty"):
-        load_model(f"blip2:{tmp_path / 'empty'}", device="cpu")
+        load_model(f"blip2:local:{tmp_path / 'empty'}", device="cpu")
 
 
 def test_blip2_fp16_vision_leaves_everything_after_it_fp32(tiny_blip2, views):
     # The GPU code path (fp16 vision), forced on the CPU. Its scores must equal full fp32 scoring of the same fp16
     # vision states cast up, i.e. LAVIS's exact fp32 after the vision encoder.
-    half = load_model(f"blip2:{tiny_blip2}", device="cpu", dtype=torch.float16)
-    full = load_model(f"blip2:{tiny_blip2}", device="cpu")
+    half = load_model(f"blip2:local:{tiny_blip2}", device="cpu", dtype=torch.float16)
+    full = load_model(f"blip2:local:{tiny_blip2}", device="cpu")
     assert half.model.vision_model.embeddings.patch_embedding.weight.dtype == torch.float16
     for name, module in [("query_tokens", half.model), ("qformer", half.model.qformer),
                          ("embeddings", half.model.embeddings), ("itm_head", half.model.itm_head),

@@ -43,7 +43,7 @@ def test_select_takes_the_method_specs_eval_run_takes(spec, base_args, sample_ep
     """The README's variants run in `select`, as the same configuration `eval run` builds from them (both call
     `load_method`), and choose what a pipeline of that configuration chooses."""
     data = _select_json([*base_args, "--method", spec])
-    model = f"blip2:{tiny_blip2}"
+    model = f"blip2:local:{tiny_blip2}"
     expected = load_method(spec).override(model=model, face_size=64)
     assert data["method"] == spec and data["config"]["method"] == expected.model_dump(mode="json")
     assert (expected.selector.uniform, expected.selector.similarity) == \
@@ -108,7 +108,7 @@ def test_selection_json_records_the_resolved_configuration(base_args, sample_epi
     result = runner.invoke(app, ["select", *base_args, "--out", str(out), "--gamma", "0.2"])
     assert result.exit_code == 0, result.output
     config = json.loads((out / "selection.json").read_text())["config"]
-    model_spec = f"blip2:{tiny_blip2}"
+    model_spec = f"blip2:local:{tiny_blip2}"
     method = load_method("ours").override(model=model_spec, face_size=64, gamma=0.2)
     assert config["method"] == method.model_dump(mode="json")  # the config object's own serialisation
     assert SelectorConfig.model_validate(config["method"]["selector"]) == method.selector
@@ -289,7 +289,7 @@ def test_the_service_builds_methods_as_select_does(tiny_blip2, tmp_path):
     refused value answers 422 with the message, as every OmniEQAError does)."""
     from omnieqa.service import ServeConfig, Service
 
-    spec = f"blip2:{tiny_blip2}"
+    spec = f"blip2:local:{tiny_blip2}"
     service = Service(ServeConfig(model=spec, method="mmr:similarity=cosine", cache=tmp_path / "cache"),
                       model=load_model(spec, device="cpu"))
     assert service.default == load_method("mmr:similarity=cosine").override(model=spec)

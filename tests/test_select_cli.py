@@ -25,7 +25,7 @@ QUESTION = "Where is the red sofa?"
 
 @pytest.fixture
 def base_args(sample_episode_dir, tiny_blip2, tmp_path):
-    return [str(sample_episode_dir), QUESTION, "--model", f"blip2:{tiny_blip2}", "--cache", str(tmp_path / "cache"),
+    return [str(sample_episode_dir), QUESTION, "--model", f"blip2:local:{tiny_blip2}", "--cache", str(tmp_path / "cache"),
             "--face-size", "64", "-q"]
 
 
@@ -43,7 +43,7 @@ def test_json_schema_and_dags_agreement(base_args, sample_episode_dir, tiny_blip
         assert (row["yaw_deg"], row["pitch_deg"], row["fov_deg"]) == (*FACE_ANGLES[row["face"]], 90.0)
         assert 0.0 <= row["probability"] <= 1.0
     episode = load_episode(sample_episode_dir)
-    model = load_model(f"blip2:{tiny_blip2}", device="cpu")
+    model = load_model(f"blip2:local:{tiny_blip2}", device="cpu")
     memory = build_memory(episode, model, tmp_path / "cache", ProjectionSettings(face_size=64), show_progress=False)
     probabilities = np.array([c["probability"] for c in data["candidates"]])
     expected = dags(probabilities, memory.embeddings(), 5, 0.5, 0.9, *view_layout(memory.views))
@@ -158,11 +158,11 @@ def test_perspective_episode_selects_whole_frames(tmp_path, seed_lite):
 
 def test_every_memory_setting_of_ingest_reaches_select(sample_episode_dir, tiny_blip2, tmp_path):
     cache = tmp_path / "cache"
-    ingest = runner.invoke(app, ["ingest", str(sample_episode_dir), "--model", f"blip2:{tiny_blip2}", "--cache",
+    ingest = runner.invoke(app, ["ingest", str(sample_episode_dir), "--model", f"blip2:local:{tiny_blip2}", "--cache",
                                  str(cache), "--face-size", "32", "--interpolation", "bicubic", "--keep",
                                  "embeddings", "--out", str(tmp_path / "ingest"), "-q"])
     assert ingest.exit_code == 0, ingest.output
-    args = ["select", str(sample_episode_dir), QUESTION, "--model", f"blip2:{tiny_blip2}", "--cache", str(cache),
+    args = ["select", str(sample_episode_dir), QUESTION, "--model", f"blip2:local:{tiny_blip2}", "--cache", str(cache),
             "--face-size", "32", "--no-ingest", "-q"]
     same = runner.invoke(app, [*args, "--interpolation", "bicubic", "--keep", "embeddings", "--json"])
     assert same.exit_code == 0, same.output

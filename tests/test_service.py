@@ -33,7 +33,7 @@ POSE = "0 0 1 1.5  0 1 0 0  -1 0 0 -2  0 0 0 1"  # turned 90 degrees, at (1.5, 0
 
 @pytest.fixture(scope="module")
 def model(tiny_blip2):
-    return load_model(f"blip2:{tiny_blip2}", device="cpu")
+    return load_model(f"blip2:local:{tiny_blip2}", device="cpu")
 
 
 @pytest.fixture
@@ -42,7 +42,7 @@ def serve(tmp_path, tiny_blip2, model):
 
     @contextmanager
     def start(token=None, max_upload_bytes=32 << 20, answerer=None, **config):
-        cfg = ServeConfig(model=f"blip2:{tiny_blip2}", cache=tmp_path / "cache", **config)
+        cfg = ServeConfig(model=f"blip2:local:{tiny_blip2}", cache=tmp_path / "cache", **config)
         service = Service(cfg, model=model, answerer=answerer)
         with TestClient(create_app(service, token, max_upload_bytes)) as client:
             client.service = service
@@ -69,7 +69,7 @@ def test_streamed_episode_selects_and_answers_as_the_cli(serve, tiny_blip2, tmp_
         asked = client.post("/episodes/walk/ask", json={"question": QUESTION, "k": 3}).json()
         folder = client.service.stores["walk"].root
         # the same frames, through the command line, into a memory of its own
-        args = [str(folder), QUESTION, "--model", f"blip2:{tiny_blip2}", "-k", "3", "--cache", str(tmp_path / "c2")]
+        args = [str(folder), QUESTION, "--model", f"blip2:local:{tiny_blip2}", "-k", "3", "--cache", str(tmp_path / "c2")]
         expected = _cli_json("select", *args, "--scores")
         expected_ask = _cli_json("ask", *args, "--answerer", "openai:test-vlm", "--base-url", chat.url)
         view = served["selected"][0]
@@ -182,7 +182,7 @@ def test_a_refused_upload_to_a_new_episode_writes_nothing(serve):
 def test_a_starting_service_removes_what_killed_writers_left(tiny_blip2, model, tmp_path):
     """A server killed mid-write leaves a staged upload and a metadata file under temporary names; the next
     start removes them, and leaves a live writer's temporary file alone."""
-    config = ServeConfig(model=f"blip2:{tiny_blip2}", cache=tmp_path / "cache")
+    config = ServeConfig(model=f"blip2:local:{tiny_blip2}", cache=tmp_path / "cache")
     service = Service(config, model=model)
     frame = frame_bytes(1)[0]
     service.add_frame("ep", frame)
@@ -232,7 +232,7 @@ def test_opened_folder_with_poses(serve, tiny_blip2, tmp_path):
         served = client.post("/episodes/scene/select", json={"question": QUESTION}).json()
         again = client.post("/episodes/open", json={"path": str(data)}).json()
         refused = upload(client, "scene", frame_bytes(1)[0])
-    expected = _cli_json("select", str(data), QUESTION, "--model", f"blip2:{tiny_blip2}", "--cache",
+    expected = _cli_json("select", str(data), QUESTION, "--model", f"blip2:local:{tiny_blip2}", "--cache",
                          str(tmp_path / "c2"))
     assert [r["view"] for r in served["selected"]] == [r["view"] for r in expected["selected"]]
     assert again["id"] == "scene" and again["frames_stored"] == 3
@@ -289,7 +289,7 @@ def test_serve_refuses_a_public_address_without_a_token(tmp_path):
 
 
 def test_questions_before_any_frame_is_encoded_and_without_an_answerer(tiny_blip2, model, tmp_path):
-    service = Service(ServeConfig(model=f"blip2:{tiny_blip2}", cache=tmp_path / "cache"), model=model)
+    service = Service(ServeConfig(model=f"blip2:local:{tiny_blip2}", cache=tmp_path / "cache"), model=model)
     client = TestClient(create_app(service))  # not entered: no lifespan, so the encoder never runs
     assert upload(client, "ep", frame_bytes(1)[0]).status_code == 201
     reply = client.post("/episodes/ep/select", json={"question": QUESTION})
@@ -309,7 +309,7 @@ def test_questions_before_any_frame_is_encoded_and_without_an_answerer(tiny_blip
 
 
 def test_episodes_take_turns_at_the_encoder(tiny_blip2, model, tmp_path):
-    service = Service(ServeConfig(model=f"blip2:{tiny_blip2}", cache=tmp_path / "cache", batch_frames=2),
+    service = Service(ServeConfig(model=f"blip2:local:{tiny_blip2}", cache=tmp_path / "cache", batch_frames=2),
                       model=model)
     client = TestClient(create_app(service))  # no lifespan: the test drives the encoder step by step
     frames = frame_bytes(7)

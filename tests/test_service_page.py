@@ -43,8 +43,8 @@ def test_page_streams_asks_and_shows_views(tiny_blip2, tmp_path):
     frames = frame_bytes(4)
     auth = {"Authorization": "Bearer page-token"}
     with ChatServer([(200, completion("A red sofa by the window."), 0)]) as chat:
-        service = Service(ServeConfig(model=f"blip2:{tiny_blip2}", cache=tmp_path / "cache"),
-                          model=load_model(f"blip2:{tiny_blip2}", device="cpu"),
+        service = Service(ServeConfig(model=f"blip2:local:{tiny_blip2}", cache=tmp_path / "cache"),
+                          model=load_model(f"blip2:local:{tiny_blip2}", device="cpu"),
                           answerer=load_answerer("openai:test-vlm", base_url=chat.url))
         with ThreadServer(create_app(service, token="page-token")) as server, \
                 httpx.Client(base_url=server.url, headers=auth, timeout=30) as client, sync_playwright() as pw:

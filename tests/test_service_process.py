@@ -12,7 +12,7 @@ from service_helpers import frame_bytes, leave_orphans, wait_encoded  # noqa: E4
 
 
 def test_kill_9_loses_no_acknowledged_frame_and_restart_resumes(tiny_blip2, tmp_path):
-    args = ["--model", f"blip2:{tiny_blip2}", "--cache", str(tmp_path / "cache"), "--batch-frames", "1"]
+    args = ["--model", f"blip2:local:{tiny_blip2}", "--cache", str(tmp_path / "cache"), "--batch-frames", "1"]
     frames = frame_bytes(5)
     folder = tmp_path / "cache" / "service" / "episodes" / "robot"
     server = LocalServer(*args)

@@ -94,7 +94,7 @@ def test_training_learns_and_touches_only_lora_and_itm_head(tiny_blip2, colour_v
     # the adapter loads for selection through the spec
     from omnieqa.models import load_model
 
-    model = load_model(f"blip2:{tiny_blip2}+{adapter}", device="cpu")
+    model = load_model(f"blip2:local:{tiny_blip2}+local:{adapter}", device="cpu")
     assert model.score(model.encode([np.zeros((48, 48, 3), np.uint8)]), ["is there a red shape?"]).score.shape == (1, 1)
 
 

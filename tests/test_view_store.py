@@ -150,7 +150,7 @@ class _Counting:
 
 @pytest.fixture(scope="module")
 def blip2(tiny_blip2):
-    return load_model(f"blip2:{tiny_blip2}", device="cpu")
+    return load_model(f"blip2:local:{tiny_blip2}", device="cpu")
 
 
 def test_a_second_memory_reads_the_probed_views_and_encodes_nothing(blip2, sample_episode_dir, tmp_path):

@@ -6,7 +6,7 @@ is the horizontal field of view of a square view) applied to every frame. Spelle
 - `cube`: the paper's six faces (front, right, back, left at pitch 0; top, bottom), fov 90;
 - `ring:N`: N horizontal views at equal yaw steps from yaw 0, fov 90, then top and bottom;
 - `views:NAME,NAME,...`: views named by their angles, e.g. `views:y0p0f90,y45p0f60` (`view_name`);
-- a path to a JSON file: `{"views": [{"yaw_deg": 0, "pitch_deg": 0, "fov_deg": 90}, ...]}` (or just the list);
+- `local:<file>`, a JSON file: `{"views": [{"yaw_deg": 0, "pitch_deg": 0, "fov_deg": 90}, ...]}` (or just the list);
 - `frames`: no layout, the whole (perspective) frames are the candidates.
 
 A view's name depends only on its geometry: a cube face keeps its name ("front" ...), any other view is named by
@@ -17,6 +17,7 @@ in every layout and can be parsed back into angles without the layout, which is 
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass
 from functools import lru_cache
@@ -24,6 +25,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from . import registry
 from .errors import FileError, ParameterError, read_json_file
 from .projection import FACE_ANGLES, FACES
 
@@ -168,32 +170,106 @@ def _from_file(path: Path) -> Layout:
 
 
 def parse_layout(spec: str) -> Layout:
-    """The layout `spec` names (see the module docstring); `frames` has none and is refused here."""
+    """The layout `spec` names (see the module docstring), built through the registry; `frames` has none and is
+    refused here, and so is a bare path (a layout file is written local:<file>)."""
     spec = str(spec).strip()
-    if spec == "cube" or spec.startswith(("ring:", "views:")):
-        return _spelled(spec)
-    if spec.endswith(".json") or Path(spec).is_file():
-        path = Path(spec)
-        if not path.is_file():
+    named = spec.partition(":")[0] in registry.names("layout")
+    if not named and (spec.startswith(("/", ".", "~")) or spec.endswith(".json") or Path(spec).is_file()):
+        raise ParameterError(f"candidates {spec!r} is a path: write local:{spec} for a layout file")
+    config = registry.parse("layout", spec)
+    return registry.get("layout", config.name).build(config)
+
+
+@dataclass(frozen=True)
+class CubeLayout:
+    """`cube`: the paper's six faces."""
+
+    name: str = "cube"
+
+    @classmethod
+    def from_spec(cls, name: str, rest: str) -> "CubeLayout":
+        if rest:
+            raise ParameterError(f"layout {name}:{rest}: {name} takes no parameters")
+        return cls(name)
+
+    def __str__(self) -> str:
+        return self.name
+
+
+@dataclass(frozen=True)
+class RingLayout:
+    """`ring:N`: N horizontal views and the top and bottom faces (`ring`)."""
+
+    name: str
+    count: int
+
+    @classmethod
+    def from_spec(cls, name: str, rest: str) -> "RingLayout":
+        if not rest.isdigit():
+            raise ParameterError(f"layout {name}:{rest}: {name}:N needs a whole number N of horizontal views")
+        return cls(name, int(rest))
+
+    def __str__(self) -> str:
+        return f"{self.name}:{self.count}"
+
+
+@dataclass(frozen=True)
+class NamedLayout:
+    """`views:NAME,NAME,...`: views named by their angles (`view_name`)."""
+
+    name: str
+    views: tuple[str, ...]
+
+    @classmethod
+    def from_spec(cls, name: str, rest: str) -> "NamedLayout":
+        return cls(name, tuple(n.strip() for n in rest.split(",") if n.strip()) or ("",))
+
+    def __str__(self) -> str:
+        return f"{self.name}:" + ",".join(self.views)
+
+
+@dataclass(frozen=True)
+class FileLayout:
+    """`local:<file>`: a layout JSON file on this machine (see the module docstring)."""
+
+    name: str
+    path: str
+
+    @classmethod
+    def from_spec(cls, name: str, rest: str) -> "FileLayout":
+        if not rest:
+            raise ParameterError(f"layout {name}: names no file; write {name}:<layout .json file>")
+        path = os.path.expanduser(rest)
+        if not Path(path).is_file():
             raise FileError(path, "no such layout file")
-        return _from_file(path)
-    raise ParameterError(f"candidates {spec!r}: expected cube, frames, ring:N, views:NAME,... or a layout .json "
-                         "file")
+        return cls(name, path)
+
+    def __str__(self) -> str:
+        return f"{self.name}:{self.path}"
 
 
 @lru_cache(maxsize=64)
-def _spelled(spec: str) -> Layout:
+def _spelled(config: CubeLayout | RingLayout | NamedLayout) -> Layout:
     """A layout spelled out (cube, ring:N, views:...), built once: memories and engines ask for it per frame."""
-    if spec == "cube":
-        return CUBE
-    if spec.startswith("ring:"):
-        count = spec[5:]
-        if not count.isdigit():
-            raise ParameterError(f"layout {spec!r}: ring:N needs a whole number N of horizontal views")
-        return ring(int(count))
-    return _from_names([n.strip() for n in spec[6:].split(",") if n.strip()] or [""])
+    if isinstance(config, RingLayout):
+        return ring(config.count)
+    return CUBE if isinstance(config, CubeLayout) else _from_names(list(config.views))
+
+
+def _file(config: FileLayout) -> Layout:
+    return _from_file(Path(config.path))
 
 
 def check_candidates(spec: str) -> str:
     """The canonical spelling of a candidates setting (`frames` or a layout's spec); errors as `parse_layout`."""
     return "frames" if str(spec).strip() == "frames" else parse_layout(spec).spec
+
+
+registry.register("layout", "cube", CubeLayout, _spelled, "nothing", "the paper's six cube faces, fov 90")
+registry.register("layout", "ring", RingLayout, _spelled, "nothing",
+                  "ring:N: N horizontal 90-degree views at equal yaw steps, then the top and bottom faces")
+registry.register("layout", "views", NamedLayout, _spelled, "nothing",
+                  "views:NAME,...: views named by their angles, e.g. views:y0p0f90,y45p0f60")
+registry.register("layout", "local", FileLayout, _file, "a layout JSON file",
+                  "local:<file>: the views a JSON file lists, {\"views\": [{\"yaw_deg\", \"pitch_deg\", "
+                  "\"fov_deg\"}, ...]}")

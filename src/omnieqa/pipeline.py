@@ -17,15 +17,16 @@ from typing import Sequence
 import numpy as np
 
 from .checks import check_choice, check_device, check_folder
-from .config import MethodConfig, PresetError, SelectorConfig, load_method
+from .config import MethodConfig, load_method
 from .episode import Episode
 from .errors import OmniEQAError, counted
 from .memory import KEEPS, EpisodeMemory, ProjectionSettings, build_memory, default_cache_dir
-from .models import Scores, load_model
+from .models import Blip2Spec, LiteSpec, Scores, load_model, parse_spec
 from .models.base import description_key
 from .refine import Reserve, refine_views
-from .selection import Selection, dags, earlier_similarity, mmr, top_k, uniform
-from .views import CandidateView, auto_face_size, candidate_views, materialize, view_layout
+from .selection import Selection, earlier_similarity
+from .selectors import run_selector
+from .views import CandidateView, auto_face_size, candidate_views, materialize
 
 
 #: lite scores a view by the ImageNet labels it shows, which says little about where in the view they are
@@ -38,25 +39,6 @@ LITE_REFINE_WARNING = ("refinement follows lite's probability, which does not lo
 
 class SelectionError(OmniEQAError, ValueError):
     """A question or K that cannot be served (empty question, K above the number of candidates)."""
-
-
-def run_selector(config: SelectorConfig, views: Sequence[CandidateView], k: int,
-                 relevance: np.ndarray | None = None, embeddings: np.ndarray | None = None,
-                 redundancy=None) -> Selection:
-    """Apply the configured selector to the candidates `views`, told each one's frame and whether it is
-    horizontal unless `config.uniform` is "index"; MMR weighs `redundancy` (the model's map, or None) of the
-    cosine unless `config.similarity` is "cosine"."""
-    layout = view_layout(views) if config.uniform == "temporal" else (None, None)
-    if config.name == "uniform":
-        return uniform(len(views), k, *layout)
-    if relevance is None:
-        raise PresetError(f"selector {config.name} needs relevance scores: give the method a model")
-    if config.name == "top_k":
-        return top_k(relevance, k, *layout)
-    if config.name == "dags":
-        return dags(relevance, embeddings, k, config.gamma, config.tau, *layout)
-    return mmr(relevance, embeddings, k, config.lam, *layout,
-               redundancy=redundancy if config.similarity == "redundancy" else None)
 
 
 @dataclass
@@ -195,12 +177,12 @@ class Pipeline:
         self.require_memory = require_memory
         self._model = model
         self.memories = memories or MemoryPool()
-        if self.config.fine_tuned and self.config.model and "+" not in self.config.model \
-                and self.config.model.startswith("blip2"):
+        spec = parse_spec(self.config.model) if self.config.model is not None else None
+        if self.config.fine_tuned and isinstance(spec, Blip2Spec) and spec.adapter is None:
             warnings.warn(f"method {self.config.name!r} uses the fine-tuned BLIP-2 in the paper, but {self.config.model}"
-                          " has no adapter (blip2:<checkpoint>+<adapter folder>): running it pretrained", stacklevel=2)
-        if self.config.refine is not None and self.config.model is not None \
-                and self.config.model.strip().partition(":")[0] == "lite":
+                          " has no adapter (blip2:<checkpoint>+local:<adapter folder>): running it pretrained",
+                          stacklevel=2)
+        if self.config.refine is not None and isinstance(spec, LiteSpec):
             warnings.warn(LITE_REFINE_WARNING, stacklevel=2)
 
     @property

@@ -94,12 +94,21 @@ class PromptedAnswerer(ABC):
         """Generate from text and images in the given order."""
 
 
+def spec_for_keys(answerer: Answerer) -> str:
+    """The answerer's spec as cache keys hold it (a caption model's memory key names its captioner): its
+    `key_spec` where that differs from `spec`, as an hf: answerer's does (keys were made before folders were
+    written local:<folder>, and keep that spelling so that memories captioned then open without captioning
+    again), else its `spec`."""
+    return getattr(answerer, "key_spec", answerer.spec)
+
+
 class BlindAnswerer:
     """`blind:<spec>`: the same model without images, with OpenEQA's blind-LLM prompt."""
 
     def __init__(self, inner: Answerer, prompt: Prompt | None = None):
         self.inner = inner
         self.spec = f"blind:{inner.spec}"
+        self.key_spec = f"blind:{spec_for_keys(inner)}"
         self.prompt = prompt or Prompt.named("blind-llm")
 
     def complete(self, parts: Sequence[Part], max_new_tokens: int = MAX_NEW_TOKENS) -> Answer:

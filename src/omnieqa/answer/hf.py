@@ -1,4 +1,5 @@
-"""`hf:<hub id or folder>`: a transformers image-text-to-text model answering locally (Qwen2-VL, Qwen2.5-VL first).
+"""`hf:<source>` (`local:<folder>` or a hub id): a transformers image-text-to-text model answering locally
+(Qwen2-VL, Qwen2.5-VL first).
 
 The prompt parts become one user turn of the checkpoint's chat template (pictures numbered), the images are not
 resized beyond what the model's patching needs unless `min_pixels` / `max_pixels` say so, and decoding is greedy.
@@ -18,6 +19,7 @@ from PIL import Image
 
 from ..models.base import pick_device
 from ..models.hub import fingerprint_of, load_pretrained, weights_bytes
+from ..models.spec import Source
 from .base import MAX_NEW_TOKENS, SEED, Answer, AnswerError, Part, Prompt, PromptedAnswerer
 
 _QWEN_VL = {"qwen2_vl": "Qwen2VLProcessor", "qwen2_5_vl": "Qwen2_5_VLProcessor"}
@@ -85,7 +87,8 @@ class HFAnswerer(PromptedAnswerer):
 
         super().__init__(prompt)
         self.source = source
-        self.spec = f"hf:{source}"
+        self.spec = f"hf:{Source.loaded(source)}"
+        self.key_spec = f"hf:{source}"  # the spelling before sources had prefixes: see `base.spec_for_keys`
         self.device = pick_device(device)
         on_gpu = self.device.type == "cuda"
         self.dtype = dtype or (torch.bfloat16 if on_gpu else torch.float32)

@@ -1,10 +1,13 @@
-"""Relevance models behind one protocol (`base.RelevanceModel`), created from spec strings (`spec`)."""
+"""Relevance models behind one protocol (`base.RelevanceModel`), built from spec strings through the registry
+(`spec`, `omnieqa.registry`). Only the spec names import eagerly: parsing a spec (`omnieqa models`, the CLI's
+checks) needs no torch."""
 
 from .._exports import lazy_getattr
-from .base import Features, RelevanceModel, Scores
-from .spec import ModelSpec, SpecError, load_model, parse_spec
+from .spec import Blip2Spec, CaptionSpec, CheckpointSpec, LiteSpec, Source, SpecError, load_model, parse_spec
 
-_WHERE = {"Blip2Relevance": ".blip2", "CaptionRelevance": ".caption", "ClipRelevance": ".clip",
-          "LiteRelevance": ".lite", "ModelLoadError": ".hub", "SiglipRelevance": ".clip"}
-__all__ = ["Features", "ModelSpec", "RelevanceModel", "Scores", "SpecError", "load_model", "parse_spec", *_WHERE]
+_WHERE = {"Blip2Relevance": ".blip2", "CaptionRelevance": ".caption", "ClipRelevance": ".clip", "Features": ".base",
+          "LiteRelevance": ".lite", "ModelLoadError": ".hub", "RelevanceModel": ".base", "Scores": ".base",
+          "SiglipRelevance": ".clip"}
+__all__ = ["Blip2Spec", "CaptionSpec", "CheckpointSpec", "LiteSpec", "Source", "SpecError", "load_model", "parse_spec",
+           *_WHERE]
 __getattr__ = lazy_getattr(__name__, _WHERE)

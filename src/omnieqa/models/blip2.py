@@ -28,8 +28,8 @@ import torch
 from .base import Features, Scores, batches, l2_normalise, pick_device
 from .hub import ModelLoadError, adapter_identity, checkpoint_identity, load_pretrained
 from .preprocess import ImageTransform
+from .spec import DEFAULT_CHECKPOINT, Source
 
-DEFAULT_CHECKPOINT = "Salesforce/blip2-itm-vit-g-coco"
 FEATURE_FORMAT = 1  # the version of what `encode` returns; bump it when that changes, so old memories rebuild
 MAX_TEXT_TOKENS = 32
 MAX_WORDS = 50
@@ -84,7 +84,7 @@ def itm_logits(model, vision: torch.Tensor, input_ids: torch.Tensor, attention_m
 
 
 class Blip2Relevance:
-    """Relevance model `blip2:<hub id or folder>[+<LoRA adapter folder>]`."""
+    """Relevance model `blip2:<source>[+local:<LoRA adapter folder>]` (`spec.Source`)."""
 
     feature_keys = ("vision", "embedding")
     state_keys = ("vision",)
@@ -102,7 +102,7 @@ class Blip2Relevance:
         # `dtype` is the vision encoder's (fp16 on a GPU as LAVIS runs it); the rest stays fp32 (module docstring).
         self.dtype = dtype or (torch.float16 if on_gpu else torch.float32)
         self.source, self.adapter = source, adapter
-        self.spec = f"blip2:{source}" + (f"+{adapter}" if adapter else "")
+        self.spec = f"blip2:{Source.loaded(source)}" + (f"+local:{adapter}" if adapter else "")
         # Loaded in fp32 and only the vision encoder cast: loading in fp16 would round the fp32 parts' weights.
         model = load_pretrained(Blip2ForImageTextRetrieval, source, dtype=torch.float32)
         model.vision_model.to(self.dtype)

@@ -13,6 +13,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ..answer.base import spec_for_keys
 from ..hashing import HashLedger
 from .base import Features, Scores, l2_normalise
 from .minilm import MiniLM
@@ -27,7 +28,7 @@ def answerer_description(answerer) -> dict:
     """{field: value} of the answerer's `_ANSWERER_FIELDS` (a blind answerer's inner one under "inner")."""
     out = {}
     for name in _ANSWERER_FIELDS:
-        value = getattr(answerer, name, None)
+        value = spec_for_keys(answerer) if name == "spec" else getattr(answerer, name, None)
         if isinstance(value, torch.device):
             value = value.type
         elif isinstance(value, torch.dtype):

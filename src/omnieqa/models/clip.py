@@ -4,7 +4,7 @@ The image embedding (the projected, L2-normalised pooled output) is both the fea
 diversity embedding. SigLIP's probability is its own sigmoid, sigmoid(exp(t) cos + b). CLIP has none of its own
 (its softmax is over a batch of texts, not a match probability): its probability is a logistic map of the cosine
 fitted on labelled evidence (`calibration.py`), read from `omnieqa_calibration.json` in the checkpoint folder
-or the packaged table (`python benchmarks/calibrate.py --model clip:<folder>` writes the former). A checkpoint
+or the packaged table (`python benchmarks/calibrate.py --model clip:local:<folder>` writes the former). A checkpoint
 with no fitted map has no probability, and thresholds then apply to the cosine itself. Likewise MMR weighs a
 CLIP's fitted redundancy map (`omnieqa_redundancy.json`, written by the same command) when it has one, else the
 cosine.
@@ -24,6 +24,7 @@ from .hub import checkpoint_identity, load_pretrained
 
 FEATURE_FORMAT = 1  # the version of what `encode` returns; bump it when that changes, so old memories rebuild
 from .preprocess import ImageTransform
+from .spec import Source
 
 
 def _pooled(output) -> torch.Tensor:
@@ -46,7 +47,7 @@ class _DualEncoderRelevance:
         self.device = pick_device(device)
         self.dtype = dtype or (torch.float16 if self.device.type == "cuda" else torch.float32)
         self.source = source
-        self.spec = f"{self.kind}:{source}"
+        self.spec = f"{self.kind}:{Source.loaded(source)}"
         cls = getattr(transformers, self.model_class)
         self.model = load_pretrained(cls, source, dtype=self.dtype).to(self.device).eval()
         self.tokenizer = load_pretrained(transformers.AutoTokenizer, source)
@@ -90,8 +91,8 @@ class _DualEncoderRelevance:
 
 
 class ClipRelevance(_DualEncoderRelevance):
-    """Relevance model `clip:<hub id or folder>`; probability = its fitted calibration of the cosine, when it has
-    one (see the module docstring)."""
+    """Relevance model `clip:<source>` (`spec.Source`); probability = its fitted calibration of the cosine, when it
+    has one (see the module docstring)."""
 
     model_class = "CLIPModel"
     kind = "clip"
@@ -114,7 +115,7 @@ class ClipRelevance(_DualEncoderRelevance):
 
 
 class SiglipRelevance(_DualEncoderRelevance):
-    """Relevance model `siglip:<hub id or folder>`; probability = SigLIP's sigmoid."""
+    """Relevance model `siglip:<source>` (`spec.Source`); probability = SigLIP's sigmoid."""
 
     model_class = "SiglipModel"
     kind = "siglip"

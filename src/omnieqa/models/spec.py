@@ -1,86 +1,210 @@
-"""Relevance-model spec strings, the same in the CLI, configs and the Python API.
+"""Relevance-model spec strings, the same in the CLI, configs and the Python API, and checkpoint sources.
 
-    blip2:<hub id or folder>[+<LoRA adapter folder>]   BLIP-2 ITM (default checkpoint Salesforce/blip2-itm-vit-g-coco)
-    clip:<hub id or folder>                           CLIP cosine similarity
-    siglip:<hub id or folder>                         SigLIP cosine similarity and sigmoid probability
-    lite                                              EfficientNet-Lite0 + MiniLM, packaged weights, no network
-    caption:<answerer spec>                           R-EQA-style: caption every view, MiniLM cosine to the question
+    blip2[:<source>][+local:<LoRA adapter folder>]   BLIP-2 ITM (default checkpoint Salesforce/blip2-itm-vit-g-coco)
+    clip:<source>                                   CLIP cosine similarity
+    siglip:<source>                                 SigLIP cosine similarity and sigmoid probability
+    lite                                            EfficientNet-Lite0 + MiniLM, packaged weights, no network
+    caption:<answerer spec>                         R-EQA-style: caption every view, MiniLM cosine to the question
+
+A checkpoint source says what it is, so nothing is guessed: `local:<folder>` is a folder on this machine,
+`hf:<hub id>` (or the bare hub id) a Hugging Face hub checkpoint. Each backend is an entry of `omnieqa.registry`
+(kind "model") with its config class below; `load_model` builds through the registry.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
 
-from ..errors import OmniEQAError
+from .. import registry
+from ..registry import SpecError
 
-BACKENDS = ("blip2", "clip", "siglip", "lite", "caption")
+DEFAULT_CHECKPOINT = "Salesforce/blip2-itm-vit-g-coco"  # blip2's, here so that parsing a spec needs no torch
 
 
-class SpecError(OmniEQAError, ValueError):
-    """A model spec that does not parse."""
+def _hub_id_problem(text: str) -> str | None:
+    """Why `text` is no valid hub id (huggingface_hub's own rule), or None when it is one."""
+    from huggingface_hub.utils import HFValidationError, validate_repo_id
+
+    try:
+        validate_repo_id(text)
+    except HFValidationError as exc:
+        return str(exc).split("\n")[0]
+    return None
 
 
 @dataclass(frozen=True)
-class ModelSpec:
-    backend: str
-    source: str | None = None
-    adapter: str | None = None
+class Source:
+    """Where a checkpoint comes from: a local folder ("local") or a hub id ("hf"). `str()` is its spelling in a
+    spec: `local:<folder>`, or the bare hub id."""
+
+    where: Literal["local", "hf"]
+    location: str
 
     def __str__(self) -> str:
-        if self.backend == "lite":
-            return "lite"
-        return f"{self.backend}:{self.source}" + (f"+{self.adapter}" if self.adapter else "")
+        return f"local:{self.location}" if self.where == "local" else self.location
+
+    @classmethod
+    def parse(cls, text: str, what: str = "checkpoint") -> "Source":
+        """`local:<folder>` (the folder must exist), `hf:<hub id>` or a bare hub id; SpecError saying what to write
+        otherwise. A bare or hf: id that names an existing file or folder here is refused too: transformers would
+        load the folder, not the hub's checkpoint. what: the source's role in messages."""
+        text = text.strip()
+        where, sep, rest = text.partition(":")
+        if sep and where == "local":
+            # kept as written (~ expanded): a caption model's cache key holds its answerer's folder so spelled
+            folder = os.path.expanduser(rest.strip())
+            if not folder:
+                raise SpecError(f"{what} local: names no folder; write local:<folder>")
+            if not Path(folder).is_dir():
+                raise SpecError(f"{what} local:{folder}: no such folder")
+            return cls("local", folder)
+        hub_id = rest.strip() if sep and where == "hf" else text
+        if not hub_id:
+            raise SpecError(f"{what}: empty; write local:<folder> or hf:<hub id>")
+        if Path(hub_id).expanduser().exists() or hub_id.startswith(("/", ".", "~")):
+            raise SpecError(f"{what} {hub_id!r} is a path, not a hub id: write local:{hub_id}")
+        problem = _hub_id_problem(hub_id)
+        if problem:
+            raise SpecError(f"{what} {hub_id!r}: not a hub id ({problem}); a folder is written local:<folder>")
+        return cls("hf", hub_id)
+
+    @classmethod
+    def loaded(cls, location: str) -> "Source":
+        """The source that `from_pretrained(location)` loads: the folder when one exists there (transformers looks
+        for it first), else the hub id. For spelling a model's spec from the location it was built with."""
+        return cls("local" if Path(location).is_dir() else "hf", str(location))
 
 
-def parse_spec(spec: str) -> ModelSpec:
-    """Parse a spec string; raises SpecError saying what a valid one looks like."""
-    text = spec.strip()
-    backend, sep, rest = text.partition(":")
-    help_text = ("expected blip2:<hub id or folder>[+<adapter folder>], clip:<id or folder>, "
-                 "siglip:<id or folder>, lite or caption:<answerer spec>")
-    if backend not in BACKENDS:
-        raise SpecError(f"model spec {spec!r}: unknown backend {backend!r}; {help_text}")
-    if backend == "lite":
+@dataclass(frozen=True)
+class CheckpointSpec:
+    """`clip:<source>`, `siglip:<source>`: a dual encoder loaded from one checkpoint."""
+
+    name: str
+    source: Source
+
+    @classmethod
+    def from_spec(cls, name: str, rest: str) -> "CheckpointSpec":
+        if not rest:
+            raise SpecError(f"model spec {name!r}: {name} needs a checkpoint: {name}:local:<folder> or "
+                            f"{name}:<hub id>")
+        return cls(name, Source.parse(rest, f"{name} checkpoint"))
+
+    def __str__(self) -> str:
+        return f"{self.name}:{self.source}"
+
+
+@dataclass(frozen=True)
+class Blip2Spec:
+    """`blip2[:<source>][+local:<adapter folder>]`: the BLIP-2 ITM checkpoint and an optional LoRA adapter (a
+    folder, as `omnieqa train` writes it)."""
+
+    name: str = "blip2"
+    source: Source = Source("hf", DEFAULT_CHECKPOINT)
+    adapter: Source | None = None
+
+    @classmethod
+    def from_spec(cls, name: str, rest: str) -> "Blip2Spec":
+        # folders may hold '+', hub ids never do: the adapter is what follows the last "+local:"
+        checkpoint, plus, adapter = rest.rpartition("+local:") if "+local:" in rest else (rest, "", "")
+        if not plus and "+" in rest and not rest.startswith("local:"):
+            raise SpecError(f"model spec {name}:{rest}: the LoRA adapter after '+' is a folder: write "
+                            f"+local:{rest.rpartition('+')[2]}")
+        source = Source.parse(checkpoint, "blip2 checkpoint") if checkpoint.strip() else Source("hf", DEFAULT_CHECKPOINT)
+        return cls(name, source, Source.parse("local:" + adapter, "LoRA adapter") if plus else None)
+
+    def __str__(self) -> str:
+        return f"{self.name}:{self.source}" + (f"+{self.adapter}" if self.adapter else "")
+
+
+@dataclass(frozen=True)
+class LiteSpec:
+    """`lite`: the packaged EfficientNet-Lite0 + MiniLM model; it takes no checkpoint."""
+
+    name: str = "lite"
+
+    @classmethod
+    def from_spec(cls, name: str, rest: str) -> "LiteSpec":
         if rest:
-            raise SpecError(f"model spec {spec!r}: lite takes no checkpoint; {help_text}")
-        return ModelSpec("lite")
-    if backend == "caption":
-        if not rest.strip():
-            raise SpecError(f"model spec {spec!r}: caption needs an answerer spec, e.g. caption:hf:<folder>")
-        return ModelSpec("caption", rest.strip())
-    if not sep or not rest.strip():
-        if backend == "blip2":
-            from .blip2 import DEFAULT_CHECKPOINT
+            raise SpecError(f"model spec {name}:{rest}: {name} takes no checkpoint (its weights are packaged)")
+        return cls(name)
 
-            return ModelSpec("blip2", DEFAULT_CHECKPOINT)
-        raise SpecError(f"model spec {spec!r}: {backend} needs a checkpoint; {help_text}")
-    source, plus, adapter = rest.rpartition("+") if "+" in rest else (rest, "", "")
-    if plus and backend != "blip2":
-        raise SpecError(f"model spec {spec!r}: only blip2 takes a +<adapter folder>")
-    if plus and (not source or not adapter):
-        raise SpecError(f"model spec {spec!r}: empty checkpoint or adapter around '+'; {help_text}")
-    return ModelSpec(backend, source, adapter or None)
+    def __str__(self) -> str:
+        return self.name
 
 
-def load_model(spec: str | ModelSpec, device=None, **kwargs):
-    """Build the relevance model a spec names (see the module docstring)."""
-    parsed = parse_spec(spec) if isinstance(spec, str) else spec
-    if parsed.backend == "blip2":
-        from .blip2 import Blip2Relevance
+@dataclass(frozen=True)
+class CaptionSpec:
+    """`caption:<answerer spec>`: the answerer that captions every view (`omnieqa.answer.spec`)."""
 
-        return Blip2Relevance(parsed.source, parsed.adapter, device=device, **kwargs)
-    if parsed.backend == "clip":
-        from .clip import ClipRelevance
+    name: str
+    answerer: object  # an answerer config of `omnieqa.answer.spec`
 
-        return ClipRelevance(parsed.source, device=device, **kwargs)
-    if parsed.backend == "siglip":
-        from .clip import SiglipRelevance
+    @classmethod
+    def from_spec(cls, name: str, rest: str) -> "CaptionSpec":
+        from ..answer.spec import check_answerer_spec
 
-        return SiglipRelevance(parsed.source, device=device, **kwargs)
-    if parsed.backend == "caption":
-        from .caption import CaptionRelevance
+        if not rest:
+            raise SpecError(f"model spec {name!r}: {name} needs an answerer spec, e.g. {name}:hf:local:<folder>")
+        return cls(name, check_answerer_spec(rest))
 
-        return CaptionRelevance(parsed.source, device=device, **kwargs)
+    def __str__(self) -> str:
+        return f"{self.name}:{self.answerer}"
+
+
+def parse_spec(spec: str):
+    """The config of a relevance-model spec string (see the module docstring); SpecError saying what is wrong."""
+    return registry.parse("model", spec)
+
+
+def load_model(spec, device=None, **kwargs):
+    """Build the relevance model a spec (a string or its parsed config) names, through the registry."""
+    config = parse_spec(spec) if isinstance(spec, str) else spec
+    return registry.get("model", config.name).build(config, device=device, **kwargs)
+
+
+def _blip2(config: Blip2Spec, **kwargs):
+    from .blip2 import Blip2Relevance
+
+    return Blip2Relevance(config.source.location, config.adapter and config.adapter.location, **kwargs)
+
+
+def _clip(config: CheckpointSpec, **kwargs):
+    from .clip import ClipRelevance
+
+    return ClipRelevance(config.source.location, **kwargs)
+
+
+def _siglip(config: CheckpointSpec, **kwargs):
+    from .clip import SiglipRelevance
+
+    return SiglipRelevance(config.source.location, **kwargs)
+
+
+def _lite(config: LiteSpec, **kwargs):
     from .lite import LiteRelevance
 
-    return LiteRelevance(device=device, **kwargs)
+    return LiteRelevance(**kwargs)
+
+
+def _caption(config: CaptionSpec, **kwargs):
+    from .caption import CaptionRelevance
+
+    return CaptionRelevance(str(config.answerer), **kwargs)
+
+
+_TRANSFORMERS = "transformers; "
+registry.register("model", "blip2", Blip2Spec, _blip2,
+                  _TRANSFORMERS + "a BLIP-2 ITM checkpoint (hub id or local:<folder>); peft for a +local: adapter",
+                  "BLIP-2 image-text matching: the paper's relevance (fine-tuned with a LoRA adapter)")
+registry.register("model", "clip", CheckpointSpec, _clip, _TRANSFORMERS + "a CLIP checkpoint",
+                  "CLIP cosine similarity, calibrated to BLIP-2's probability where a map is fitted")
+registry.register("model", "siglip", CheckpointSpec, _siglip, _TRANSFORMERS + "a SigLIP checkpoint",
+                  "SigLIP cosine similarity and its sigmoid probability")
+registry.register("model", "lite", LiteSpec, _lite, "onnxruntime (packaged weights, no network)",
+                  "EfficientNet-Lite0 ImageNet labels + MiniLM text embeddings, for CPUs and edge machines")
+registry.register("model", "caption", CaptionSpec, _caption,
+                  "an answerer to caption every view (its needs); the packaged MiniLM",
+                  "R-EQA-style: each view's caption embedded with MiniLM, cosine to the question")
