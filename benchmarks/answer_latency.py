@@ -7,7 +7,7 @@
 Prints the visual tokens per view and in all, prefill time (generating one token) and decode time per token
 (up to 128 greedy tokens; the count actually decoded is printed, since random weights may stop early), median of
 3 runs.
-The model is saved and loaded back through `hf:<folder>`, the code path a real checkpoint takes.
+The model is saved and loaded back through `hf:local:<folder>`, the code path a real checkpoint takes.
 """
 
 from __future__ import annotations

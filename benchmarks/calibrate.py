@@ -1,10 +1,10 @@
 """Fit a relevance model's match probability and MMR's redundancy on the labelled evidence set (re-runnable; see
 calibration.py).
 
-    python benchmarks/calibrate.py                        # lite: refit the packaged maps (models/data/calibration.json
-                                                          # and models/data/redundancy.json)
-    python benchmarks/calibrate.py --model clip:<folder>  # a CLIP checkpoint: writes <folder>/omnieqa_calibration.json
-                                                          # and <folder>/omnieqa_redundancy.json
+    python benchmarks/calibrate.py                         # lite: refit the packaged maps
+                                                           # (models/data/calibration.json, models/data/redundancy.json)
+    python benchmarks/calibrate.py --model clip:local:<dir>  # a CLIP checkpoint: writes <dir>/omnieqa_calibration.json
+                                                           # and <dir>/omnieqa_redundancy.json
 
 Match: every (question, cube face) pair of the set's `fit` questions is one example, labelled by whether the face
 shows the question's evidence; the map is a logistic regression of that label on t(raw score), t = log for lite (its
@@ -57,7 +57,7 @@ def fit_maps(model, transform: str):
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--model", default="lite", help="lite or clip:<checkpoint folder>")
+    parser.add_argument("--model", default="lite", help="lite or clip:local:<checkpoint folder>")
     args = parser.parse_args(argv)
 
     from omnieqa.models import load_model
@@ -65,9 +65,11 @@ def main(argv=None) -> int:
     from omnieqa.models.spec import parse_spec
 
     spec = parse_spec(args.model)
-    if spec.backend not in ("lite", "clip"):
+    if spec.name not in ("lite", "clip"):
         parser.error("only lite and clip are calibrated here (BLIP-2 and SigLIP have their own probability)")
-    transform = "log" if spec.backend == "lite" else "identity"
+    if spec.name == "clip" and spec.source.where != "local":
+        parser.error("the maps are written into the checkpoint's folder: give clip:local:<folder>")
+    transform = "log" if spec.name == "lite" else "identity"
     match, redundancy = fit_maps(load_model(args.model, device="cpu"), transform)
     print(f"{args.model}: p = sigmoid({match.slope:.4f} * {transform}(score) + {match.intercept:.4f})"
           f"  ({match.fitted_on})")
@@ -75,11 +77,11 @@ def main(argv=None) -> int:
           f"{redundancy.intercept:.4f})  ({redundancy.fitted_on})")
     for what, fitted in (("match", match), ("redundancy", redundancy)):
         packaged, in_folder = MAPS[what]
-        if spec.backend == "lite":
+        if spec.name == "lite":
             path = REPO / "src" / "omnieqa" / "models" / packaged
             write_calibration("lite", fitted, path)
         else:
-            path = Path(spec.source) / in_folder
+            path = Path(spec.source.location) / in_folder
             path.write_text(json.dumps(fitted.to_json(), indent=2) + "\n")
         print(f"written: {path}")
     return 0

@@ -1,7 +1,7 @@
 """Evidence recall of every method and model that runs here, on a labelled set of real panoramas.
 
     python benchmarks/evidence.py                     # lite and uniform, every method, default flags
-    python benchmarks/evidence.py --models lite clip:/path/to/clip --png runs/reliability.png
+    python benchmarks/evidence.py --models lite clip:local:/path/to/clip --png runs/reliability.png
 
 The set (`benchmarks/data/evidence/questions.json`): 56 questions over six real panoramas (the five of
 examples/sample_episode and a forest), each with the cube faces that show its evidence, labelled by looking at

@@ -32,7 +32,7 @@ table, also written as JSON with nvidia-smi's line for the card.
    - ingest frames/s of decode -> torch projection on the GPU -> ViT-g encode, pipelined, against the encode
      alone (issue 13's goal: >= 0.9x; bound: ViT-g's FLOPs in fp16), `benchmarks/ingest.py`'s measurement;
    - the answerer: the Qwen2-VL-7B architecture, random bf16 weights, 128 tokens from five 512 px views through
-     `hf:<folder>` (`benchmarks/answer_latency.py`), against the paper's 2.72 s; prefill against its bf16
+     `hf:local:<folder>` (`benchmarks/answer_latency.py`), against the paper's 2.72 s; prefill against its bf16
      bound, each decoded token against the weights' bytes at the copy bandwidth;
    - one LoRA step of the real-size BLIP-2 at the paper's batch 16, peak memory (`benchmarks/train_step.py`);
    - render: `omnieqa render scene` at 2048x1024 on the GPU's EGL, and `benchmarks/render.py`'s split (no

@@ -1,7 +1,7 @@
 """Frames per second of ingest: the local engine against Ray with 1 and 2 actors, and Ray's fixed overhead.
 
     python benchmarks/scale.py                    # lite on this machine's CPUs, a local Ray on 127.0.0.1
-    python benchmarks/scale.py --model blip2:<folder> --frames 64
+    python benchmarks/scale.py --model blip2:local:<folder> --frames 64
 
 All in one process on the same synthetic episode, each run into a fresh cache: the local engine (model loaded
 once beforehand, as `omnieqa ingest` does), then Ray with 1 and 2 actors (each run describes the model in a task,

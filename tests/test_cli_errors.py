@@ -153,7 +153,7 @@ def test_select_and_ask_reject_bad_settings_before_loading(tiny_episode, tmp_pat
     ]
     for extra, fragments in cases:
         one_line_error(runner.invoke(app, [*select, *extra]), *fragments)
-        ask = ["ask", *select[1:], "--answerer", "hf:/no/such/folder", *extra]
+        ask = ["ask", *select[1:], "--answerer", "hf:org/no-such-vlm", *extra]
         one_line_error(runner.invoke(app, ask), *fragments)
 
 

@@ -112,7 +112,7 @@ class Blip2Spec:
         if not plus and "+" in rest and not rest.startswith("local:"):
             raise SpecError(f"model spec {name}:{rest}: the LoRA adapter after '+' is a folder: write "
                             f"+local:{rest.rpartition('+')[2]}")
-        source = Source.parse(checkpoint, "blip2 checkpoint") if checkpoint.strip() else Source("hf", DEFAULT_CHECKPOINT)
+        source = Source.parse(checkpoint, "blip2 checkpoint") if checkpoint.strip() else cls.source
         return cls(name, source, Source.parse("local:" + adapter, "LoRA adapter") if plus else None)
 
     def __str__(self) -> str:

@@ -17,7 +17,7 @@ pairs, where a question's positives are the pairs of its own image and those wit
 the loss, and its negatives the pairs of other images with other questions; VQAv2 asks about five questions
 of each image, so a validation batch repeats images), `checkpoints/step-NNNNNN/` every `checkpoint_every` steps (adapter, optimizer, scheduler, position in
 the data order), from which a restart resumes exactly, and finally `adapter/`, which
-`blip2:<base>+<out>/adapter` loads for selection.
+`blip2:<base>+local:<out>/adapter` loads for selection.
 """
 
 from __future__ import annotations
