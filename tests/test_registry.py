@@ -229,3 +229,21 @@ def test_looking_a_layout_up_imports_no_torch():
     code = ("import sys; from omnieqa import registry; registry.listing(); from omnieqa.models import parse_spec; "
             "parse_spec('blip2'); assert 'torch' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ})
+
+
+def test_a_run_resumes_with_its_answerer_however_its_source_is_spelled(tmp_path):
+    import json
+
+    from omnieqa.evaluation.openeqa import Question
+    from omnieqa.evaluation.runs import check_run
+
+    out = tmp_path / "predictions.jsonl"
+    out.write_text(json.dumps({"question_id": "q1", "method": "multi-frame", "k": 1, "setting": "original",
+                               "answerer": "hf:org/vlm"}) + "\n")  # records name answerer.spec, the canonical one
+    questions = [Question(question_id="q1", question="where?", answer="here", category="c",
+                          episode_history="hm3d-v0/000-hm3d-x")]
+    run = ([questions, ["multi-frame"], [1], ["original"], tmp_path / "frames", out],
+           {"cache_dir": tmp_path / "cache"})
+    check_run(*run[0], **run[1], answerer="hf:hf:org/vlm")  # the same answerer, its hub id written hf:
+    with pytest.raises(ParameterError, match="made with --answerer hf:org/vlm; this run asks for openai:other"):
+        check_run(*run[0], **run[1], answerer="openai:other")

@@ -23,6 +23,7 @@ from typing import Sequence
 import numpy as np
 
 from ..answer import Answerer
+from ..answer.spec import check_answerer_spec
 from ..config import MethodConfig, load_method
 from ..checks import check_at_least, check_choice, check_device, check_folder, check_output_file
 from ..errors import EpisodeError, ParameterError
@@ -147,7 +148,8 @@ def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequenc
     root = Path(frames_root)
     done = PredictionLog(out)
     if done.keys:
-        check_resumable(done, answerer, run_configuration(configs, keep))
+        # records name the answerer as it spells itself (hf:hf:<id> is hf:<id>)
+        check_resumable(done, answerer and str(check_answerer_spec(answerer)), run_configuration(configs, keep))
     if not any((root / e).is_dir() for e in episodes) and not done.keys:
         problem = ("folder not found" if not root.is_dir() else
                    f"none of the {len(episodes)} episodes of this run is in it (expected folders such as "
