@@ -175,8 +175,8 @@ def test_spec_parsing(tmp_path):
         Source("hf", "Salesforce/blip2-itm-vit-g-coco")
     assert parse_spec("lite").name == "lite"
     assert parse_spec("siglip:google/siglip-base-patch16-224").source.location == "google/siglip-base-patch16-224"
-    for bad, message in [("blip3:x", "^unknown relevance model 'blip3'; the registered relevance models are blip2, "
-                                     "clip, siglip, lite, caption$"),
+    for bad, message in [("blip3:x", "^relevance model spec 'blip3:x': unknown relevance model 'blip3'; the "
+                                     "registered relevance models are blip2, clip, siglip, lite, caption$"),
                          ("clip", "needs a checkpoint"), ("clip:a+b", "not a hub id"),
                          ("lite:x", "takes no checkpoint"), ("blip2:x/y+/ad", r"is a folder: write \+local:/ad$")]:
         with pytest.raises(SpecError, match=message):

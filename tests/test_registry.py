@@ -109,7 +109,8 @@ def test_folder_specs_round_trip(tmp_path):
 def test_an_unknown_name_is_one_line_listing_the_registered_names(kind, what):
     with pytest.raises(SpecError) as info:
         registry.parse(kind, "nope:x")
-    assert str(info.value) == f"unknown {what} 'nope'; the registered {what}s are {', '.join(registry.names(kind))}"
+    assert str(info.value) == f"{what} spec 'nope:x': unknown {what} 'nope'; the registered {what}s are " \
+                              f"{', '.join(registry.names(kind))}"
 
 
 def test_a_path_is_never_taken_for_a_hub_id(tmp_path, monkeypatch):

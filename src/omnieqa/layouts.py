@@ -173,9 +173,11 @@ def parse_layout(spec: str) -> Layout:
     """The layout `spec` names (see the module docstring), built through the registry; `frames` has none and is
     refused here, and so is a bare path (a layout file is written local:<file>)."""
     spec = str(spec).strip()
-    named = spec.partition(":")[0] in registry.names("layout")
-    if not named and (spec.startswith(("/", ".", "~")) or spec.endswith(".json") or Path(spec).is_file()):
-        raise ParameterError(f"candidates {spec!r} is a path: write local:{spec} for a layout file")
+    if spec.partition(":")[0] not in registry.names("layout"):
+        if spec.startswith(("/", ".", "~")) or spec.endswith(".json") or Path(spec).is_file():
+            raise ParameterError(f"candidates {spec!r} is a path: write local:{spec} for a layout file")
+        raise ParameterError(f"candidates {spec!r}: expected frames or a registered layout: "
+                             f"{', '.join(registry.names('layout'))}")
     config = registry.parse("layout", spec)
     return registry.get("layout", config.name).build(config)
 
@@ -248,12 +250,19 @@ class FileLayout:
         return f"{self.name}:{self.path}"
 
 
+def _cube(config: CubeLayout) -> Layout:
+    return CUBE
+
+
+# ring and views layouts are built once: memories and engines ask for the layout per frame
 @lru_cache(maxsize=64)
-def _spelled(config: CubeLayout | RingLayout | NamedLayout) -> Layout:
-    """A layout spelled out (cube, ring:N, views:...), built once: memories and engines ask for it per frame."""
-    if isinstance(config, RingLayout):
-        return ring(config.count)
-    return CUBE if isinstance(config, CubeLayout) else _from_names(list(config.views))
+def _ring(config: RingLayout) -> Layout:
+    return ring(config.count)
+
+
+@lru_cache(maxsize=64)
+def _views(config: NamedLayout) -> Layout:
+    return _from_names(list(config.views))
 
 
 def _file(config: FileLayout) -> Layout:
@@ -265,10 +274,10 @@ def check_candidates(spec: str) -> str:
     return "frames" if str(spec).strip() == "frames" else parse_layout(spec).spec
 
 
-registry.register("layout", "cube", CubeLayout, _spelled, "nothing", "the paper's six cube faces, fov 90")
-registry.register("layout", "ring", RingLayout, _spelled, "nothing",
+registry.register("layout", "cube", CubeLayout, _cube, "nothing", "the paper's six cube faces, fov 90")
+registry.register("layout", "ring", RingLayout, _ring, "nothing",
                   "ring:N: N horizontal 90-degree views at equal yaw steps, then the top and bottom faces")
-registry.register("layout", "views", NamedLayout, _spelled, "nothing",
+registry.register("layout", "views", NamedLayout, _views, "nothing",
                   "views:NAME,...: views named by their angles, e.g. views:y0p0f90,y45p0f60")
 registry.register("layout", "local", FileLayout, _file, "a layout JSON file",
                   "local:<file>: the views a JSON file lists, {\"views\": [{\"yaw_deg\", \"pitch_deg\", "

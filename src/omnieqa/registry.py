@@ -73,17 +73,24 @@ def names(kind: str) -> tuple[str, ...]:
     return tuple(_entries(kind))
 
 
+def _unknown(kind: str, name: str) -> str:
+    return f"unknown {_WHAT[kind]} {name!r}; the registered {_WHAT[kind]}s are {', '.join(_entries(kind))}"
+
+
 def get(kind: str, name: str) -> Entry:
     """The entry `name` of `kind`; SpecError listing the registered names when there is none."""
     entries = _entries(kind)
     if name not in entries:
-        raise SpecError(f"unknown {_WHAT[kind]} {name!r}; the registered {_WHAT[kind]}s are {', '.join(entries)}")
+        raise SpecError(_unknown(kind, name))
     return entries[name]
 
 
 def parse(kind: str, spec: str) -> Any:
-    """The config a spec string `<name>[:<rest>]` of `kind` names; SpecError when it does not parse."""
+    """The config a spec string `<name>[:<rest>]` of `kind` names; SpecError when it does not parse (an unknown
+    name: one line naming the spec and listing the registered names)."""
     name, _, rest = str(spec).strip().partition(":")
+    if name.strip() not in _entries(kind):
+        raise SpecError(f"{_WHAT[kind]} spec {spec!r}: {_unknown(kind, name.strip())}")
     return get(kind, name.strip()).parse(rest.strip())
 
 

@@ -16,10 +16,13 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from .. import registry
 from ..registry import SpecError
+
+if TYPE_CHECKING:  # answer.spec imports this module
+    from ..answer.spec import BlindSpec, HFSpec, OpenAISpec
 
 DEFAULT_CHECKPOINT = "Salesforce/blip2-itm-vit-g-coco"  # blip2's, here so that parsing a spec needs no torch
 
@@ -140,7 +143,7 @@ class CaptionSpec:
     """`caption:<answerer spec>`: the answerer that captions every view (`omnieqa.answer.spec`)."""
 
     name: str
-    answerer: object  # an answerer config of `omnieqa.answer.spec`
+    answerer: HFSpec | OpenAISpec | BlindSpec
 
     @classmethod
     def from_spec(cls, name: str, rest: str) -> "CaptionSpec":
