@@ -19,6 +19,7 @@ from packaging.version import Version
 from ..errors import MissingPackageError, OmniEQAError
 from ..hashing import HashLedger
 from .base import description_key
+from .spec import looks_like_path
 
 _WEIGHT_SUFFIXES = (".safetensors", ".bin")
 # What from_pretrained reads from a folder: config, weights, tokenizer (json, txt vocabularies, sentencepiece
@@ -31,19 +32,6 @@ PROBE_TIMEOUT_S = 3.0
 
 class ModelLoadError(OmniEQAError):
     """A checkpoint that cannot be loaded; the message says which and what to do."""
-
-
-def looks_like_path(source: str) -> bool:
-    """True for what can only be meant as a folder: /, . or ~ at the start, a backslash, or no valid hub id."""
-    from huggingface_hub.utils import HFValidationError, validate_repo_id
-
-    if source.startswith(("/", ".", "~")) or "\\" in source:
-        return True
-    try:
-        validate_repo_id(source)
-    except HFValidationError:
-        return True
-    return False
 
 
 def _offline_requested() -> bool:

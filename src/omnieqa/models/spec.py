@@ -38,6 +38,16 @@ def _hub_id_problem(text: str) -> str | None:
     return None
 
 
+def _path_spelled(text: str) -> bool:
+    """Whether `text` is written as a path: /, . or ~ at the start, or a backslash."""
+    return text.startswith(("/", ".", "~")) or "\\" in text
+
+
+def looks_like_path(source: str) -> bool:
+    """True for what can only be meant as a folder: written as a path, or no valid hub id."""
+    return _path_spelled(source) or _hub_id_problem(source) is not None
+
+
 @dataclass(frozen=True)
 class Source:
     """Where a checkpoint comes from: a local folder ("local") or a hub id ("hf"). `str()` is its spelling in a
@@ -67,7 +77,7 @@ class Source:
         hub_id = rest.strip() if sep and where == "hf" else text
         if not hub_id:
             raise SpecError(f"{what}: empty; write local:<folder> or hf:<hub id>")
-        if Path(hub_id).expanduser().exists() or hub_id.startswith(("/", ".", "~")):
+        if Path(hub_id).expanduser().exists() or _path_spelled(hub_id):
             raise SpecError(f"{what} {hub_id!r} is a path, not a hub id: write local:{hub_id}")
         problem = _hub_id_problem(hub_id)
         if problem:
