@@ -7,7 +7,7 @@
 Prints the visual tokens per view and in all, prefill time (generating one token) and decode time per token
 (up to 128 greedy tokens; the count actually decoded is printed, since random weights may stop early), median of
 3 runs.
-The model is saved and loaded back through `hf:<folder>`, the code path a real checkpoint takes.
+The model is saved and loaded back through `hf:local:<folder>`, the code path a real checkpoint takes.
 """
 
 from __future__ import annotations
@@ -121,7 +121,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = make_tiny_qwen_vl(Path(tmp) / "q") if args.arch == "tiny" else \
             qwen2_vl_folder(Path(tmp) / "q", "2b" if args.arch == "real" else "7b", device)
-        answerer = load_answerer(f"hf:{folder}", device=device)
+        answerer = load_answerer(f"hf:local:{folder}", device=device)
         m = measure(answerer, args.views, args.size)
         name = torch.cuda.get_device_name() if device == "cuda" else "CPU"
         print(f"{args.arch} Qwen2-VL, random weights, {answerer.dtype}, on {name}")

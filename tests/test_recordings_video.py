@@ -388,7 +388,7 @@ def test_eval_run_takes_an_episode_that_is_a_video_as_the_folder_of_its_frames(p
     for root in ("videos", "folders"):
         out = tmp_path / f"{root}.jsonl"
         result = runner.invoke(app, ["eval", "run", "--frames-root", str(tmp_path / root), "--questions",
-                                     str(questions), "--answerer", f"hf:{qwen}", "--out", str(out), "--k", "2",
+                                     str(questions), "--answerer", f"hf:local:{qwen}", "--out", str(out), "--k", "2",
                                      "--setting", "original", "--cache", str(tmp_path / "cache"), "--device", "cpu",
                                      "-q", "--method", "ours:model=lite,face_size=32"])
         assert result.exit_code == 0, result.output
