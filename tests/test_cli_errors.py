@@ -34,7 +34,17 @@ def _options(command):
     return [p for p in command.params if isinstance(p, typer.core.TyperOption) and not p.required]
 
 
+def _shown(option) -> str:
+    """What Typer's own show_default prints for `option`: its text in parentheses, else its value."""
+    if isinstance(option.show_default, str):
+        return f"({option.show_default})"
+    value = option.default
+    return ", ".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+
+
 def test_help_shows_every_default_of_every_option():
+    """Every optional option of every command shows its default in --help through Typer's own show_default
+    (a text where the value alone would not say it), nothing rewriting the help."""
     root = typer.main.get_command(app)
     seen = 0
     for path, command in _commands(root):
@@ -45,16 +55,14 @@ def test_help_shows_every_default_of_every_option():
         # one visible default per option: a new option without one fails here
         assert text.count("[default: ") == len(options), (path, result.output)
         for option in options:
-            if option.default is not None and not (option.is_flag and not option.default):
-                shown = "on" if option.is_flag else ", ".join(map(str, option.default)) \
-                    if isinstance(option.default, (list, tuple)) else str(option.default)
-                assert f"[default: {shown}]" in text, (path, option.name)
+            assert option.show_default not in (False, None) and "[default:" not in (option.help or ""), option.name
+            assert f"[default: {_shown(option)}]" in text, (path, option.name)
         seen += len(options)
     assert seen > 50
     select = " ".join(runner.invoke(app, ["select", "--help"], env=WIDE).output.split())
-    assert "How many views [default: the preset's, 5]." in select
-    assert "Cube face size in px [default: frame width / 4]." in select
-    assert "[default: cuda when available]" in select and "[default: off]" in select
+    assert "How many views: 5, or for eval run several K values (1,3,5 or 1-10). [default: (the method's, 5)]" in select
+    assert "Cube face size in px. [default: (a quarter of the frame width)]" in select
+    assert "[default: (cuda when available)]" in select and "[default: (off)]" in select
     from omnieqa.presets import preset_names
 
     assert f"Preset ({', '.join(preset_names())}) or a variant" in select  # a new preset is listed by itself
@@ -163,7 +171,7 @@ def test_eval_run_rejects_bad_settings_before_loading(tiny_episode, tmp_path, no
     run = ["eval", "run", "--frames-root", str(frames), "--answerer", "openai:m", "--out",
            str(tmp_path / "p.jsonl"), "--cache", str(tmp_path / "c"), "--limit", "2"]
     cases = [
-        (["--k", "x"], ["--k 'x'"]),
+        (["--k", "x"], ["Invalid value for '-k' / '--k': 'x': expected K values"]),
         (["--k", "0"], ["k 0"]),
         (["--shard", "3/2"], ["shard 3/2"]),
         (["--shard", "x"], ["--shard 'x'"]),

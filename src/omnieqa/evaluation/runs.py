@@ -115,6 +115,16 @@ class ScoreStore:
         os.replace(tmp, self.root / f"{key}.json")
 
 
+Method = str | MethodConfig  # a --method spec (`config.load_method` parses it) or a parsed config
+
+
+def method_configs(methods: Sequence[Method], interpolation: str | None = None) -> list[MethodConfig]:
+    """The configs of a run's methods, specs parsed by `load_method` (the one parser of method specs), with
+    `interpolation` (None: each method's own) applied."""
+    return [(m if isinstance(m, MethodConfig) else load_method(m)).override(interpolation=interpolation)
+            for m in methods]
+
+
 @dataclass
 class RunSummary:
     written: int = 0
@@ -122,7 +132,7 @@ class RunSummary:
     missing_episodes: dict[str, int] = field(default_factory=dict)  # episode -> questions affected
 
 
-def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequence[int], settings: Sequence[str],
+def check_run(questions: Sequence[Question], methods: Sequence[Method], ks: Sequence[int], settings: Sequence[str],
               frames_root: str | Path, out: str | Path, shard: tuple[int, int] = (0, 1),
               cache_dir: str | Path | None = None, device: str | None = None, keep: str = "all",
               interpolation: str | None = None, answerer: str | None = None) -> list[MethodConfig]:
@@ -137,7 +147,7 @@ def check_run(questions: Sequence[Question], methods: Sequence[str], ks: Sequenc
     check_choice(keep, KEEPS, "keep")
     if interpolation is not None:
         check_interpolation(interpolation)
-    configs = [load_method(m).override(interpolation=interpolation) for m in methods]
+    configs = method_configs(methods, interpolation)
     check_device(device)
     check_folder(cache_dir or default_cache_dir(), "the memory cache")
     check_output_file(out, "the predictions file")
@@ -250,10 +260,10 @@ class EpisodeWorker:
     """Selection for episode groups: the relevance models loaded once, one episode's memories open at a time.
     What an engine runs, in this process or in an actor; it never writes predictions."""
 
-    def __init__(self, methods: Sequence[str], settings: Sequence[str], frames_root: str | Path,
+    def __init__(self, methods: Sequence[Method], settings: Sequence[str], frames_root: str | Path,
                  cache_dir: str | Path | None = None, device: str | None = None, keep: str = "all",
                  interpolation: str | None = None):
-        self.configs = [load_method(m).override(interpolation=interpolation) for m in methods]
+        self.configs = method_configs(methods, interpolation)
         self.frames_root, self.device = frames_root, device
         models: dict[str, object] = {}
         pool = MemoryPool(size=2 * len(settings))  # one episode's memories in every setting, shared by the methods
@@ -288,7 +298,7 @@ class EpisodeWorker:
         return out
 
 
-def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Sequence[int],
+def run_evaluation(questions: Sequence[Question], methods: Sequence[Method], ks: Sequence[int],
                    settings: Sequence[str], frames_root: str | Path, answerer: Answerer, out: str | Path,
                    shard: tuple[int, int] = (0, 1), strict: bool = False, cache_dir: str | Path | None = None,
                    device: str | None = None, show_progress: bool = True, report=print, keep: str = "all",
@@ -309,7 +319,7 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[str], ks: Se
     if log.keys:  # the methods this run leaves out keep their record, for the runs that resume them
         configuration["methods"] = {**(recorded_configuration(out) or {}).get("methods", {}),
                                     **configuration["methods"]}
-    _write_manifest(manifest_path(out), questions, methods, ks, settings, shard, answerer.spec, configuration)
+    _write_manifest(manifest_path(out), questions, list(configs), ks, settings, shard, answerer.spec, configuration)
     groups = by_episode(questions)
     summary = RunSummary()
     episodes = shard_episodes(list(groups), shard)

@@ -46,6 +46,7 @@ class ServeConfig:
     device: str | None = None
     batch_frames: int = 8                 # frames encoded per published snapshot
     open_memories: int = 16               # memories kept open (about one per live episode)
+    own_method: MethodConfig | None = None  # a user's own preset (serve --config), asked for by its name (`method`)
 
 
 class SharedPool(MemoryPool):
@@ -196,7 +197,8 @@ class Service:
                       tau: float | None = None) -> MethodConfig:
         """A method spec (a preset or a variant) as `omnieqa select --method M --model <served model> --face-size
         <served>` builds it."""
-        preset = load_method(method)
+        own = self.config.own_method
+        preset = own if own is not None and method == own.name else load_method(method)
         return preset.override(model=self.config.model if preset.model else None, k=k, gamma=gamma, tau=tau,
                                face_size=self.config.face_size)
 

@@ -17,9 +17,8 @@ from typing import Literal, get_args
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic.fields import FieldInfo
 
-from .errors import OmniEQAError
-from .layouts import check_candidates
-from .presets import preset_names
+from ..errors import OmniEQAError, read_json_file
+from ..presets import preset_names
 
 
 class PresetError(OmniEQAError, ValueError):
@@ -148,6 +147,8 @@ class MethodConfig(BaseModel):
     @field_validator("candidates")
     @classmethod
     def _candidates(cls, candidates: str) -> str:
+        from ..layouts import check_candidates  # numpy and the projection: not on the command line's start-up
+
         return check_candidates(candidates)
 
     def override(self, **changes) -> "MethodConfig":
@@ -212,7 +213,7 @@ def _first_error(exc: ValidationError, model: type[BaseModel] | None = None) -> 
     class) names the field, the value and the range ("gamma 2: must be in [0, 1]"); a validator's own message is
     kept as it is."""
     err = exc.errors()[0]
-    where = ".".join(str(p) for p in err["loc"])
+    where = ".".join(str(p) for p in err["loc"]) or "the file's top level"
     if err["type"] == "value_error":
         return str(err["ctx"]["error"])
     info = None if model is None else _field(model, err["loc"])
@@ -222,16 +223,31 @@ def _first_error(exc: ValidationError, model: type[BaseModel] | None = None) -> 
     return f"{where}: {err['msg']}"
 
 
+def _read_method(path, what: str) -> MethodConfig:
+    """The MethodConfig of a JSON file in the presets' schema; PresetError naming the file and the wrong field.
+    what: the file's role in the message ("preset file", "config file")."""
+    from pathlib import Path
+
+    data = read_json_file(path, f"the {what}")
+    try:
+        return MethodConfig.model_validate(data)
+    except ValidationError as exc:
+        raise PresetError(f"{what} {Path(path)}: {_first_error(exc, MethodConfig)}") from None
+
+
 def load_preset(name: str) -> MethodConfig:
     """The named preset (see `preset_names()`)."""
     path = resources.files("omnieqa.presets").joinpath(f"{name}.json")
     if not path.is_file():
         raise PresetError(f"unknown method {name!r}; the presets are {', '.join(preset_names())}")
-    try:
-        return MethodConfig.model_validate(json.loads(path.read_text()))
-    except (ValueError, ValidationError) as exc:
-        detail = _first_error(exc, MethodConfig) if isinstance(exc, ValidationError) else str(exc)
-        raise PresetError(f"preset file {path}: {detail}") from None
+    return _read_method(path, "preset file")
+
+
+def load_config_file(path) -> MethodConfig:
+    """A user's own preset (`--config FILE`): a JSON file in the schema of `omnieqa/presets/*.json`, the method
+    named by its "name". A file that cannot be read, is not JSON or has a wrong field is one PresetError (or
+    FileError) naming the file and the field."""
+    return _read_method(path, "config file")
 
 
 def load_method(spec: str) -> MethodConfig:

@@ -1,0 +1,5 @@
+"""`python -m omnieqa.cli`: the `omnieqa` command."""
+
+from . import main
+
+main()
