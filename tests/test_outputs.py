@@ -15,7 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from omnieqa.cli import _ingest_lines, app
+from omnieqa.cli import app
+from omnieqa.cli.ingest import _ingest_lines
 from omnieqa.config import PresetError, SelectorConfig, load_method
 from omnieqa.episode import load_episode
 from omnieqa.memory import ProjectionSettings, build_memory
