@@ -229,7 +229,7 @@ def test_judge_report_and_train_reject_bad_settings(tmp_path, no_model_loads):
     one_line_error(runner.invoke(app, ["eval", "judge", str(preds), "--judge", "openai:j", "--out",
                                        str(tmp_path / "j.jsonl"), "--retries", "-1"]), "--retries -1")
     one_line_error(runner.invoke(app, ["eval", "report", str(preds), "--k", "0"]), "--k 0")
-    train = ["train", "run", "--data", str(tmp_path), "--out", str(tmp_path / "t")]
+    train = ["train", "run", "--vqav2", str(tmp_path), "--out", str(tmp_path / "t")]
     one_line_error(runner.invoke(app, [*train, "--epochs", "0"]), "--epochs 0")
     one_line_error(runner.invoke(app, [*train, "--batch-size", "1"]), "--batch-size 1")
     one_line_error(runner.invoke(app, [*train, "--device", "bogus"]), "device 'bogus'")

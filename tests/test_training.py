@@ -127,7 +127,7 @@ def test_filter_caches_and_applies_the_verified_list(vqa, tmp_path):
     reply = completion("\n".join(f"{i}: {'GENERIC' if 'picture' in q else 'SPECIFIC'}"
                                   for i, q in enumerate(distinct, 1)))
     with ChatServer([(200, reply, 0)]) as server:
-        args = ["train", "filter", "--data", str(vqa), "--judge", "openai:classifier", "--base-url", server.url,
+        args = ["train", "filter", "--vqav2", str(vqa), "--judge", "openai:classifier", "--base-url", server.url,
                 "--out", str(tmp_path), "-q"]
         first = CliRunner().invoke(app, args)
         assert first.exit_code == 0, first.output
@@ -150,7 +150,7 @@ def test_filter_caches_and_applies_the_verified_list(vqa, tmp_path):
 
 
 def test_train_run_cli_writes_checkpoints_metrics_and_adapter(tiny_blip2, vqa, tmp_path):
-    result = CliRunner().invoke(app, ["train", "run", "--data", str(vqa), "--base", str(tiny_blip2), "--out",
+    result = CliRunner().invoke(app, ["train", "run", "--vqav2", str(vqa), "--base", str(tiny_blip2), "--out",
                                       str(tmp_path), "--batch-size", "8", "--max-steps", "2", "--checkpoint-every",
                                       "1", "--device", "cpu", "-q"])
     assert result.exit_code == 0, result.output

@@ -31,7 +31,7 @@ def serve(*, serving: ServePart, relevance: RelevancePart, method: MethodPart, a
 
     config = ServeConfig(model=relevance.model or _SERVED_MODEL, method=own.name if own else one(
                              method.method, "--method", "ours"), own_method=own, face_size=projection.face_size,
-                         cache=run.cache or default_cache_dir(), data=tuple(serving.open_dir or ()),
+                         cache=run.cache or default_cache_dir(), data=tuple(serving.data or ()),
                          answerer=answering.answerer, base_url=answering.base_url, device=run.device,
                          batch_frames=serving.batch_frames)
     err.print(f"omnieqa serve: http://{serving.host}:{serving.port}/ (API docs at /docs), cache {config.cache}",

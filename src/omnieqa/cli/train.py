@@ -13,7 +13,7 @@ from .options import pick, required, takes
 
 train_app = typer.Typer(no_args_is_help=True, help="Fine-tune BLIP-2 ITM on VQAv2 (filter, run).")
 app.add_typer(train_app, name="train")
-_DATA = ("data", "split", "images")
+_DATA = ("vqav2", "split", "images")
 # TrainConfig's own fields, which `train run` passes on as they are
 _TRAINING = ("base", "epochs", "lr", "batch_size", "grad_accum", "qformer_chunk", "checkpoint_every", "max_steps",
              "val_fraction", "seed")
@@ -38,7 +38,7 @@ def train_filter(*, training: TrainPart, judging: JudgePart, answering: Answerer
     check_folder(out, "the output folder (--out)")
     if training.verified:
         existing_files([training.verified])
-    pairs = load_pairs(training.data, training.split, training.images)
+    pairs = load_pairs(training.vqav2, training.split, training.images)
     out.mkdir(parents=True, exist_ok=True)
     if training.verified:
         kept = _write_verified(pairs, training.verified, out / "train_pairs.jsonl")
@@ -91,7 +91,7 @@ def train_run(*, training: TrainPart, run: RunPart):
     if training.pairs:
         examples = _read_pairs(training.pairs)
     else:
-        examples = [Example(p.image, p.question) for p in load_pairs(training.data, training.split, training.images)]
+        examples = [Example(p.image, p.question) for p in load_pairs(training.vqav2, training.split, training.images)]
     adapter = Trainer(config, examples, out, run.device, show_progress=show_progress(run.quiet)).fit()
     typer.echo(f"adapter: {adapter}  (use it as --model blip2:{training.base}+{adapter})")
 

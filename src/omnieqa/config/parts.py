@@ -198,12 +198,12 @@ class EvalPart(_Part):
 class TrainPart(_Part):
     """VQAv2 data and the fine-tuning's settings (`omnieqa.training.trainer.TrainConfig` checks them)."""
 
-    data: Path = option(..., "Folder with the VQAv2 question and annotation files.")
+    vqav2: Path = option(..., "Folder with the VQAv2 question and annotation files.")
     split: str = option("train", "VQAv2 split.")
-    images: Path | None = option(None, "COCO image folder.", show="DATA/<split>2014")
+    images: Path | None = option(None, "COCO image folder.", show="VQAV2/<split>2014")
     verified: Path | None = option(None, "The verified GENERIC list: write the training pairs.", show="none")
     questions_per_request: int = option(50, "Questions the labeller classifies per request.")
-    pairs: Path | None = option(None, "Filtered pairs (train_pairs.jsonl of `train filter`).", show="all of DATA")
+    pairs: Path | None = option(None, "Filtered pairs (train_pairs.jsonl of `train filter`).", show="all of VQAV2")
     base: str = option("Salesforce/blip2-itm-vit-g-coco", "Base checkpoint (hub id or folder).")
     epochs: int = option(10, "Passes over the training pairs.")
     lr: float = option(1e-4, "AdamW learning rate (10% warm-up, then cosine).")
@@ -242,7 +242,7 @@ class ServePart(_Part):
 
     host: str = option("127.0.0.1", "Address to bind; anything but loopback needs a token.")
     port: int = option(8080, "TCP port.")
-    open_dir: list[Path] | None = option(None, "A folder whose episodes may be opened by path, besides the cache; "
+    data: list[Path] | None = option(None, "A folder whose episodes may be opened by path, besides the cache; "
                                          "repeatable.", show="none")
     token: str | None = option(None, "Bearer token every route but /healthz requires; required off loopback, with "
                                "at least 16 characters there.", envvar="OMNIEQA_TOKEN", show="none")
