@@ -1,8 +1,7 @@
-"""Commands' options made from the configurations (`omnieqa.config.parts`, `omnieqa.config.method`): a command
-names the parts it takes, and each chosen field becomes one Typer option with the field's flag, help and default.
+"""Commands' options made from the configurations of `omnieqa.config.parts`: a command names the parts it takes, and each chosen field becomes one Typer option with the field's flag, help and default.
 
-    @takes(run=pick(RunPart, "cache", "quiet"), recording=pick(RecordingPart))
-    def inspect(recording_path: Path = ..., *, run: RunPart, recording: RecordingPart): ...
+    @takes(run=pick(RunPart, "as_json"), recording=pick(RecordingPart))
+    def inspect(path: Path = typer.Argument(...), *, run: RunPart, recording: RecordingPart): ...
 
 Typer reads the command's signature, so `takes` gives the command a signature with one keyword parameter per chosen
 field (its annotation the field's type, its default a `typer.Option`), and calls it with one instance per part.
