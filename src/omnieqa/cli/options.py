@@ -1,4 +1,5 @@
-"""Commands' options made from the configurations of `omnieqa.config.parts`: a command names the parts it takes, and each chosen field becomes one Typer option with the field's flag, help and default.
+"""Commands' options made from the configurations of `omnieqa.config.parts`: a command names the parts it takes,
+and each chosen field becomes one Typer option with the field's flag, help and default.
 
     @takes(run=pick(RunPart, "as_json"), recording=pick(RecordingPart))
     def inspect(path: Path = typer.Argument(...), *, run: RunPart, recording: RecordingPart): ...
