@@ -79,7 +79,7 @@ def test_every_option_is_a_field_of_a_configuration():
 
 def _own_preset(tmp_path, tiny_blip2, **changes):
     """A user's preset file: the paper's method with the tiny BLIP-2, `changes` applied to its JSON."""
-    data = {**load_preset("ours").model_dump(mode="json"), "name": "mine", "model": f"blip2:{tiny_blip2}",
+    data = {**load_preset("ours").model_dump(mode="json"), "name": "mine", "model": f"blip2:local:{tiny_blip2}",
             "fine_tuned": False}
     for key, value in changes.items():
         target, _, field = key.rpartition(".")
@@ -100,7 +100,7 @@ def test_config_file_is_a_preset_of_ones_own_and_flags_override_it(sample_episod
     own = _own_preset(tmp_path, tiny_blip2, k=3, **{"selector.gamma": 0.5, "selector.tau": 0.9})
     mine = _select(sample_episode_dir, tmp_path, "--config", str(own))
     variant = _select(sample_episode_dir, tmp_path, "--method", "ours:k=3,gamma=0.5,tau=0.9", "--model",
-                      f"blip2:{tiny_blip2}")
+                      f"blip2:local:{tiny_blip2}")
     assert mine["method"] == "mine" and mine["k"] == 3 and len(mine["selected"]) == 3
     assert mine["selected"] == variant["selected"]  # the same method, reached through a preset's variant
     overridden = _select(sample_episode_dir, tmp_path, "--config", str(own), "-k", "2", "--tau", "0.5")
@@ -143,9 +143,9 @@ def test_serve_answers_with_its_own_preset_by_name(tiny_blip2, tmp_path):
     from omnieqa.service import ServeConfig, Service
 
     own = load_config_file(_own_preset(tmp_path, tiny_blip2, k=2, **{"selector.tau": 0.5}))
-    service = Service(ServeConfig(model=f"blip2:{tiny_blip2}", method=own.name, own_method=own,
+    service = Service(ServeConfig(model=f"blip2:local:{tiny_blip2}", method=own.name, own_method=own,
                                   cache=tmp_path / "cache"))  # not started: no encoder thread to stop
-    assert service.default == own.override(model=f"blip2:{tiny_blip2}")
+    assert service.default == own.override(model=f"blip2:local:{tiny_blip2}")
     assert service.method_config("mine", k=4).k == 4
     assert service.method_config("ours").selector.tau == load_preset("ours").selector.tau
 

@@ -9,7 +9,7 @@ from omnieqa.config import load_preset
 from omnieqa.episode import load_episode
 from omnieqa.memory import ProjectionSettings, build_memory
 from omnieqa.models import load_model
-from omnieqa.models.caption import CAPTION_PROMPT, captions_to_tensor, tensor_to_captions
+from omnieqa.answer.caption import CAPTION_PROMPT, captions_to_tensor, tensor_to_captions
 from omnieqa.pipeline import Pipeline
 
 

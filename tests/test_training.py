@@ -159,7 +159,7 @@ def test_train_run_cli_writes_checkpoints_metrics_and_adapter(tiny_blip2, vqa, t
              if "loss" in json.loads(line)]
     assert [s["step"] for s in steps] == [1, 2] and steps[0]["lr"] < steps[1]["lr"]  # warming up
     assert (tmp_path / "adapter" / "adapter_model.safetensors").is_file()
-    assert f"blip2:{tiny_blip2}+{tmp_path / 'adapter'}" in result.output.replace("\n", "")
+    assert f"blip2:local:{tiny_blip2}+local:{tmp_path / 'adapter'}" in result.output.replace("\n", "")
 
 
 def test_fixture_has_vqav2s_structure(vqa):

@@ -19,9 +19,10 @@ from typing import Any, Callable
 from .errors import OmniEQAError
 
 KINDS = ("model", "selector", "layout", "answerer")
-# where each kind's built-in entries are registered (imported on first lookup of the kind)
-_BUILTIN = {"model": "omnieqa.models.spec", "selector": "omnieqa.selectors", "layout": "omnieqa.layouts",
-            "answerer": "omnieqa.answer.spec"}
+# where each kind's built-in entries are registered (imported on first lookup of the kind); the caption model is
+# made of an answerer, so the answerers' module registers it
+_BUILTIN = {"model": ("omnieqa.models.spec", "omnieqa.answer.spec"), "selector": ("omnieqa.selectors",),
+            "layout": ("omnieqa.layouts",), "answerer": ("omnieqa.answer.spec",)}
 _WHAT = {"model": "relevance model", "selector": "selector", "layout": "layout", "answerer": "answerer"}
 
 
@@ -64,7 +65,8 @@ def register(kind: str, name: str, config_cls: type, build: Callable[..., Any], 
 def _entries(kind: str) -> dict[str, Entry]:
     if kind not in _ENTRIES:
         raise SpecError(f"unknown kind {kind!r}; the kinds are {', '.join(KINDS)}")
-    importlib.import_module(_BUILTIN[kind])  # registers the built-in entries once (a no-op after)
+    for module in _BUILTIN[kind]:
+        importlib.import_module(module)  # registers the built-in entries once (a no-op after)
     return _ENTRIES[kind]
 
 

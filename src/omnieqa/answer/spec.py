@@ -112,3 +112,32 @@ registry.register("answerer", "openai", OpenAISpec, _openai, "an OpenAI-compatib
                   "hosted API) and its key in OPENAI_API_KEY", "a model behind an OpenAI-compatible chat API")
 registry.register("answerer", "blind", BlindSpec, _blind, "what its inner answerer needs",
                   "OpenEQA's blind-LLM baseline: the inner answerer asked without images")
+
+
+@dataclass(frozen=True)
+class CaptionSpec:
+    """`caption:<answerer spec>`: a relevance model made of an answerer that captions every view (so it is
+    registered here, beside the answerers, and the models never import the answerers)."""
+
+    name: str
+    answerer: HFSpec | OpenAISpec | BlindSpec
+
+    @classmethod
+    def from_spec(cls, name: str, rest: str) -> "CaptionSpec":
+        if not rest:
+            raise SpecError(f"model spec {name!r}: {name} needs an answerer spec, e.g. {name}:hf:local:<folder>")
+        return cls(name, check_answerer_spec(rest))
+
+    def __str__(self) -> str:
+        return f"{self.name}:{self.answerer}"
+
+
+def _caption(config: CaptionSpec, **kwargs):
+    from .caption import CaptionRelevance
+
+    return CaptionRelevance(str(config.answerer), **kwargs)
+
+
+registry.register("model", "caption", CaptionSpec, _caption,
+                  "an answerer to caption every view (its needs); the packaged MiniLM",
+                  "R-EQA-style: each view's caption embedded with MiniLM, cosine to the question")

@@ -79,6 +79,7 @@ def eval_judge(predictions: list[Path] = typer.Argument(..., help="Prediction JS
     from ..checks import check_at_least, check_output_file
     from ..evaluation.judge import LLMMatchJudge, judge_predictions
     from ..evaluation.runs import read_predictions
+    from ..store import write_json
 
     out = required(run.out, "--out")
     model_name = openai_model(judging.judge, "judge")
@@ -92,7 +93,7 @@ def eval_judge(predictions: list[Path] = typer.Argument(..., help="Prediction JS
     counts = judge_predictions(records, llm, out, show_progress=show_progress(run.quiet))
     manifests = [json_lib.loads(Path(f"{p}.run.json").read_text()) for p in predictions
                  if Path(f"{p}.run.json").exists()]
-    Path(f"{out}.run.json").write_text(json_lib.dumps(manifests))
+    write_json(Path(f"{out}.run.json"), manifests)
     typer.echo(f"{counts['judged']} judged ({counts['cached']} from the cache), {counts['failed']} failures: {out}")
 
 

@@ -93,7 +93,9 @@ def train_run(*, training: TrainPart, run: RunPart):
     else:
         examples = [Example(p.image, p.question) for p in load_pairs(training.vqav2, training.split, training.images)]
     adapter = Trainer(config, examples, out, run.device, show_progress=show_progress(run.quiet)).fit()
-    typer.echo(f"adapter: {adapter}  (use it as --model blip2:{training.base}+{adapter})")
+    from ..models.spec import Source
+
+    typer.echo(f"adapter: {adapter}  (use it as --model blip2:{Source.loaded(training.base)}+local:{adapter})")
 
 
 def _read_pairs(path: Path) -> list:

@@ -5,6 +5,7 @@
     siglip:<source>                                 SigLIP cosine similarity and sigmoid probability
     lite                                            EfficientNet-Lite0 + MiniLM, packaged weights, no network
     caption:<answerer spec>                         R-EQA-style: caption every view, MiniLM cosine to the question
+                                                    (registered by `omnieqa.answer.spec`: it is made of an answerer)
 
 A checkpoint source says what it is, so nothing is guessed: `local:<folder>` is a folder on this machine,
 `hf:<hub id>` (or the bare hub id) a Hugging Face hub checkpoint. Each backend is an entry of `omnieqa.registry`
@@ -16,13 +17,10 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 from .. import registry
 from ..registry import SpecError
-
-if TYPE_CHECKING:  # answer.spec imports this module
-    from ..answer.spec import BlindSpec, HFSpec, OpenAISpec
 
 DEFAULT_CHECKPOINT = "Salesforce/blip2-itm-vit-g-coco"  # blip2's, here so that parsing a spec needs no torch
 
@@ -148,25 +146,6 @@ class LiteSpec:
         return self.name
 
 
-@dataclass(frozen=True)
-class CaptionSpec:
-    """`caption:<answerer spec>`: the answerer that captions every view (`omnieqa.answer.spec`)."""
-
-    name: str
-    answerer: HFSpec | OpenAISpec | BlindSpec
-
-    @classmethod
-    def from_spec(cls, name: str, rest: str) -> "CaptionSpec":
-        from ..answer.spec import check_answerer_spec
-
-        if not rest:
-            raise SpecError(f"model spec {name!r}: {name} needs an answerer spec, e.g. {name}:hf:local:<folder>")
-        return cls(name, check_answerer_spec(rest))
-
-    def __str__(self) -> str:
-        return f"{self.name}:{self.answerer}"
-
-
 def parse_spec(spec: str):
     """The config of a relevance-model spec string (see the module docstring); SpecError saying what is wrong."""
     return registry.parse("model", spec)
@@ -202,12 +181,6 @@ def _lite(config: LiteSpec, **kwargs):
     return LiteRelevance(**kwargs)
 
 
-def _caption(config: CaptionSpec, **kwargs):
-    from .caption import CaptionRelevance
-
-    return CaptionRelevance(str(config.answerer), **kwargs)
-
-
 _TRANSFORMERS = "transformers; "
 registry.register("model", "blip2", Blip2Spec, _blip2,
                   _TRANSFORMERS + "a BLIP-2 ITM checkpoint (hub id or local:<folder>); peft for a +local: adapter",
@@ -218,6 +191,3 @@ registry.register("model", "siglip", CheckpointSpec, _siglip, _TRANSFORMERS + "a
                   "SigLIP cosine similarity and its sigmoid probability")
 registry.register("model", "lite", LiteSpec, _lite, "onnxruntime (packaged weights, no network)",
                   "EfficientNet-Lite0 ImageNet labels + MiniLM text embeddings, for CPUs and edge machines")
-registry.register("model", "caption", CaptionSpec, _caption,
-                  "an answerer to caption every view (its needs); the packaged MiniLM",
-                  "R-EQA-style: each view's caption embedded with MiniLM, cosine to the question")

@@ -13,10 +13,10 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..answer.base import spec_for_keys
+from ..models.base import Features, Scores, l2_normalise
+from ..models.minilm import MiniLM
 from ..store import HashLedger
-from .base import Features, Scores, l2_normalise
-from .minilm import MiniLM
+from .base import spec_for_keys
 
 CAPTION_PROMPT = "Describe this image in detail."
 FEATURE_FORMAT = 1  # the version of what `encode` returns; bump it when that changes, so old memories rebuild
@@ -69,7 +69,7 @@ class CaptionRelevance:
     redundancy = None
 
     def __init__(self, answerer: str, device=None, **answerer_kwargs):
-        from ..answer import load_answerer
+        from .spec import load_answerer
 
         self.answerer = load_answerer(answerer, device=device, **answerer_kwargs)
         self.spec = f"caption:{answerer}"
