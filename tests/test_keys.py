@@ -80,7 +80,7 @@ def test_scoring_precision_keys_scores_not_the_memory(tiny_blip2, sample_episode
                          show_progress=False)
     tf32 = build_memory(episode, load_model(f"blip2:local:{tiny_blip2}", device="cpu", matmul_precision="high"), tmp_path,
                         SMALL, show_progress=False)
-    assert exact.key == tf32.key and exact.score_key != tf32.score_key
+    assert exact.key == tf32.key and exact.score_key() != tf32.score_key()
 
 
 def test_clip_key_has_dtype_and_tokenizer(tiny_clip, tmp_path):

@@ -75,3 +75,57 @@ def test_itm_runs_only_on_the_shortlist(model, features, monkeypatch):
     monkeypatch.setattr(blip2, "itm_logits", lambda m, v, *a: seen.append(v.shape[0]) or real(m, v, *a))
     model.score(features, QUESTIONS[:2], shortlist=4)
     assert sum(seen) == 2 * 4
+
+
+def _pipeline(tiny_blip2, cache, variant=""):
+    from omnieqa.config import load_method
+    from omnieqa.pipeline import Pipeline
+
+    return Pipeline(load_method(f"ours:model=blip2:local:{tiny_blip2},face_size=32{variant}"), device="cpu",
+                    cache_dir=cache, show_progress=False)
+
+
+def _without_timing(result) -> dict:
+    """What was chosen and every candidate's scores (not the method's name, config or timings)."""
+    out = result.to_json(candidates=True)
+    return {key: out[key] for key in ("selected", "candidates", "fallback", "explanation")}
+
+
+def test_the_method_option_shortlist_selects_as_no_shortlist_when_it_holds_every_view(tiny_blip2, sample_episode_dir,
+                                                                                      tmp_path):
+    from omnieqa.episode import load_episode
+
+    episode = load_episode(sample_episode_dir)
+    full = _pipeline(tiny_blip2, tmp_path).select(episode, QUESTIONS[0])
+    n = len(full.views)
+    for variant in (f",shortlist={n}", f",shortlist={n + 100}"):
+        assert _without_timing(_pipeline(tiny_blip2, tmp_path, variant).select(episode, QUESTIONS[0])) == \
+            _without_timing(full)
+
+
+def test_a_shortlist_selects_among_the_itc_best_and_its_json_is_strict(tiny_blip2, sample_episode_dir, tmp_path):
+    import json
+
+    from omnieqa.episode import load_episode
+    from omnieqa.pipeline import SelectionResult
+
+    episode = load_episode(sample_episode_dir)
+    pipeline = _pipeline(tiny_blip2, tmp_path, ",shortlist=8")
+    result: SelectionResult = pipeline.select(episode, QUESTIONS[1])
+    memory = pipeline.memory(episode)
+    similarity = memory.model.itc(memory.scoring_features(), [QUESTIONS[1]])[0]
+    inside = set(np.lexsort((np.arange(similarity.size), -similarity))[:8].tolist())
+    assert set(result.selection.indices) <= inside and len(result.selection.indices) == 5
+    rows = json.loads(json.dumps(result.to_json(candidates=True), allow_nan=False))["candidates"]
+    assert sum(r["score"] is None for r in rows) == len(rows) - 8  # no ITM score outside the shortlist
+    assert result.config["method"]["shortlist"] == 8  # the output says how it was made
+
+
+def test_a_shortlist_is_refused_for_a_model_without_two_stages():
+    from omnieqa.config import PresetError, load_method
+
+    assert load_method("ours:shortlist=256").shortlist == 256
+    with pytest.raises(PresetError, match="shortlist 4: only a blip2 model ranks by ITC before ITM, not lite"):
+        load_method("ours:model=lite,shortlist=4")
+    with pytest.raises(PresetError, match="shortlist"):
+        load_method("ours:shortlist=0")

@@ -113,11 +113,13 @@ class EpisodeMemory:
         (the same episode in another observation setting has another content key)."""
         return hashlib.sha256(":".join([self.key, *self.frame_hashes]).encode()).hexdigest()[:24]
 
-    @property
-    def score_key(self) -> str:
+    def score_key(self, shortlist: int | None = None) -> str:
         """Identifies the scores of these views: the content key and what affects scoring only (e.g. BLIP-2's
-        matmul precision), from the same model description as the settings key."""
-        return description_key({"content": self.content_key, "scoring": self.model.describe().get("scoring")})
+        matmul precision, a shortlist), from the same model description as the settings key."""
+        scoring = self.model.describe().get("scoring")
+        if shortlist is not None and shortlist < len(self.views):  # a longer one scores as none does
+            scoring = {**(scoring or {}), "shortlist": shortlist}
+        return description_key({"content": self.content_key, "scoring": scoring})
 
     @property
     def stored_keys(self) -> tuple[str, ...]:
@@ -155,10 +157,13 @@ class EpisodeMemory:
             self._prepared = self.model.prepare(features)
         return self._prepared
 
-    def score(self, questions: str | Sequence[str]) -> Scores:
-        """(Q, N) relevance of every candidate view to each question."""
+    def score(self, questions: str | Sequence[str], shortlist: int | None = None) -> Scores:
+        """(Q, N) relevance of every candidate view to each question; with a `shortlist` (BLIP-2), ITM on each
+        question's `shortlist` views of highest ITC similarity only (`Blip2Relevance.score`)."""
         questions = [questions] if isinstance(questions, str) else list(questions)
-        return self.model.score(self.scoring_features(), questions)
+        if shortlist is None:
+            return self.model.score(self.scoring_features(), questions)
+        return self.model.score(self.scoring_features(), questions, shortlist=shortlist)
 
     def view_features(self, views: Sequence[CandidateView]) -> Features:
         """All features (`model.feature_keys`) of views of this episode's frames that need not be in the layout

@@ -140,7 +140,8 @@ class RefinedViews:
 def _view_row(view: CandidateView, score, probability) -> dict:
     yaw, pitch, fov = (None, None, None) if view.spec is None else view.spec.angles
     return {"view": view.id, "frame": view.frame, "face": view.face, "yaw_deg": yaw, "pitch_deg": pitch,
-            "fov_deg": fov, "score": None if score is None else float(score),
+            # a view outside a shortlist has no ITM score (-inf in the arrays): JSON has no infinity
+            "fov_deg": fov, "score": None if score is None or not np.isfinite(score) else float(score),
             "probability": None if probability is None else float(probability)}
 
 
@@ -325,16 +326,18 @@ class Pipeline:
                             refined.moves, refined.probed, refined.origins)
 
     def _scores(self, memory: EpisodeMemory, questions: list[str], cache) -> Scores:
+        shortlist = self.config.shortlist
         if cache is None:
-            return memory.score(questions)
-        cached = [cache.get(memory.score_key, q) for q in questions]
+            return memory.score(questions, shortlist)
+        key = memory.score_key(shortlist)
+        cached = [cache.get(key, q) for q in questions]
         todo = [q for q, c in zip(questions, cached) if c is None]
-        fresh = iter(memory.score(todo).split()) if todo else iter(())
+        fresh = iter(memory.score(todo, shortlist).split()) if todo else iter(())
         rows = []
         for question, hit in zip(questions, cached):
             if hit is None:
                 hit = next(fresh)
-                cache.put(memory.score_key, question, hit)
+                cache.put(key, question, hit)
             rows.append(hit)
         return Scores.stack(rows)
 

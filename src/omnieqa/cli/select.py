@@ -31,7 +31,8 @@ def _pipeline(episode: Path, method: MethodPart, relevance: RelevancePart, proje
 
     one(method.method, "--method")
     [config] = chosen_methods(method, model=relevance.model, k=one(method.k, "--k"), gamma=method.gamma,
-                              tau=method.tau, refine=method.refine, face_size=projection.face_size,
+                              tau=method.tau, refine=method.refine, shortlist=method.shortlist,
+                              face_size=projection.face_size,
                               candidates=projection.candidates, interpolation=projection.interpolation)
     if config.model is not None:
         parse_spec(config.model)

@@ -133,7 +133,7 @@ class MethodConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     name: str
     description: str = ""
-    candidates: str = Field("cube", description="cube, ring:N, views:NAME,..., a layout .json file "
+    candidates: str = Field("cube", description="cube, ring:N, views:NAME,..., local:<layout .json file> "
                             "(`omnieqa.layouts`), or frames")
     face_size: int | None = Field(None, ge=1, description="cube face px; None: a quarter of the frame width")
     interpolation: Literal["nearest", "bilinear", "bicubic"] = Field("bilinear", description="how faces sample "
@@ -143,6 +143,9 @@ class MethodConfig(BaseModel):
     selector: SelectorConfig
     k: int = Field(5, ge=1)
     refine: RefineConfig | None = Field(None, description="refine the selected views (None: as selected)")
+    shortlist: int | None = Field(None, ge=1, description="BLIP-2's two-stage relevance: ITC ranks every view and "
+                                  "ITM scores the N best only, the others get probability 0 (None: ITM on every "
+                                  "view, the paper's)")
 
     @field_validator("candidates")
     @classmethod
@@ -150,6 +153,14 @@ class MethodConfig(BaseModel):
         from ..layouts import check_candidates  # numpy and the projection: not on the command line's start-up
 
         return check_candidates(candidates)
+
+    @model_validator(mode="after")
+    def _shortlist_needs_blip2(self) -> "MethodConfig":
+        # only BLIP-2 has a cheap first stage (ITC) before an expensive one (ITM); the other models score in one
+        if self.shortlist is not None and self.model is not None and self.model.split(":")[0] != "blip2":
+            raise ValueError(f"shortlist {self.shortlist}: only a blip2 model ranks by ITC before ITM, not "
+                             f"{self.model}")
+        return self
 
     def override(self, **changes) -> "MethodConfig":
         """A copy with top-level fields (name, model, k, ...) or selector fields (gamma, tau, lam, threshold_on,

@@ -72,6 +72,9 @@ class MethodPart(_Part):
                                  show=_method_default(SelectorConfig, "gamma"))
     tau: float | None = option(None, "DAGS similarity threshold, a cosine in [-1, 1].",
                                show=_method_default(SelectorConfig, "tau"))
+    shortlist: int | None = option(None, "BLIP-2: rank every view by ITC and run ITM on the N best only (views "
+                                   "outside get probability 0); a variant sets it too: ours:shortlist=256.",
+                                   show="none: ITM on every view")
     refine: bool | None = option(None, "Refine each selected view's direction and field of view towards the "
                                  "question (coarse to fine; preset ours-refine).", cli="--refine/--no-refine",
                                  show="the method's; on in ours-refine")
@@ -81,7 +84,7 @@ class ProjectionPart(_Part):
     """How frames become candidate views: overrides of the method's (or, without a method, its defaults)."""
 
     candidates: str | None = option(None, "Candidate layout: cube, ring:N (N horizontal 90-degree views and top "
-                                    "and bottom), views:y45p0f90,... , a layout .json file, or frames (perspective "
+                                    "and bottom), views:y45p0f90,... , local:<layout .json file>, or frames (perspective "
                                     "episodes always use frames); part of the memory's key.",
                                     show=_method_default(MethodConfig, "candidates"))
     face_size: int | None = option(None, "Cube face size in px.", show="a quarter of the frame width")
@@ -92,11 +95,11 @@ class ProjectionPart(_Part):
 class RelevancePart(_Part):
     """The relevance model and what its memory keeps."""
 
-    model: str | None = option(None, "Relevance model spec, overriding the method's: blip2:<id or folder>"
-                               "[+<adapter>], clip:..., siglip:..., or lite: offline, int8 on the CPU (ImageNet "
+    model: str | None = option(None, "Relevance model spec, overriding the method's: blip2:<hub id or "
+                               "local:folder>[+local:<adapter>], clip:..., siglip:..., or lite: offline, int8 on the CPU (ImageNet "
                                "labels of EfficientNet-Lite0 matched to the question by MiniLM): finds large "
-                               "furniture and fixtures, misses small objects, colours and text (its recall: README, "
-                               "'The offline lite model'). ingest builds the episode's memory with it; serve keeps "
+                               "furniture and fixtures, misses small objects, colours and text (its recall: "
+                               "docs/lite.md). ingest builds the episode's memory with it; serve keeps "
                                "it loaded for every method.", short="-m",
                                show="the method's; ingest: none (no memory); serve: lite")
     keep: str = option("all", "all, or embeddings: a disk budget that recomputes vision states on demand; part of "
@@ -106,7 +109,7 @@ class RelevancePart(_Part):
 class AnswererPart(_Part):
     """Who answers, and where an OpenAI-compatible server is."""
 
-    answerer: str | None = option(None, "hf:<hub id or folder>, openai:<model> or blind:<answerer spec>; ask and "
+    answerer: str | None = option(None, "hf:<hub id or local:folder>, openai:<model> or blind:<answerer spec>; ask and "
                                   "eval run require one.", short="-a", show="none (serve: /ask refuses)")
     base_url: str | None = option(None, "The OpenAI-compatible server of openai: answerers, judges and labellers; "
                                   "the key comes from $OPENAI_API_KEY.", envvar="OPENAI_BASE_URL",
