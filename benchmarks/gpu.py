@@ -28,7 +28,8 @@ table, also written as JSON with nvidia-smi's line for the card.
    - setup: the real-size blip2-itm-vit-g-coco architecture written with random weights;
    - selection per question on a warm memory of 1020 views (170 synthetic 2048x1024 frames) with `ours`: ITM
      scoring (bound: its Q-Former FLOPs in TF32), DAGS, materialisation, and their sum, against the paper's
-     Table S4 (4 H100); refinement (`ours-refine`) on the same memory against `ours`;
+     Table S4 (4 H100); with `shortlist=256` (ITC ranks all views, ITM on 256) against ITM on all; refinement
+     (`ours-refine`) on the same memory against `ours`;
    - ingest frames/s of decode -> torch projection on the GPU -> ViT-g encode, pipelined, against the encode
      alone (issue 13's goal: >= 0.9x; bound: ViT-g's FLOPs in fp16), `benchmarks/ingest.py`'s measurement;
    - the answerer: the Qwen2-VL-7B architecture, random bf16 weights, 128 tokens from five 512 px views through
@@ -98,7 +99,7 @@ GROUPS = (
     Group("card", 10, ("card: fp16 matmul", "card: bf16 matmul", "card: TF32 matmul", "card: device copy")),
     Group("setup", 40, ("setup: real-size BLIP-2 written (random weights)",)),
     Group("selection", 85, ("selection: memory built (engine)", "selection: ITM scoring",
-                            "selection: DAGS", "selection: materialisation (K=5)",
+                            "selection: ITC + ITM on a shortlist", "selection: DAGS", "selection: materialisation (K=5)",
                             "selection: total per question", "refinement (ours-refine) per question")),
     Group("ingest", 65, ("ingest: pipelined (decode, torch projection, ViT-g)", "ingest: ViT-g encode alone",
                          "ingest: serial (build_memory)")),
@@ -385,6 +386,9 @@ def selection_rows(ctx: Context) -> dict:
         warnings.simplefilter("ignore")  # "ours" is fine-tuned in the paper; random weights have no adapter
         ours, refine = (Pipeline(load_preset(name).override(model=spec), model=model, cache_dir=cache,
                                  show_progress=False, memories=pool) for name in ("ours", "ours-refine"))
+        shortlist = 16 if ctx.smoke else 256
+        short = Pipeline(load_preset("ours").override(model=spec, shortlist=shortlist), model=model, cache_dir=cache,
+                         show_progress=False, memories=pool)
     engine = LocalEngine(model, batch_frames=default_batch_frames(ctx.device))
     report = engine.encode(plan_memories([episode], model, cache, [ours.settings(episode)]))
     n = len(ours.memory(episode).views)
@@ -398,6 +402,8 @@ def selection_rows(ctx: Context) -> dict:
     asked = [ask(ours, q) for q in QUESTIONS]
     ask(refine, QUESTIONS[0])
     refined = [ask(refine, q) for q in QUESTIONS[1:]]
+    ask(short, QUESTIONS[0])  # its first question derives the ITC image features once
+    shortlisted = [ask(short, q) for q in QUESTIONS]
 
     def median(rows, key):
         return statistics.median(r[key] for r in rows)
@@ -417,6 +423,9 @@ def selection_rows(ctx: Context) -> dict:
             f"{PAPER_S4['embedding']} s", f"once per episode: {n} views, {report.frames} frames"),
         "selection: ITM scoring": row(scoring, "s", f"{s4} relevance estimation {PAPER_S4['relevance']} s"
                                       f"{pair_bound}", f"{n} views, {model.matmul_precision} matmuls"),
+        "selection: ITC + ITM on a shortlist": row(
+            median(shortlisted, "scoring"), "s", f"ITM on all {n} views {scoring:.3g} s",
+            f"shortlist={shortlist}: ITC ranks all {n}, ITM on {min(shortlist, n)}"),
         "selection: DAGS": row(dags, "s", f"{s4} {PAPER_S4['dags']} s"),
         "selection: materialisation (K=5)": row(materialise, "s", f"{s4} {PAPER_S4['materialisation']} s"),
         "selection: total per question": row(total, "s", f"{s4} total selection {PAPER_S4['selection']} s",

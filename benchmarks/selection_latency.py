@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
+SHORTLIST = 256  # BLIP-2's two-stage relevance: ITC over every view, ITM on this many
 QUESTIONS = ["where is the bed", "what color is the sofa", "is there a tv in the room", "where did i leave the dog",
              "how many chairs are at the table"]
 
@@ -120,6 +121,8 @@ def tiny_section(tmp: Path, frames: int, face: int) -> None:
     build_s = time.perf_counter() - start
     memory.score(QUESTIONS[0])  # first question: reads the memory from disk once
     with_memory = median_seconds(lambda: [memory.score(q) for q in QUESTIONS], 3) / len(QUESTIONS)
+    memory.score(QUESTIONS[0], shortlist=SHORTLIST)  # its first question derives the ITC image features once
+    shortlisted = median_seconds(lambda: [memory.score(q, shortlist=SHORTLIST) for q in QUESTIONS], 3) / len(QUESTIONS)
 
     def recompute(question: str) -> None:
         views = materialize(episode, candidate_views(episode), face)
@@ -130,6 +133,8 @@ def tiny_section(tmp: Path, frames: int, face: int) -> None:
     print(f"1. tiny BLIP-2 (test architecture), {frames} frames x 6 = {n} candidates, {face}px faces, CPU")
     print(f"   {'per question, recomputing everything':44s} {recompute_s * 1000:10.1f} ms")
     print(f"   {'per question, with the memory':44s} {with_memory * 1000:10.1f} ms")
+    print(f"   {f'per question, shortlist={SHORTLIST} (ITC, ITM on {SHORTLIST})':44s} {shortlisted * 1000:10.1f} ms"
+          f"  ({with_memory / shortlisted:.1f}x faster than ITM on all {len(memory.views)})")
     print(f"   {'ratio':44s} {recompute_s / with_memory:10.1f} x")
     print(f"   building the memory once: {build_s:.1f} s")
     reopen_section(episode, model, tmp / "cache", settings, memory.key)
@@ -209,12 +214,15 @@ def gpu_section(tmp: Path, views: int, arch: str) -> None:
     for precision in ("highest", "high"):  # full fp32 (LAVIS) and TF32 matmuls
         model.matmul_precision = precision
         per_q[precision] = median_seconds(lambda: (model.score(prepared, [QUESTIONS[1]]), sync()), 5)
+    model.itc_features(prepared)  # derived once per memory, as a memory's prepared features keep them
+    short = median_seconds(lambda: (model.score(prepared, [QUESTIONS[1]], shortlist=SHORTLIST), sync()), 5)
     peak = torch.cuda.max_memory_allocated() / 2**30 if device == "cuda" else float("nan")
     name = torch.cuda.get_device_name() if device == "cuda" else "CPU"
     print(f"\n5. {arch} architecture, random weights, {model.dtype} vision, {views} views on {name}")
     print(f"   build the memory (vision encoder + embeddings)  {build_s:8.2f} s")
     for precision, seconds in per_q.items():
         print(f"   per question, Q-Former matmuls {precision:8s}      {seconds:8.3f} s  (target <= 0.5 s on one H100)")
+    print(f"   per question, shortlist={SHORTLIST} (ITC + ITM), high     {short:8.3f} s")
     print(f"   peak GPU memory {peak:.1f} GiB")
 
 

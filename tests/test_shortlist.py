@@ -129,3 +129,18 @@ def test_a_shortlist_is_refused_for_a_model_without_two_stages():
         load_method("ours:model=lite,shortlist=4")
     with pytest.raises(PresetError, match="shortlist"):
         load_method("ours:shortlist=0")
+
+
+def test_a_memory_derives_the_itc_features_once_for_all_its_questions(tiny_blip2, sample_episode_dir, tmp_path,
+                                                                      monkeypatch):
+    import omnieqa.models.blip2 as blip2
+    from omnieqa.episode import load_episode
+
+    memory = _pipeline(tiny_blip2, tmp_path).memory(load_episode(sample_episode_dir))
+    passes = []
+    real = blip2.itc_image_features
+    monkeypatch.setattr(blip2, "itc_image_features", lambda m, v: passes.append(v.shape[0]) or real(m, v))
+    first = memory.score(QUESTIONS, shortlist=6)
+    again = memory.score(QUESTIONS[:1], shortlist=6)
+    assert sum(passes) == len(memory.views)  # every view once, for four questions
+    assert np.array_equal(first.probability[:1], again.probability)

@@ -193,8 +193,8 @@ class Blip2Relevance:
                               max_length=MAX_TEXT_TOKENS, return_tensors="pt", return_token_type_ids=False)
 
     def prepare(self, features: Features) -> Features:
-        """Features placed for repeated scoring: vision states on the model's device."""
-        return {**features, "vision": features["vision"].to(self.device)}
+        """Features placed for repeated scoring: vision states (and ITC features, if any) on the model's device."""
+        return {**features, **{k: features[k].to(self.device) for k in ("vision", "itc") if k in features}}
 
     @torch.inference_mode()
     def score(self, features: Features, questions: Sequence[str], shortlist: int | None = None) -> Scores:
@@ -227,15 +227,22 @@ class Blip2Relevance:
         return Scores(score=score, probability=probability)
 
     @torch.inference_mode()
+    def itc_features(self, features: Features) -> torch.Tensor:
+        """(N, 32, Dp) ITC image features on the model's device: `features["itc"]`, else derived from the vision
+        states (an image-only Q-Former pass, what the embedding cost at ingest) and kept in `features`, so a
+        memory's prepared features derive them once for all its questions."""
+        if "itc" not in features:
+            vision = features["vision"]
+            features["itc"] = torch.cat([itc_image_features(self.model, vision[c].to(self.device))
+                                         for c in batches(vision.shape[0], self.score_batch)])
+        return features["itc"].to(self.device)
+
+    @torch.inference_mode()
     def itc(self, features: Features, questions: Sequence[str]) -> np.ndarray:
-        """(Q, N) ITC similarity of the questions to the views (`features["itc"]`, else from the vision states)."""
-        image = features.get("itc")
-        if image is None:
-            image = torch.cat([itc_image_features(self.model, features["vision"][c].to(self.device)).cpu()
-                               for c in batches(features["vision"].shape[0], self.score_batch)])
+        """(Q, N) ITC similarity of the questions to the views (`itc_features`)."""
         tokens = self.tokenize(questions)
         text = itc_text_features(self.model, tokens["input_ids"], tokens["attention_mask"])
-        return itc_similarity(image.to(self.device), text).float().cpu().numpy()
+        return itc_similarity(self.itc_features(features), text).float().cpu().numpy()
 
     def _score_shortlist(self, features: Features, questions: Sequence[str], n: int) -> Scores:
         similarity = torch.from_numpy(self.itc(features, questions))
