@@ -11,6 +11,12 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 # The default cache (where checkpoint hash records go) lives outside the user's home during tests.
 os.environ.setdefault("OMNIEQA_CACHE", tempfile.mkdtemp(prefix="omnieqa-tests-"))
+# torch's OpenMP threads spin after each parallel region (libgomp's default): where more threads want the 2 cores
+# than there are (the Ray tests' actors beside the driver, any other process), the spinning ones take the cores
+# from those that work, and the tiny-BLIP-2 training steps ran 70 times slower (637 s instead of 9). Waiting
+# passively keeps the thread count, so every result is the default's. libgomp reads this as torch loads it, so it
+# is set here, before any test module imports torch; subprocesses and Ray's workers inherit it.
+os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
 
 REPO = Path(__file__).resolve().parent.parent
 DATA = Path(__file__).resolve().parent / "data"

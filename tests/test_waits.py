@@ -4,7 +4,12 @@ deadline that a loaded machine can pass turns a slow run red, so none may be rea
 from __future__ import annotations
 
 import ast
+import os
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 from conftest import REPO
 
@@ -45,3 +50,16 @@ def test_the_check_finds_a_deadline_and_a_bounded_wait(tmp_path):
                     "    time.sleep(0.05)\nwhile True:\n    time.sleep(0.05)\n")
     assert clock_reads(poll) == ["poll.py:2: time.monotonic()", "poll.py:3: time.time()",
                                  "poll.py:5: wait(timeout=...)", "poll.py:8: time.sleep() in a for loop"]
+
+
+def test_torch_threads_wait_without_spinning_here_and_in_children():
+    """conftest's OMP_WAIT_POLICY: a child of the tests (a CLI test's `omnieqa`, a Ray worker) gets it, and its
+    libgomp, which torch loads, spins 0 times instead of 300000 after a parallel region (OMP_DISPLAY_ENV reports
+    the settings it runs with)."""
+    assert os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
+    child = subprocess.run([sys.executable, "-c", "import torch; torch.ones(64, 64) @ torch.ones(64, 64)"],
+                           env={**os.environ, "OMP_DISPLAY_ENV": "VERBOSE"}, capture_output=True, text=True,
+                           check=True)
+    if "GOMP_SPINCOUNT" not in child.stderr:
+        pytest.skip("this torch's OpenMP is not GNU libgomp (the pinned CPU build's), which reports GOMP_SPINCOUNT")
+    assert "GOMP_SPINCOUNT = '0'" in child.stderr, child.stderr
