@@ -335,12 +335,14 @@ def test_ray_ingest_redoes_the_work_of_a_killed_actor(ray_cluster, episodes, tin
     model = load_model(spec, device="cpu")
     eps = [load_episode(episodes / "site" / w) for w in ("walk0", "walk1")]
     settings = [ProjectionSettings("cube", FACE)] * 2
-    LocalEngine(model, batch_frames=1).encode(plan_memories(eps, model, tmp_path / "reference", settings))
+    # Chunks of 3 frames: the kill at the first file is mid-run (6 frames are still two chunks away), and Ray Data
+    # reads 3 chunks at once, not 9 (each read beyond the workers Ray keeps starts a process that imports torch).
+    LocalEngine(model, batch_frames=3).encode(plan_memories(eps, model, tmp_path / "reference", settings))
     cache = tmp_path / "killed"
     plans = plan_memories(eps, model, cache, settings)
     assert len({p.key for p in plans}) == 1
     seen = _kill_at_first_file(cache / plans[0].key / "frames", "MapWorker")
-    report = RayEngine(spec, "cpu", batch_frames=1, actors=1).encode(plans)
+    report = RayEngine(spec, "cpu", batch_frames=3, actors=1).encode(plans)
     seen["thread"].join()
     assert seen["pids"] and 1 <= seen["at"] < 9, seen  # killed mid-run
     assert report.frames == 9 and len(list(cache.glob("*/frames/*.safetensors"))) == 9
@@ -382,7 +384,7 @@ def _comparable(path):
 
 def test_eval_on_ray_equals_local_and_survives_killed_actors(ray_cluster, openeqa, tiny_blip2, tmp_path,
                                                               monkeypatch):
-    with ChatServer([(200, completion("by the wall"), 0.05)]) as server:
+    with ChatServer([(200, completion("by the wall"), 0)]) as server:
         local = runner.invoke(app, _eval_args(openeqa, tiny_blip2, server.url, tmp_path / "local.jsonl"))
         assert local.exit_code == 0, local.output
         reference = _comparable(tmp_path / "local.jsonl")
