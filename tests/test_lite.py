@@ -165,7 +165,9 @@ def test_int8_features_are_the_same_on_a_cpu_without_vnni(lite_cache, tmp_path):
     up to the fp32 classifier's rounding, where ONNX Runtime's default session computes others
     (`benchmarks/int8_cpus.py` prints how far)."""
     int8 = load_vision(torch.device("cpu"), files_digest([lite_vision.weights_path()]), lite_cache, "int8")
-    pixels = lite_vision.calibration_pixels(INPUT_SIZE)[:2]
+    # One view: every layer's int8 kernels run on a 448 px view's millions of products, and each view costs about
+    # 7 s under the emulator
+    pixels = lite_vision.calibration_pixels(INPUT_SIZE)[:1]
     module = _benchmark("int8_cpus")
     here, haswell = module.outputs(int8.path, pixels, tmp_path, (None, "Haswell"))
     assert not haswell["vnni"], "the emulated CPU has no VNNI"
