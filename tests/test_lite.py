@@ -478,7 +478,7 @@ def test_ingest_builds_memory_then_reuses_it(sample_episode_dir, tmp_path, seed_
 
 def test_ingest_bad_spec_exits_2(sample_episode_dir, tmp_path):
     result = CliRunner().invoke(app, ["ingest", str(sample_episode_dir), "--out", str(tmp_path), "-m", "blip3:x"])
-    assert result.exit_code == 2 and "unknown backend 'blip3'" in result.output
+    assert result.exit_code == 2 and "unknown relevance model 'blip3'; the registered relevance models are blip2" in result.output
 
 
 EVIDENCE = {**VISIBLE, "Where can I sleep?": VISIBLE["Where is the bed?"]}

@@ -248,3 +248,24 @@ def test_a_run_resumes_with_its_answerer_however_its_source_is_spelled(tmp_path)
     check_run(*run[0], **run[1], answerer="hf:hf:org/vlm")  # the same answerer, its hub id written hf:
     with pytest.raises(ParameterError, match="made with --answerer hf:org/vlm; this run asks for openai:other"):
         check_run(*run[0], **run[1], answerer="openai:other")
+
+
+def test_the_built_in_relevance_models_list_in_their_order_whichever_module_loads_first():
+    import subprocess
+    import sys
+
+    for first in ("omnieqa.answer.spec", "omnieqa.models.spec", "omnieqa.registry"):
+        out = subprocess.run([sys.executable, "-c", f"import {first}; from omnieqa import registry; "
+                              "print(','.join(registry.names('model')))"], capture_output=True, text=True, check=True)
+        assert out.stdout.strip() == "blip2,clip,siglip,lite,caption", first
+
+
+def test_a_users_entry_registered_before_any_lookup_replaces_the_built_in_of_its_name():
+    import subprocess
+    import sys
+
+    code = ("from omnieqa import registry\n"
+            "registry.register('selector', 'dags', object, lambda c, **k: 'mine', 'nothing', 'my dags')\n"
+            "print(registry.get('selector', 'dags').description, ','.join(registry.names('selector')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["my", "dags", "uniform,top_k,dags,mmr"]

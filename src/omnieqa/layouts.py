@@ -274,11 +274,11 @@ def check_candidates(spec: str) -> str:
     return "frames" if str(spec).strip() == "frames" else parse_layout(spec).spec
 
 
-registry.register("layout", "cube", CubeLayout, _cube, "nothing", "the paper's six cube faces, fov 90")
-registry.register("layout", "ring", RingLayout, _ring, "nothing",
+registry.builtin("layout", "cube", CubeLayout, _cube, "nothing", "the paper's six cube faces, fov 90")
+registry.builtin("layout", "ring", RingLayout, _ring, "nothing",
                   "ring:N: N horizontal 90-degree views at equal yaw steps, then the top and bottom faces")
-registry.register("layout", "views", NamedLayout, _views, "nothing",
+registry.builtin("layout", "views", NamedLayout, _views, "nothing",
                   "views:NAME,...: views named by their angles, e.g. views:y0p0f90,y45p0f60")
-registry.register("layout", "local", FileLayout, _file, "a layout JSON file",
+registry.builtin("layout", "local", FileLayout, _file, "a layout JSON file",
                   "local:<file>: the views a JSON file lists, {\"views\": [{\"yaw_deg\", \"pitch_deg\", "
                   "\"fov_deg\"}, ...]}")

@@ -53,20 +53,35 @@ _ENTRIES: dict[str, dict[str, Entry]] = {kind: {} for kind in KINDS}
 def register(kind: str, name: str, config_cls: type, build: Callable[..., Any], needs: str,
              description: str) -> Entry:
     """Register (or replace) the part `name` of `kind`. A name is what a spec starts with, so it holds no ':'."""
+    entry = _entry(kind, name, config_cls, build, needs, description)
+    _entries(kind)[name] = entry  # the built-ins first, so a user's entry of the same name replaces its built-in
+    return entry
+
+
+def builtin(kind: str, name: str, config_cls: type, build: Callable[..., Any], needs: str, description: str) -> None:
+    """`register` for the package's own parts, as their modules are imported: in the order they are defined, and
+    never over an entry a user registered first."""
+    _ENTRIES[kind].setdefault(name, _entry(kind, name, config_cls, build, needs, description))
+
+
+def _entry(kind: str, name: str, config_cls: type, build: Callable[..., Any], needs: str, description: str) -> Entry:
     if kind not in KINDS:
         raise SpecError(f"unknown kind {kind!r}; the kinds are {', '.join(KINDS)}")
     if not name or ":" in name or name != name.strip():
         raise SpecError(f"{_WHAT[kind]} name {name!r}: must be non-empty, without ':' or surrounding spaces")
-    entry = Entry(kind, name, config_cls, build, needs, description)
-    _entries(kind)[name] = entry
-    return entry
+    return Entry(kind, name, config_cls, build, needs, description)
+
+
+_LOADED: set[str] = set()  # the kinds whose built-in modules are imported (or being imported)
 
 
 def _entries(kind: str) -> dict[str, Entry]:
     if kind not in _ENTRIES:
         raise SpecError(f"unknown kind {kind!r}; the kinds are {', '.join(KINDS)}")
-    for module in _BUILTIN[kind]:
-        importlib.import_module(module)  # registers the built-in entries once (a no-op after)
+    if kind not in _LOADED:
+        _LOADED.add(kind)  # before the imports: the built-in modules register through here
+        for module in _BUILTIN[kind]:
+            importlib.import_module(module)
     return _ENTRIES[kind]
 
 

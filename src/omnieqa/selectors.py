@@ -63,13 +63,13 @@ def _mmr(config: SelectorConfig, candidates: Candidates, k: int) -> Selection:
                redundancy=redundancy)
 
 
-registry.register("selector", "uniform", SelectorConfig, _uniform, "no relevance model",
+registry.builtin("selector", "uniform", SelectorConfig, _uniform, "no relevance model",
                   "K candidates spread in time (a horizontal view from each moment) or over the indices")
-registry.register("selector", "top_k", SelectorConfig, _top_k, "a relevance model's scores",
+registry.builtin("selector", "top_k", SelectorConfig, _top_k, "a relevance model's scores",
                   "the K most relevant candidates")
-registry.register("selector", "dags", SelectorConfig, _dags, "a relevance model's scores and view embeddings",
+registry.builtin("selector", "dags", SelectorConfig, _dags, "a relevance model's scores and view embeddings",
                   "the paper's Diversity-Aware Greedy Selection: relevance above gamma, cosine to kept views "
                   "below tau, with its three fallbacks")
-registry.register("selector", "mmr", SelectorConfig, _mmr, "a relevance model's scores and view embeddings "
+registry.builtin("selector", "mmr", SelectorConfig, _mmr, "a relevance model's scores and view embeddings "
                   "(its redundancy map where it has one)", "maximal marginal relevance, lam weighing relevance "
                   "against similarity to the chosen views")

@@ -106,11 +106,11 @@ def _blind(config: BlindSpec, prompt=None, **kwargs) -> Answerer:
     return BlindAnswerer(load_answerer(config.inner, **kwargs), prompt)
 
 
-registry.register("answerer", "hf", HFSpec, _hf, "transformers; a vision-language checkpoint (hub id or "
+registry.builtin("answerer", "hf", HFSpec, _hf, "transformers; a vision-language checkpoint (hub id or "
                   "local:<folder>), a GPU for real-size ones", "a local transformers VLM (Qwen2-VL, Qwen2.5-VL, ...)")
-registry.register("answerer", "openai", OpenAISpec, _openai, "an OpenAI-compatible server (--base-url; vLLM or a "
+registry.builtin("answerer", "openai", OpenAISpec, _openai, "an OpenAI-compatible server (--base-url; vLLM or a "
                   "hosted API) and its key in OPENAI_API_KEY", "a model behind an OpenAI-compatible chat API")
-registry.register("answerer", "blind", BlindSpec, _blind, "what its inner answerer needs",
+registry.builtin("answerer", "blind", BlindSpec, _blind, "what its inner answerer needs",
                   "OpenEQA's blind-LLM baseline: the inner answerer asked without images")
 
 
@@ -138,6 +138,6 @@ def _caption(config: CaptionSpec, **kwargs):
     return CaptionRelevance(str(config.answerer), **kwargs)
 
 
-registry.register("model", "caption", CaptionSpec, _caption,
+registry.builtin("model", "caption", CaptionSpec, _caption,
                   "an answerer to caption every view (its needs); the packaged MiniLM",
                   "R-EQA-style: each view's caption embedded with MiniLM, cosine to the question")

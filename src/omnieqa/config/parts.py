@@ -233,8 +233,8 @@ class RenderPart(_Part):
     up: str = option("z", "z: the scene is stored z-up (HM3D), y: standard y-up glTF.")
     perspective: str | None = option(None, "WxH: render pinhole frames (e.g. 1920x1080, OpenEQA's) instead of "
                                      "equirectangular ones.", show="off")
-    hfov: float = option(90.0, "Horizontal field of view of pinhole frames, degrees: of --perspective frames, or "
-                         "of the episode's own frames that render check compares (OpenEQA's HM3D frames: 90).")
+    hfov: float = option(90.0, "Horizontal field of view of pinhole frames, degrees: of the perspective frames "
+                         "render makes, or of the episode's own frames that render check compares (OpenEQA's HM3D frames: 90).")
     gpu: bool = option(False, "Require a GPU's EGL instead of Mesa's llvmpipe.")
     overwrite: bool = option(False, "Render every frame again, also where --out holds frames rendered with other "
                              "settings (refused without it).")

@@ -182,12 +182,12 @@ def _lite(config: LiteSpec, **kwargs):
 
 
 _TRANSFORMERS = "transformers; "
-registry.register("model", "blip2", Blip2Spec, _blip2,
+registry.builtin("model", "blip2", Blip2Spec, _blip2,
                   _TRANSFORMERS + "a BLIP-2 ITM checkpoint (hub id or local:<folder>); peft for a +local: adapter",
                   "BLIP-2 image-text matching: the paper's relevance (fine-tuned with a LoRA adapter)")
-registry.register("model", "clip", CheckpointSpec, _clip, _TRANSFORMERS + "a CLIP checkpoint",
+registry.builtin("model", "clip", CheckpointSpec, _clip, _TRANSFORMERS + "a CLIP checkpoint",
                   "CLIP cosine similarity, calibrated to BLIP-2's probability where a map is fitted")
-registry.register("model", "siglip", CheckpointSpec, _siglip, _TRANSFORMERS + "a SigLIP checkpoint",
+registry.builtin("model", "siglip", CheckpointSpec, _siglip, _TRANSFORMERS + "a SigLIP checkpoint",
                   "SigLIP cosine similarity and its sigmoid probability")
-registry.register("model", "lite", LiteSpec, _lite, "onnxruntime (packaged weights, no network)",
+registry.builtin("model", "lite", LiteSpec, _lite, "onnxruntime (packaged weights, no network)",
                   "EfficientNet-Lite0 ImageNet labels + MiniLM text embeddings, for CPUs and edge machines")
