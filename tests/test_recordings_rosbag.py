@@ -270,12 +270,12 @@ def test_a_tf_tree_that_does_not_connect_the_frames_names_both(tmp_path):
     np.testing.assert_allclose(frame.pose[:3, 3], [-2, 3, -1])
 
 
-@pytest.mark.parametrize("kind", ["ros1", "mcap", "bare-mcap"])
+@pytest.mark.parametrize("kind", ["ros1", "mcap", "bare-mcap", "sqlite3"])
 def test_a_truncated_bag_yields_the_frames_before_the_damage_then_says_where_it_stopped(tmp_path, kind):
     frames = images(12)
     stamps = [T0 + i * S for i in range(12)]
     path = image_bag(tmp_path, kind, frames, stamps)
-    data_file = path if path.is_file() else next(path.glob("*.mcap"))
+    data_file = path if path.is_file() else next(path.glob("*.mcap" if kind == "mcap" else "*.db3"))
     data = data_file.read_bytes()
     data_file.write_bytes(data[:len(data) // 2])
     got = []
@@ -294,7 +294,7 @@ def test_a_truncated_bag_yields_the_frames_before_the_damage_then_says_where_it_
 def test_a_damaged_sqlite_bag_or_metadata_is_refused_in_one_line(tmp_path):
     path = image_bag(tmp_path, "sqlite3", images(12), [T0 + i * S for i in range(12)])
     db = next(path.glob("*.db3"))
-    db.write_bytes(db.read_bytes()[:db.stat().st_size // 2])
+    db.write_bytes(b"not a database" + db.read_bytes()[14:])
     with pytest.raises(EpisodeError) as err:
         next(iter_bag_frames(path, 1.0, None, None, None))
     assert message(err).startswith(f"{path}: cannot be opened: truncated or corrupt (")

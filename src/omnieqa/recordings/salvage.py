@@ -6,11 +6,14 @@ walks them in file order, as `rosbag reindex` would, including the readable part
 the cut went through, and stops where the damage starts. It offers the part of AnyReader's interface that
 omnieqa.recordings.rosbag uses (connections, messages, deserialize, topics, start_time, duration,
 message_count); reading past the last intact record raises a `Damaged` error saying what broke.
-A damaged sqlite3 (.db3) bag is not salvaged: sqlite refuses the whole file.
+A sqlite3 (.db3) bag cut short declares more pages in its header than the file holds, and sqlite then refuses the
+whole file; a copy in memory with the header's page count set to the pages present reads its rows up to the first
+missing page (the messages table is kept in insertion order, so that is the messages before the cut).
 """
 
 from __future__ import annotations
 
+import sqlite3
 import struct
 from dataclasses import dataclass
 from io import BytesIO
@@ -42,11 +45,13 @@ class _TopicInfo:
 
 
 class SalvageReader:
-    """The intact records of a ROS 1 `.bag` or an `.mcap` file (bare or in a ROS 2 folder), in file order."""
+    """The intact records of a ROS 1 `.bag`, an `.mcap` file (bare or in a ROS 2 folder) or a ROS 2 folder's
+    `.db3`, in file order."""
 
     def __init__(self, path: Path):
         self.file = _data_file(path)
-        self.is2 = self.file.suffix.lower() == ".mcap"
+        self.is2 = self.file.suffix.lower() in (".mcap", ".db3")
+        self._db = _readable_copy(self.file) if self.file.suffix.lower() == ".db3" else None
         self._stamps = [2**63 - 1, 0]
         by_id: dict[int, SalvagedConnection] = {}
         definitions: dict[str, tuple[str, str]] = {}
@@ -107,6 +112,9 @@ class SalvageReader:
     def _records(self) -> Iterator[tuple]:
         """("conn", id, topic, msgtype, definition format "msg"|"idl"|"", definition) and
         ("msg", connection id, log time ns, data) in file order."""
+        if self._db is not None:
+            yield from _sqlite_records(self._db)
+            return
         with self.file.open("rb") as src:
             if self.is2:
                 yield from _mcap_records(src)
@@ -134,9 +142,9 @@ def _typestore(definitions: dict[str, tuple[str, str]], is2: bool):
 
 def _data_file(path: Path) -> Path:
     if path.is_dir():
-        files = sorted(path.glob("*.mcap"))
+        files = sorted([*path.glob("*.mcap"), *path.glob("*.db3")])
         if len(files) != 1:
-            raise Damaged("its storage is not a single .mcap file")
+            raise Damaged("its storage is not a single .mcap or .db3 file")
         return files[0]
     return path
 
@@ -146,6 +154,34 @@ def _read(src: BinaryIO, size: int, what: str) -> bytes:
     if len(data) < size:
         raise Damaged(f"the file ends inside {what}")
     return data
+
+
+# -- ROS 2 sqlite3: the topics and messages tables ---------------------------------------------------------------
+
+def _readable_copy(db: Path) -> sqlite3.Connection:
+    """The database in memory, its whole pages only and its header's page count (bytes 28-31) set to them, so that
+    sqlite reads what is there instead of refusing a file shorter than its header says. Holds the file in RAM."""
+    data = bytearray(db.read_bytes())
+    if len(data) < 100 or not data.startswith(b"SQLite format 3\0"):
+        raise Damaged("it does not start like an sqlite3 database")
+    page = struct.unpack(">H", data[16:18])[0]
+    page = 65536 if page == 1 else page
+    pages = len(data) // page
+    del data[pages * page:]
+    data[28:32] = struct.pack(">I", pages)
+    con = sqlite3.connect(":memory:")
+    con.deserialize(bytes(data))
+    return con
+
+
+def _sqlite_records(con: sqlite3.Connection) -> Iterator[tuple]:
+    try:
+        for key, topic, msgtype in con.execute("SELECT id, name, type FROM topics ORDER BY id").fetchall():
+            yield ("conn", key, topic, msgtype, "", "")
+        for key, stamp, data in con.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY id"):
+            yield ("msg", key, stamp, bytes(data))
+    except sqlite3.DatabaseError as exc:
+        raise Damaged(f"its sqlite database breaks here ({exc})") from None
 
 
 # -- ROS 1: records of (header length, header fields, data length, data) ----------------------------------------
