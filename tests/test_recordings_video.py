@@ -22,6 +22,7 @@ from omnieqa.episode import load_episode  # noqa: E402
 from omnieqa.errors import EpisodeError  # noqa: E402
 from omnieqa.images import read_image  # noqa: E402
 from omnieqa.recordings import RecordingOptions, load_recording  # noqa: E402
+from omnieqa.recordings.matroska import projection_types  # noqa: E402
 from omnieqa.recordings.video import iter_video_frames  # noqa: E402
 
 runner = CliRunner()
@@ -305,6 +306,81 @@ def test_a_mesh_projection_eac_is_refused_by_name_though_ffmpeg_does_not_read_it
         assert "eac.mp4: declares a mesh projection (sv3d mshp, how YouTube's equi-angular cubemap EAC" in \
             refused.output
     assert not cache.exists()
+
+
+def _vint(data: bytes, pos: int) -> tuple[int, int]:
+    """(value without its length marker, length in bytes) of the EBML variable-length integer at data[pos]."""
+    length = 9 - data[pos].bit_length()
+    return int.from_bytes(data[pos:pos + length], "big") & ((1 << 7 * length) - 1), length
+
+
+def with_projection_element(data: bytes, projection_type: int, unknown_segment: bool = False) -> bytes:
+    """A Matroska/WebM file with a Projection element (ProjectionType `projection_type`: 1 equirectangular,
+    2 cubemap, 3 mesh) appended to its first video
+    track's Video element; the sizes of Video, TrackEntry, Tracks and Segment grow to hold it, each in its own
+    number of bytes. `unknown_segment`: the Segment's size is then written as unknown (all ones), as a live
+    recorder writes it."""
+    # Projection > ProjectionType; a cubemap carries ProjectionPrivate too (version, flags, layout, padding: 12
+    # bytes, all 0), without which FFmpeg refuses to open the file
+    private = bytes([0x76, 0x72, 0x8C]) + bytes(12) if projection_type == 2 else b""
+    body = bytes([0x76, 0x71, 0x81, projection_type]) + private
+    projection = bytes([0x76, 0x70, 0x80 | len(body)]) + body
+    pos, enclosing = 0, []  # (offset of the size, its length, the size) of each enclosing master element
+    for wanted in (0x18538067, 0x1654AE6B, 0xAE, 0xE0):  # Segment, Tracks, TrackEntry, Video
+        while True:
+            id_length = 9 - data[pos].bit_length()
+            size, size_length = _vint(data, pos + id_length)
+            if int.from_bytes(data[pos:pos + id_length], "big") == wanted:
+                break
+            pos += id_length + size_length + size
+        enclosing.append((pos + id_length, size_length, size))
+        pos += id_length + size_length
+    end = pos + enclosing[-1][2]
+    out = bytearray(data[:end] + projection + data[end:])
+    for at, length, size in enclosing:
+        assert size + len(projection) < (1 << 7 * length) - 1, "the size no longer fits its bytes"
+        out[at:at + length] = ((size + len(projection)) | 1 << 7 * length).to_bytes(length, "big")
+    if unknown_segment:
+        at, length, _ = enclosing[0]
+        out[at:at + length] = ((1 << 8 * length) - 1 >> length - 1).to_bytes(length, "big")
+    return bytes(out)
+
+
+@pytest.mark.parametrize("suffix, unknown_segment", [(".mkv", False), (".mkv", True), (".webm", False)])
+def test_a_matroska_mesh_or_cubemap_projection_is_refused_and_equirectangular_passes(panoramas, tmp_path, suffix,
+                                                                                      unknown_segment):
+    if suffix == ".webm" and "libvpx-vp9" not in av.codecs_available:
+        pytest.skip("PyAV's FFmpeg has no VP9 encoder")
+    plain = encode(tmp_path / f"plain{suffix}", *held(panoramas[:2])).read_bytes()
+    files = {code: tmp_path / f"type{code}{suffix}" for code in (1, 2, 3)}
+    for code, path in files.items():
+        path.write_bytes(with_projection_element(plain, code, unknown_segment))
+    cache = tmp_path / "cache"
+    mesh = "mesh projection (Matroska ProjectionType 3, how YouTube's equi-angular cubemap EAC is stored)"
+    for code, name in ((3, mesh), (2, "cubemap projection (Matroska ProjectionType 2)")):
+        for command in (["inspect", str(files[code])], ["ingest", str(files[code]), "--model", "lite", "--cache",
+                                                         str(cache)]):
+            refused = runner.invoke(app, command)
+            assert refused.exit_code == 2 and refused.output == (
+                f"error: {files[code]}: declares a {name} in its spherical metadata; only equirectangular 360 videos "
+                "can be read (convert it, e.g. with FFmpeg's v360 filter)\n")
+    assert not cache.exists()
+    accepted = runner.invoke(app, ["inspect", str(files[1]), "--json"])
+    assert accepted.exit_code == 0, accepted.output
+    assert json.loads(accepted.stdout)["projection"] == "equirectangular"  # FFmpeg read the inserted element
+    assert len(json.loads(accepted.stdout)["frames"]) == 2
+
+
+def test_the_matroska_reader_finds_the_projection_type_before_the_first_cluster(panoramas, tmp_path):
+    plain = encode(tmp_path / "plain.mkv", *held(panoramas[:2])).read_bytes()
+    mesh = with_projection_element(plain, 3, unknown_segment=True)
+    cluster = mesh.index(bytes.fromhex("1F43B675"))
+    for name, data, expected in (("plain.mkv", plain, []), ("mesh.mkv", mesh, [3]),
+                                 ("cut.mkv", mesh[:cluster + 40], [3]),  # a recording cut in its first Cluster
+                                 ("mesh.mp4", with_spherical_box(encode(tmp_path / "a.mp4", *held(panoramas[:1]),
+                                                                        faststart=False).read_bytes(), b"mshp"), [])):
+        (tmp_path / name).write_bytes(data)
+        assert projection_types(tmp_path / name) == expected, name
 
 
 def test_bad_recording_options_are_one_line(panoramas, tmp_path):

@@ -20,6 +20,7 @@ from typing import Iterator, Literal
 import numpy as np
 
 from ..errors import EpisodeError, MissingPackageError
+from .matroska import PROJECTION_TYPES, projection_types
 
 Stereo = Literal["mono", "top-bottom"]
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".mkv", ".webm", ".avi")
@@ -28,6 +29,7 @@ _ASPECT_TOLERANCE = 0.01  # as episode_types.classify_frame: 3840x1920 and 3840x
 _PROJECTIONS = {0: "equirectangular", 1: "cubemap", 2: "equirectangular (tiled)", 3: "half equirectangular",
                 4: "rectilinear", 5: "fisheye", 6: "parametric immersive"}
 _EQUIRECTANGULAR = {"equirectangular", "equirectangular (tiled)"}
+_EAC = "how YouTube's equi-angular cubemap EAC is stored"
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,10 +64,9 @@ def open_video(path: Path):
     try:
         if not container.streams.video:
             raise EpisodeError(path, "holds no video stream")
-        if b"mshp" in _sv3d_projections(path):  # FFmpeg does not read this box: it would pass as plain video
-            raise EpisodeError(path, "declares a mesh projection (sv3d mshp, how YouTube's equi-angular cubemap EAC "
-                                     "is stored) in its spherical metadata; only equirectangular 360 videos can be "
-                                     "read (convert it, e.g. with FFmpeg's v360 filter)")
+        refused = _unread_projection(path)
+        if refused is not None:
+            raise _not_equirectangular(path, refused)
         yield container, container.streams.video[0]
     finally:
         container.close()
@@ -118,6 +119,27 @@ def _sv3d_projections(path: Path) -> set[bytes]:
     return found - {b"prhd"}
 
 
+def _unread_projection(path: Path) -> str | None:
+    """The refused projection ("mesh projection (sv3d mshp, ...)") of a declaration that FFmpeg turns into no side
+    data though it is not equirectangular, so that the file would pass as a plain video: an MP4's sv3d mesh box,
+    or a Matroska video track's ProjectionType other than rectangular (the default: no 360 projection) and
+    equirectangular (FFmpeg reads a cubemap, but refusing it here names it before any frame is decoded); None when
+    the file declares no such projection."""
+    if b"mshp" in _sv3d_projections(path):
+        return f"mesh projection (sv3d mshp, {_EAC})"
+    for code in projection_types(path):
+        if code not in (0, 1):
+            eac = f", {_EAC}" if code == 3 else ""
+            return f"{PROJECTION_TYPES.get(code, 'non-standard')} projection (Matroska ProjectionType {code}{eac})"
+    return None
+
+
+def _not_equirectangular(path: Path, projection: str) -> EpisodeError:
+    """The one-line refusal of a video whose spherical metadata declares `projection` ("cubemap projection")."""
+    return EpisodeError(path, f"declares a {projection} in its spherical metadata; only equirectangular 360 videos "
+                              "can be read (convert it, e.g. with FFmpeg's v360 filter)")
+
+
 def _reason(exc) -> str:
     return getattr(exc, "strerror", None) or str(exc)
 
@@ -138,7 +160,8 @@ def eye_size(path: Path, width: int, height: int, stereo: Stereo) -> tuple[int, 
 
 def projection_of(side_data) -> str | None:
     """The projection named by a decoded frame's spherical side data (FFmpeg reads Google's spherical metadata,
-    the MP4 `sv3d` box or the V1 XML, and Matroska's Projection into it), or None when the frame has none."""
+    the MP4 `sv3d` box or the V1 XML, and Matroska's Projection into it, all but a mesh), or None when the frame has
+    none."""
     av = _av()
     kind = av.sidedata.sidedata.Type.SPHERICAL
     if kind not in side_data:
@@ -150,8 +173,7 @@ def projection_of(side_data) -> str | None:
 def _check_projection(path: Path, frame) -> None:
     projection = projection_of(frame.side_data)
     if projection is not None and projection not in _EQUIRECTANGULAR:
-        raise EpisodeError(path, f"declares a {projection} projection in its spherical metadata; only "
-                                 "equirectangular 360 videos can be read (convert it, e.g. with FFmpeg's v360 filter)")
+        raise _not_equirectangular(path, f"{projection} projection")
 
 
 def _declared_end(stream, container) -> float | None:
