@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import importlib
 import os
 import sys
+from collections.abc import MutableMapping
 from pathlib import Path
 
 import typer
 import typer.core
+import typer.main
 from rich.console import Console
 from rich.markup import escape
 
@@ -48,9 +51,50 @@ def _one_line_errors():
         raise typer.Exit(code=130) from None
 
 
+# Each command (or command group) and the module of this package that registers it, in the order `--help` lists
+# them. A command's module is imported when the command is looked up, so `select` imports neither the other
+# commands' modules nor their configurations (tests check this table against what the modules register).
+COMMAND_MODULES = {"ingest": "ingest", "project": "ingest", "inspect": "ingest", "select": "select",
+                   "ask": "select", "serve": "serve", "models": "serve", "eval": "evaluate", "render": "render",
+                   "train": "train"}
+
+
+class _LazyCommands(MutableMapping):
+    """The root group's commands by name: every name of COMMAND_MODULES is listed, and a command not built yet
+    is built on first access, after importing its module (which registers it with `app`)."""
+
+    def __init__(self, built: dict):
+        self._built = dict(built)
+
+    def __getitem__(self, name: str):
+        if name not in self._built and name in COMMAND_MODULES:
+            importlib.import_module(f"{__package__}.{COMMAND_MODULES[name]}")
+            # typer builds click commands only from a whole app: rebuild it, keeping the commands built already
+            fresh = typer.main.get_command(app).commands
+            self._built.update({key: fresh._built[key] for key in fresh._built.keys() - self._built.keys()})
+        return self._built[name]
+
+    def __setitem__(self, name: str, command) -> None:
+        self._built[name] = command
+
+    def __delitem__(self, name: str) -> None:
+        del self._built[name]
+
+    def __iter__(self):
+        yield from COMMAND_MODULES
+        yield from (name for name in self._built if name not in COMMAND_MODULES)
+
+    def __len__(self) -> int:
+        return len(COMMAND_MODULES.keys() | self._built.keys())
+
+
 class _App(typer.core.TyperGroup):
-    """The app's command group, built by typer for every run: it reports errors with `_one_line_errors` while
-    parsing its own options and running a command (which parses the command's)."""
+    """The app's command group, built by typer for every run: its commands load when looked up
+    (`_LazyCommands`), and it reports errors with `_one_line_errors` while parsing its own options and running a
+    command (which parses the command's)."""
+
+    def __init__(self, *, commands=None, **kwargs):
+        super().__init__(commands=_LazyCommands(commands or {}), **kwargs)
 
     def make_context(self, *args, **kwargs):
         with _one_line_errors():

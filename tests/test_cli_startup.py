@@ -1,0 +1,70 @@
+"""The command line's start-up: a command imports its own module of `omnieqa.cli` and no other command's (every
+command imported all of them, with their configurations, before doing anything), and the table that says which
+module registers which command is what the modules register."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+# Runs `omnieqa ARGS` in a fresh Python and prints, as the last line of stderr, the JSON list of the modules of
+# omnieqa.cli and omnieqa.config it imported.
+_REPORTING_MODULES = """
+import json, sys
+from omnieqa.cli import main
+sys.argv = ["omnieqa", *sys.argv[1:]]
+try:
+    main()
+finally:
+    print(json.dumps(sorted(m for m in sys.modules if m.startswith(("omnieqa.cli", "omnieqa.config")))),
+          file=sys.stderr)
+"""
+
+# Imports every command module of omnieqa.cli in turn and prints {command: module} of what each one registered
+# with the app, and every command registered, in the order typer lists them (commands, then groups, each in the
+# order registered): importing the modules in this order (by name) is what the package did before.
+_REGISTERED = """
+import importlib, json, pkgutil
+import typer.main
+import omnieqa.cli as cli
+from omnieqa.cli.app import app
+
+def names():
+    return [c.name or typer.main.get_command_name(c.callback.__name__) for c in app.registered_commands] + \\
+        [g.name for g in app.registered_groups]
+
+owners = {}
+for module in pkgutil.iter_modules(cli.__path__):
+    if module.name == "__main__":  # `python -m omnieqa.cli`: it runs the app
+        continue
+    before = names()
+    importlib.import_module(f"omnieqa.cli.{module.name}")
+    owners.update({name: module.name for name in names() if name not in before})
+print(json.dumps({"owners": owners, "order": names()}))
+"""
+
+
+def _modules_imported_by(*args: str) -> tuple[int, list[str]]:
+    done = subprocess.run([sys.executable, "-c", _REPORTING_MODULES, *args], capture_output=True, text=True)
+    return done.returncode, json.loads(done.stderr.splitlines()[-1])
+
+
+def test_select_imports_no_other_commands_module(tmp_path):
+    """`select --help` and a `select` that runs (to its one-line error on a missing episode) import the modules
+    of omnieqa.cli that select uses, none of another command's."""
+    own = ["omnieqa.cli", "omnieqa.cli.app", "omnieqa.cli.options", "omnieqa.cli.select", "omnieqa.config",
+           "omnieqa.config.method", "omnieqa.config.parts"]
+    assert _modules_imported_by("select", "--help") == (0, own)
+    assert _modules_imported_by("select", str(tmp_path / "missing"), "where is the bed?") == (2, own)
+
+
+def test_every_command_is_listed_by_the_module_that_registers_it():
+    """COMMAND_MODULES names, for every command the modules register, the module that registers it, in the order
+    typer lists them when all are imported (so `omnieqa --help` lists every command, in the same order)."""
+    from omnieqa.cli.app import COMMAND_MODULES
+
+    done = subprocess.run([sys.executable, "-c", _REGISTERED], capture_output=True, text=True, check=True)
+    registered = json.loads(done.stdout)
+    assert registered["owners"] == COMMAND_MODULES
+    assert registered["order"] == list(COMMAND_MODULES)
