@@ -21,6 +21,21 @@ finally:
           file=sys.stderr)
 """
 
+# Runs `omnieqa ARGS` in a fresh Python, then prints the JSON list of the configuration parts whose validators
+# were built.
+_PARTS_BUILT = """
+import json, sys
+import omnieqa.config.parts as parts
+from omnieqa.cli import main
+sys.argv = ["omnieqa", *sys.argv[1:]]
+try:
+    main()
+except SystemExit:
+    pass
+print(json.dumps(sorted(name for name, part in vars(parts).items() if name.endswith("Part") and name != "_Part"
+                        and part.__pydantic_complete__)))
+"""
+
 # Imports every command module of omnieqa.cli in turn and prints {command: module} of what each one registered
 # with the app, and every command registered, in the order typer lists them (commands, then groups, each in the
 # order registered): importing the modules in this order (by name) is what the package did before.
@@ -50,6 +65,11 @@ def _modules_imported_by(*args: str) -> tuple[int, list[str]]:
     return done.returncode, json.loads(done.stderr.splitlines()[-1])
 
 
+def _parts_built(*args: str) -> list[str]:
+    done = subprocess.run([sys.executable, "-c", _PARTS_BUILT, *args], capture_output=True, text=True)
+    return json.loads(done.stdout.splitlines()[-1])
+
+
 def test_select_imports_no_other_commands_module(tmp_path):
     """`select --help` and a `select` that runs (to its one-line error on a missing episode) import the modules
     of omnieqa.cli that select uses, none of another command's."""
@@ -68,3 +88,11 @@ def test_every_command_is_listed_by_the_module_that_registers_it():
     registered = json.loads(done.stdout)
     assert registered["owners"] == COMMAND_MODULES
     assert registered["order"] == list(COMMAND_MODULES)
+
+
+def test_a_command_builds_only_the_configuration_parts_it_takes(tmp_path):
+    """`select --help` builds no part's validator, and `select` running (here to its one-line error on a missing
+    episode) only those of parts it takes (`takes` makes them without validating), no other command's (eval's, train's, render's, serve's...: pydantic's defer_build)."""
+    assert _parts_built("select", "--help") == []
+    built = _parts_built("select", str(tmp_path / "missing"), "where is the bed?")
+    assert set(built) <= {"MethodPart", "ProjectionPart", "RecordingPart", "RelevancePart", "RunPart"}, built

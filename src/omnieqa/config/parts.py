@@ -52,8 +52,9 @@ class KValues(tuple):
 
 
 class _Part(BaseModel):
-    # values come from the command line, already converted to their types by it
-    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
+    # values come from the command line, already converted to their types by it; a part's validator is built when
+    # the part is first made (defer_build), so a command builds only those of the parts it takes
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True, defer_build=True)
 
 
 class MethodPart(_Part):
