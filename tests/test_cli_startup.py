@@ -96,3 +96,21 @@ def test_a_command_builds_only_the_configuration_parts_it_takes(tmp_path):
     assert _parts_built("select", "--help") == []
     built = _parts_built("select", str(tmp_path / "missing"), "where is the bed?")
     assert set(built) <= {"MethodPart", "ProjectionPart", "RecordingPart", "RelevancePart", "RunPart"}, built
+
+
+def test_help_lists_every_command_with_its_one_line_help():
+    """`omnieqa --help` looks every command up, so each is listed with the start of its help, though none of their
+    modules is imported before."""
+    import re
+
+    import typer.main
+    from typer.testing import CliRunner
+
+    from omnieqa.cli import app
+    from omnieqa.cli.app import COMMAND_MODULES
+
+    text = CliRunner().invoke(app, ["--help"], env={"COLUMNS": "250"}).output
+    commands = typer.main.get_command(app).commands
+    for name in COMMAND_MODULES:
+        start = " ".join(commands[name].help.split())[:40]
+        assert re.search(rf"│ {name} +{re.escape(start)}", text), (name, start, text)
