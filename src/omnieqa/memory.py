@@ -10,6 +10,11 @@ only the new ones, and a changed model, adapter, dtype, device type or face size
 A killed build resumes from the frames already written; a corrupt frame file is re-encoded when read. With
 keep="embeddings" (a disk budget) the heavy `state_keys` of the model (BLIP-2's vision states, about 1.9 MB per
 view in fp16) are not stored and are recomputed from the frames when a question needs them.
+
+An open memory grows: `extended(episode)` (or `build_memory(..., base=memory)`) hashes, encodes and writes only
+the frames after its own, appends their hash records to the manifest's journal (`store.manifests`), and appends
+their features and prepared scoring features to buffers it shares with the longer memory (`omnieqa.growth`), so
+each memory keeps seeing exactly its own first views.
 """
 
 from __future__ import annotations
@@ -22,64 +27,24 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from .checks import check_at_least, check_choice, check_face_size
+from .checks import check_choice
 from .episode import Episode, Frame
-from .errors import EpisodeError, OmniEQAError, resumable
+from .errors import EpisodeError, resumable
+from .growth import GrowingFeatures, Lineage
+from .memory_settings import MemoryNotFoundError, ProjectionSettings, frame_views, missing_memory
 from .models.base import Features, RelevanceModel, Scores, concat_features, description_key
 from .progress import progress_bar
-from .layouts import Layout, check_candidates, parse_layout
-from .projection.maps import check_interpolation
 from .store import default_cache_dir, hash_recorded
 from .store.frames import FORMAT, FrameStore
-from .store.manifests import (episode_id, existing_settings, known_hashes, manifest_path, write_manifest,
-                              write_settings)
+from .store.manifests import append_records, episode_id, known_hashes, manifest_path, write_manifest, write_settings
 from .store.views import ViewStore
-from .views import CandidateView, auto_face_size, candidate_views, materialize
+from .views import CandidateView, candidate_views, materialize
+
+__all__ = ["EpisodeMemory", "KEEPS", "Keep", "MemoryNotFoundError", "ProjectionSettings", "build_memory",
+           "settings_key", "split_per_frame"]
 
 Keep = Literal["all", "embeddings"]
 KEEPS: tuple[str, ...] = ("all", "embeddings")
-
-
-class MemoryNotFoundError(OmniEQAError):
-    """No complete memory with the requested settings (when building is not allowed)."""
-
-
-@dataclass(frozen=True)
-class ProjectionSettings:
-    """How candidates are made: the views of a layout (`omnieqa.layouts`: cube, ring:N, views:..., a JSON file),
-    face_size px square each (None = a quarter of the frame width), or whole frames ("frames"). `candidates` is
-    kept in its canonical spelling, so a layout file's views, not its path, enter the memory key."""
-
-    candidates: str = "cube"
-    face_size: int | None = None
-    interpolation: str = "bilinear"
-
-    def __post_init__(self):
-        object.__setattr__(self, "candidates", check_candidates(self.candidates))
-        check_at_least(self.face_size, 1, "face size", " px")
-        check_interpolation(self.interpolation)
-
-    def resolved(self, episode: Episode) -> "ProjectionSettings":
-        if self.candidates == "frames":
-            return ProjectionSettings("frames", None, self.interpolation)
-        check_face_size(self.face_size, episode.size[0])
-        return ProjectionSettings(self.candidates, self.face_size or auto_face_size(episode), self.interpolation)
-
-    @property
-    def layout(self) -> Layout | None:
-        return None if self.candidates == "frames" else parse_layout(self.candidates)
-
-    @property
-    def decode_fov(self) -> float:
-        """The fov whose sampling density frames are decoded for (`views.materialize`): the layout's narrowest,
-        at most 90 degrees. Views outside the layout (refined ones) are decoded the same way."""
-        return min([90.0, *(v.fov_deg for v in self.layout.views)]) if self.layout else 90.0
-
-
-def _frame_views(frame: Frame, settings: ProjectionSettings) -> list[CandidateView]:
-    if settings.candidates == "frames":
-        return [CandidateView(frame.index)]
-    return [CandidateView(frame.index, name) for name in settings.layout.names]
 
 
 @dataclass
@@ -102,6 +67,7 @@ class EpisodeMemory:
         self._views_bytes = 0
         self._view_store: ViewStore | None = None
         self._hash_of: dict[int, str] | None = None
+        self._lineage = Lineage(len(self.episode.frames))
 
     @property
     def view_ids(self) -> list[str]:
@@ -127,18 +93,35 @@ class EpisodeMemory:
 
     def features(self) -> Features:
         """All stored features, concatenated in view order (read once, checksums verified; a corrupt frame file
-        is re-encoded)."""
+        is re-encoded), or the first rows of the buffers a shorter memory loaded and `extended` grew."""
         if self._features is None:
-            store = FrameStore(self.root)
-            parts = []
-            for frame, frame_hash in zip(self.episode.frames, self.frame_hashes):
-                part = store.read(frame_hash, self.key, self.stored_keys)
-                if part is None:
-                    part = _encode_frames(self.model, self.episode, [frame], self.settings, self.stored_keys)[0]
-                    store.write(frame_hash, part, self.key)
-                parts.append(part)
-            self._features = concat_features(parts)
+            self._features = self._shared("features", self._read_features)
         return self._features
+
+    def _shared(self, name: str, load) -> Features:
+        """The lineage's `name` buffers' first rows when this memory is its tip and they are loaded; else
+        `load()`, which becomes the lineage's buffers when this memory is the tip."""
+        n, lineage = len(self.views), self._lineage
+        with lineage.lock:
+            tip = lineage.frames == len(self.episode.frames)
+            if tip and getattr(lineage, name) is not None:
+                return getattr(lineage, name).first(n)
+        loaded = load()
+        with lineage.lock:  # an append meanwhile made another memory the tip: then these rows stay this one's own
+            if lineage.frames == len(self.episode.frames) and getattr(lineage, name) is None:
+                setattr(lineage, name, GrowingFeatures(loaded))
+        return dict(loaded)
+
+    def _read_features(self) -> Features:
+        store = FrameStore(self.root)
+        parts = []
+        for frame, frame_hash in zip(self.episode.frames, self.frame_hashes):
+            part = store.read(frame_hash, self.key, self.stored_keys)
+            if part is None:
+                part = _encode_frames(self.model, self.episode, [frame], self.settings, self.stored_keys)[0]
+                store.write(frame_hash, part, self.key)
+            parts.append(part)
+        return concat_features(parts)
 
     def embeddings(self) -> np.ndarray:
         """(N, D) L2-normalised view embeddings."""
@@ -148,14 +131,61 @@ class EpisodeMemory:
         """Features for `score`, placed on the model's device; state keys recomputed if the disk budget dropped
         them. Kept for the life of this object, so every later question costs only the question-dependent part."""
         if self._prepared is None:
-            features = dict(self.features())
-            missing = tuple(k for k in self.model.state_keys if k not in features)
-            if missing:
-                parts = [part for chunk in _batched_frames(self.episode.frames, 8)
-                         for part in _encode_frames(self.model, self.episode, chunk, self.settings, missing)]
-                features.update(concat_features(parts))
-            self._prepared = self.model.prepare(features)
+            self._prepared = self._shared("prepared", lambda: self._prepare(self.episode, self.episode.frames,
+                                                                            self.features()))
         return self._prepared
+
+    def _prepare(self, episode: Episode, frames: Sequence[Frame], features: Features) -> Features:
+        """`model.prepare` of the stored features of `frames`, the state keys the disk budget dropped encoded
+        again. Per view, so the prepared rows of appended frames are those a build over all of them gives."""
+        features = dict(features)
+        missing = tuple(k for k in self.model.state_keys if k not in features)
+        if missing:
+            parts = [part for chunk in _batched_frames(frames, 8)
+                     for part in _encode_frames(self.model, episode, chunk, self.settings, missing)]
+            features.update(concat_features(parts))
+        return self.model.prepare(features)
+
+    def extended(self, episode: Episode, batch_frames: int = 8) -> "EpisodeMemory":
+        """The memory of `episode`, whose first frames are this memory's (the same files, in order): only the
+        frames after them are hashed, encoded (`batch_frames` at a time) and written, their hash records appended
+        to the manifest's journal, and their features appended to the buffers this memory has loaded (see the
+        module docstring). This memory is unchanged: it still holds exactly its own views."""
+        _check_extends(self, episode)
+        frames = episode.frames[len(self.episode.frames):]
+        if not frames:  # the same frames: this very memory
+            return self
+        records = [hash_recorded(f.path) for f in frames]
+        hashes = [r["hash"] for r in records]
+        store = FrameStore(self.root)
+        parts = {h: part for h, part in ((h, store.read(h, self.key, self.stored_keys)) for h in dict.fromkeys(hashes)
+                                         if store.looks_complete(h, self.key)) if part is not None}
+        todo = [(f, h) for f, h in zip(frames, hashes) if h not in parts]
+        _encode_missing(episode, self.model, self.settings, self.keep, store, self.key, todo, batch_frames,
+                        False, into=parts)
+        views = self.views + [v for f in frames for v in frame_views(f, self.settings)]
+        memory = EpisodeMemory(episode, self.model, self.settings, self.keep, self.key, self.root, views,
+                               self.frame_hashes + hashes)
+        memory._lineage = self._grown_lineage(episode, frames, hashes, parts, store)
+        append_records(manifest_path(self.root, episode_id(episode.name, episode.root)), self.key,
+                       [_frame_record(f, r) for f, r in zip(frames, records)])
+        return memory
+
+    def _grown_lineage(self, episode: Episode, frames: Sequence[Frame], hashes: Sequence[str],
+                       parts: dict[str, Features], store: FrameStore) -> Lineage:
+        """This memory's lineage (a fork of it when this memory is not its tip) grown by `frames`."""
+        n = len(self.episode.frames)
+        with self._lineage.lock:
+            lineage = self._lineage if self._lineage.frames == n else self._lineage.fork(n)
+            new = concat_features([parts[h] for h in hashes])
+            if lineage.features is not None:
+                lineage.features.append(new)
+            if lineage.prepared is not None:
+                lineage.prepared.append(self._prepare(episode, frames, new))
+            if lineage.disk_bytes is not None:
+                lineage.count_bytes(hashes, [lambda h=h: store.path(h).stat().st_size for h in hashes])
+            lineage.frames += len(frames)
+        return lineage
 
     def score(self, questions: str | Sequence[str], shortlist: int | None = None) -> Scores:
         """(Q, N) relevance of every candidate view to each question; with a `shortlist` (BLIP-2), ITM on each
@@ -219,7 +249,17 @@ class EpisodeMemory:
                 if not store.looks_complete(h, self.key)]
 
     def disk_bytes(self) -> int:
-        """Bytes of this memory's frame files."""
+        """Bytes of this memory's frame files (each distinct file once); counted once per lineage, then kept."""
+        n, lineage = len(self.episode.frames), self._lineage
+        with lineage.lock:
+            if lineage.disk_bytes is not None:
+                return lineage.disk_bytes[n]
+            if lineage.frames == n:
+                store = FrameStore(self.root)
+                lineage.disk_bytes = [0]
+                lineage.count_bytes(self.frame_hashes, [lambda h=h: store.path(h).stat().st_size
+                                                        for h in self.frame_hashes])
+                return lineage.disk_bytes[n]
         return FrameStore(self.root).disk_bytes(self.frame_hashes)
 
 
@@ -236,7 +276,7 @@ def _batched_frames(frames: Sequence[Frame], size: int):
 def _encode_frames(model: RelevanceModel, episode: Episode, frames: Sequence[Frame], settings: ProjectionSettings,
                    keys: Sequence[str]) -> list[Features]:
     """Encode the views of `frames` in one batch; split back per frame, keeping the features named by `keys`."""
-    views = [v for f in frames for v in _frame_views(f, settings)]
+    views = [v for f in frames for v in frame_views(f, settings)]
     encoded = model.encode(materialize(episode, views, settings.face_size or 0, settings.interpolation,
                                        settings.decode_fov))
     return split_per_frame(encoded, len(frames), keys)
@@ -259,36 +299,22 @@ def settings_key(model: RelevanceModel, settings: ProjectionSettings, keep: Keep
                             "keep": keep})
 
 
-def _describe(settings: dict) -> str:
-    """A memory's settings (as settings.json holds them) in words, for the error that lists them."""
-    projection = settings.get("projection", {})
-    size = f"{projection.get('face_size')}px {projection.get('interpolation')}"
-    where = {"frames": "whole frames", "cube": f"{size} faces"}.get(projection.get("candidates"),
-                                                                    f"{projection.get('candidates')} views of {size}")
-    model = settings.get("description", {})
-    return (f"{settings.get('model')} ({where}, keep {settings.get('keep')}, "
-            f"{model.get('dtype')} on {model.get('device')})")
-
-
-def _missing_memory(episode: Episode, model: RelevanceModel, settings: ProjectionSettings, keep: Keep,
-                    cache: Path) -> MemoryNotFoundError:
-    """The error for a memory that lacks frames when building is not allowed, naming the memories there are."""
-    others = [_describe(m) for m in existing_settings(episode_id(episode.name, episode.root), cache)
-              if m.get("format") == FORMAT]
-    wanted = _describe({"model": model.spec, "description": model.describe(), "projection": asdict(settings),
-                        "keep": keep})
-    have = "; it has " + ", ".join(others) if others else "; it has none for this episode"
-    return MemoryNotFoundError(f"no complete memory of {episode.root} for {wanted} in {cache}{have}. "
-                               f"Run `omnieqa ingest {episode.root} --model {model.spec}` with these settings, "
-                               "or allow building")
+def _check_extends(memory: EpisodeMemory, episode: Episode) -> None:
+    """EpisodeError unless `episode` is `memory`'s episode with frames after its own (the same files first)."""
+    mine = memory.episode.frames
+    same = (episode.root == memory.episode.root and episode.name == memory.episode.name
+            and len(episode.frames) >= len(mine) and all(a is b or a.path == b.path
+                                                         for a, b in zip(episode.frames, mine)))
+    if not same:
+        raise EpisodeError(episode.root, f"does not extend the memory of {memory.episode.root} "
+                                         f"({len(mine)} frames): its first frames must be that memory's")
 
 
 def _encode_missing(episode: Episode, model: RelevanceModel, settings: ProjectionSettings, keep: Keep,
                     store: FrameStore, key: str, todo: Sequence[tuple[Frame, str]], batch_frames: int,
-                    show_progress: bool) -> None:
+                    show_progress: bool, into: dict[str, Features] | None = None) -> None:
     """Encode and store the frames of `todo` ((frame, hash)), each distinct content once, `batch_frames` at a
-    time."""
-    store.remove_orphans()  # a build killed mid-write, now resumed
+    time; their stored features also go `into` a dict by hash when one is given (an append keeps them)."""
     unique = list({h: f for f, h in todo}.items())  # identical frames are encoded once
     chunks = list(_batched_frames([f for _, f in unique], batch_frames))
     hash_of = {id(f): h for h, f in unique}
@@ -296,6 +322,8 @@ def _encode_missing(episode: Episode, model: RelevanceModel, settings: Projectio
                               enabled=show_progress):
         for frame, features in zip(chunk, _encode_frames(model, episode, chunk, settings, _stored_keys(model, keep))):
             store.write(hash_of[id(frame)], features, key)
+            if into is not None:
+                into[hash_of[id(frame)]] = features
 
 
 def _write_records(memory: EpisodeMemory, manifest: Path, resolved: Sequence[str], records: Sequence[dict]) -> None:
@@ -304,16 +332,21 @@ def _write_records(memory: EpisodeMemory, manifest: Path, resolved: Sequence[str
     write_settings(memory.root, {"model": model.spec, "fingerprint": description_key(_model_description(model)),
                                  "description": model.describe(), "projection": asdict(memory.settings),
                                  "keep": memory.keep, "stored_keys": list(memory.stored_keys)})
-    frames = [{**record, "index": f.index, "path": str(f.path), "resolved": r}
-              for f, r, record in zip(memory.episode.frames, resolved, records)]
+    frames = [_frame_record(f, record, r) for f, r, record in zip(memory.episode.frames, resolved, records)]
     write_manifest(manifest, memory.key, {"episode": memory.episode.name, "root": str(memory.episode.root)},
                    frames, memory.view_ids)
+
+
+def _frame_record(frame: Frame, record: dict, resolved: str | None = None) -> dict:
+    """A frame's line of the manifest: its hash record, index, path and resolved path."""
+    return {**record, "index": frame.index, "path": str(frame.path), "resolved": resolved or str(frame.path.resolve())}
 
 
 @resumable()  # what it wrote stays: a rerun encodes only the rest
 def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path | None = None,
                  settings: ProjectionSettings = ProjectionSettings(), keep: Keep = "all", batch_frames: int = 8,
-                 show_progress: bool = True, must_exist: bool = False, encode: bool = True) -> EpisodeMemory:
+                 show_progress: bool = True, must_exist: bool = False, encode: bool = True,
+                 base: EpisodeMemory | None = None) -> EpisodeMemory:
     """Build (or update, or simply open) the memory of an episode; see the module docstring.
 
     Frames are decoded, projected and encoded `batch_frames` at a time and written as they are done, so peak RAM
@@ -322,6 +355,8 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     `encode=False` the memory is opened but nothing is encoded or written: an engine (`omnieqa.engines`) encodes
     its `missing()` frames elsewhere, and a build after it writes the settings and the manifest. Those two are
     written only once every frame is there, so a failed build leaves no memory but the frames it finished.
+    `base`: an open memory of the same settings and cache whose frames `episode` begins with: it is extended
+    (`EpisodeMemory.extended`), so nothing of its own frames is read again.
     """
     check_choice(keep, KEEPS, "keep")
     settings = settings.resolved(episode)
@@ -331,6 +366,8 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     cache = Path(cache_dir or default_cache_dir())
     key = settings_key(model, settings, keep)
     store = FrameStore(cache / key)
+    if base is not None and base.key == key and base.root == store.root and encode:
+        return base.extended(episode, batch_frames)
     manifest = manifest_path(store.root, episode_id(episode.name, episode.root))
     known = known_hashes(manifest, key)
     resolved = [str(f.path.resolve()) for f in episode.frames]
@@ -339,11 +376,12 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     hashes = [r["hash"] for r in records]
     todo = [(f, h) for f, h in zip(episode.frames, hashes) if not store.looks_complete(h, key)]
     if must_exist and todo:
-        raise _missing_memory(episode, model, settings, keep, cache)
+        raise missing_memory(episode, model, settings, keep, cache)
     memory = EpisodeMemory(episode, model, settings, keep, key, store.root,
                            candidate_views(episode, settings.candidates), hashes)
     if encode:  # the records only once every frame is encoded: a failed build leaves its finished frames
         if todo:
+            store.remove_orphans()  # a build killed mid-write, now resumed
             _encode_missing(episode, model, settings, keep, store, key, todo, batch_frames, show_progress)
         _write_records(memory, manifest, resolved, records)
     return memory

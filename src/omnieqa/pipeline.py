@@ -206,8 +206,9 @@ class Pipeline:
         return ProjectionSettings(self.candidate_kind(episode), self.config.face_size,
                                   self.config.interpolation).resolved(episode)
 
-    def memory(self, episode: Episode) -> EpisodeMemory | None:
-        """The episode's memory, built on first use and kept."""
+    def memory(self, episode: Episode, base: EpisodeMemory | None = None) -> EpisodeMemory | None:
+        """The episode's memory, built on first use and kept; `base`: an open memory of the episode's first
+        frames, which is extended (`build_memory`'s `base`)."""
         settings = self.settings(episode)  # checks the settings before the model loads
         if self.model is None:
             return None
@@ -215,7 +216,7 @@ class Pipeline:
                tuple(f.path for f in episode.frames))
         return self.memories.get(key, lambda: build_memory(episode, self.model, self.cache_dir, settings,
                                                            keep=self.keep, show_progress=self.show_progress,
-                                                           must_exist=self.require_memory))
+                                                           must_exist=self.require_memory, base=base))
 
     def candidates(self, episode: Episode) -> list[CandidateView]:
         return candidate_views(episode, self.candidate_kind(episode))

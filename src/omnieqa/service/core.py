@@ -6,8 +6,11 @@ question takes the published snapshot when it starts. So a question sees exactly
 published before it started: every frame that `GET /episodes/{id}` reported as encoded before the question was
 sent, and none that was not yet encoded. Its reply names that count as `frames`.
 
-Encoding and questions run at the same time (the vision side encodes while the text side scores), so a question
-never waits for a batch; questions are scored one at a time (a tokenizer is not safe to share between threads).
+Publishing costs the new frames only: the snapshot's memory is the last one's, extended (`EpisodeMemory.extended`:
+the new frames hashed, encoded and written, their rows appended to buffers the two share, so the last snapshot
+keeps exactly its own views). Encoding and questions run at the same time and share no lock (the vision side
+encodes while the text side scores; the memory's lineage lock is held only to append rows), so a question never
+waits for a batch; questions are scored one at a time (a tokenizer is not safe to share between threads).
 """
 
 from __future__ import annotations
@@ -179,9 +182,10 @@ class Service:
         pipeline = self.pipeline(self.default)
         start = time.perf_counter()
         try:
-            memory = pipeline.memory(episode)  # encodes the new frames, while questions use the last snapshot
-            memory.scoring_features()  # prepared now, so the next question pays only its own part
-            store.publish(Snapshot(episode, memory.disk_bytes()))
+            # the last snapshot's memory grows by the new frames only, while questions use it
+            memory = pipeline.memory(episode, base=store.snapshot and store.snapshot.memory)
+            memory.scoring_features()  # prepared now (the new rows only), so the next question pays its own part
+            store.publish(Snapshot(episode, memory.disk_bytes(), memory))
         except OmniEQAError as exc:  # a frame that cannot be encoded: reported by GET, not retried forever
             store.error = str(exc)
             return True

@@ -30,6 +30,7 @@ from PIL import Image
 
 from ..episode import Episode, Frame, Pose, classify_frame, load_episode
 from ..errors import ImageError, OmniEQAError
+from ..memory import EpisodeMemory
 from ..store import atomic_write, fsync_path, publish, remove_orphans, write_temp
 from ..images import read_image
 
@@ -149,6 +150,7 @@ class Snapshot:
 
     episode: Episode
     memory_bytes: int
+    memory: "EpisodeMemory | None" = None  # the open memory of exactly these frames (None: no relevance model)
 
 
 class EpisodeStore:

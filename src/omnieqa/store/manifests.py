@@ -2,9 +2,12 @@
 
     <cache>/<settings key>/settings.json              model spec and description, projection settings, keep
     <cache>/<settings key>/episodes/<episode id>.json the manifest: frames in order with their hash records
+    <cache>/<settings key>/episodes/<episode id>.jsonl its journal: records of frames appended since (JSONL)
 
 Both are written (atomically) only once every frame of the build is stored, so a failed build leaves no memory
-but the frames it finished. The manifest's hash records (`store.hashes`) let the next build trust a frame's hash
+but the frames it finished. An append to an open memory (`EpisodeMemory.extended`) adds its frames' records to
+the journal, O(new frames) bytes, after their files are stored; a build writes the whole manifest and then drops
+the journal. The manifest's hash records (`store.hashes`) let the next build trust a frame's hash
 instead of reading the frame again; a manifest that is unreadable or of other settings is ignored.
 """
 
@@ -17,6 +20,7 @@ from typing import Sequence
 
 from .cache import default_cache_dir
 from .files import write_json
+from .jsonl import append_jsonl, read_jsonl
 from .frames import FORMAT
 
 
@@ -31,16 +35,33 @@ def manifest_path(memory_root: Path, episode: str) -> Path:
     return memory_root / "episodes" / f"{episode}.json"
 
 
+def journal_path(manifest: Path) -> Path:
+    """The journal of appended frames' records beside a manifest."""
+    return manifest.with_suffix(".jsonl")
+
+
 def known_hashes(path: Path, settings_key: str) -> dict[str, dict]:
     """Hash records of an earlier build by resolved frame path; {} when the manifest is missing, unreadable or of
-    other settings (so everything is hashed anew)."""
+    other settings (so everything is hashed anew). The journal's records, later, win; a torn one is skipped."""
     try:
         manifest = json.loads(path.read_text())
         if manifest.get("format") != FORMAT or manifest.get("settings_key") != settings_key:
             return {}
-        return {f["resolved"]: f for f in manifest["frames"]}
+        frames = manifest["frames"]
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        frames = []
+    journal = [r for r in read_jsonl(journal_path(path))
+               if r.get("format") == FORMAT and r.get("settings_key") == settings_key]
+    try:
+        return {f["resolved"]: f for f in [*frames, *journal]}
+    except (KeyError, TypeError):
         return {}
+
+
+def append_records(path: Path, settings_key: str, frames: Sequence[dict]) -> None:
+    """Append frames' records ({hash record, "index", "path", "resolved"}) to the journal of the manifest `path`,
+    durably (each line names the format and settings key, so one copied from elsewhere is ignored)."""
+    append_jsonl(journal_path(path), *({"format": FORMAT, "settings_key": settings_key, **f} for f in frames))
 
 
 def write_settings(memory_root: Path, settings: dict) -> None:
@@ -53,6 +74,7 @@ def write_manifest(path: Path, settings_key: str, episode: dict, frames: Sequenc
     "index", "path", "resolved"}) in order, and the candidate view ids."""
     write_json(path, {"format": FORMAT, "settings_key": settings_key, **episode, "frames": list(frames),
                       "views": list(views)}, indent=1)
+    journal_path(path).unlink(missing_ok=True)  # its records are in the manifest now
 
 
 def existing_settings(episode: str, cache_dir: str | Path | None = None) -> list[dict]:
