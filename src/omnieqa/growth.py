@@ -53,12 +53,13 @@ class Lineage:
         self.disk_bytes: list[int] | None = None
         self.lock = threading.Lock()  # the encoder appends while question threads may load the tip's features
 
-    def fork(self, n: int) -> "Lineage":
-        """A lineage of its own for the first n frames' memory (one that is not the tip is extended): its rows
-        are taken as views and copied by the first append, so the tip's buffers are never written through it."""
+    def fork(self, n: int, rows: int) -> "Lineage":
+        """A lineage of its own for the memory of the first n frames (`rows` views), when one that is not the tip
+        is extended: its rows are taken as views and copied by the first append, so the tip's buffers are never
+        written through it."""
         fork = Lineage(n)
-        fork.features = self.features and GrowingFeatures(self.features.first(n))
-        fork.prepared = self.prepared and GrowingFeatures(self.prepared.first(n))
+        fork.features = self.features and GrowingFeatures(self.features.first(rows))
+        fork.prepared = self.prepared and GrowingFeatures(self.prepared.first(rows))
         fork.first_seen = {h: i for h, i in self.first_seen.items() if i < n}
         fork.disk_bytes = self.disk_bytes and self.disk_bytes[:n + 1]
         return fork

@@ -176,7 +176,7 @@ class EpisodeMemory:
         """This memory's lineage (a fork of it when this memory is not its tip) grown by `frames`."""
         n = len(self.episode.frames)
         with self._lineage.lock:
-            lineage = self._lineage if self._lineage.frames == n else self._lineage.fork(n)
+            lineage = self._lineage if self._lineage.frames == n else self._lineage.fork(n, len(self.views))
             new = concat_features([parts[h] for h in hashes])
             if lineage.features is not None:
                 lineage.features.append(new)
