@@ -340,3 +340,35 @@ def test_refined_views_are_selected_and_served(serve):
     for row, image in zip(rows, pixels):
         reference = materialize(episode, [CandidateView.parse(row["view"])], 64)[0]
         np.testing.assert_array_equal(image[..., ::-1], reference)
+
+
+def test_each_snapshot_extends_the_last_and_keeps_its_own_frames(tiny_blip2, model, tmp_path):
+    """The encoder publishes the last snapshot's memory extended by the new frames only (each view encoded once),
+    and every earlier snapshot still scores exactly its own frames, as a memory built from them alone does."""
+    from omnieqa.memory import build_memory
+
+    class Counting:
+        def __init__(self, inner):
+            self.inner, self.encoded = inner, 0
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def encode(self, views):
+            self.encoded += len(views)
+            return self.inner.encode(views)
+
+    counting = Counting(model)
+    service = Service(ServeConfig(model=f"blip2:local:{tiny_blip2}", cache=tmp_path / "cache", batch_frames=2),
+                      model=counting)
+    snapshots = []
+    for data in frame_bytes(5):
+        service.add_frame("grow", data)
+        while service.encode_step():
+            snapshots.append(service.stores["grow"].snapshot)
+    assert [len(s.episode) for s in snapshots] == [1, 2, 3, 4, 5] and counting.encoded == 5 * 6
+    for snapshot in snapshots:
+        memory = snapshot.memory
+        clean = build_memory(snapshot.episode, model, tmp_path / "clean", memory.settings, show_progress=False)
+        assert memory.view_ids == clean.view_ids and snapshot.memory_bytes == clean.disk_bytes()
+        np.testing.assert_array_equal(memory.score(QUESTION).probability, clean.score(QUESTION).probability)
