@@ -44,6 +44,12 @@ def models(tiny_blip2):
 
 
 @pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    """The cache of the from-scratch builds the appends are compared with (each frame encoded there once)."""
+    return tmp_path_factory.mktemp("clean")
+
+
+@pytest.fixture(scope="module")
 def episode(sample_episode_dir, tmp_path_factory):
     return load_episode(shutil.copytree(sample_episode_dir, tmp_path_factory.mktemp("ep") / "episode"))
 
@@ -67,9 +73,9 @@ def _assert_same(grown, built):
 @settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(splits=st.lists(st.integers(1, 4), min_size=1, max_size=2, unique=True).map(sorted),
        load_first=st.booleans())
-def test_appends_equal_a_build_over_all_frames(models, episode, tmp_path_factory, name, splits, load_first):
+def test_appends_equal_a_build_over_all_frames(models, episode, clean, tmp_path_factory, name, splits, load_first):
     model = models[name]
-    cache = tmp_path_factory.mktemp("cache")
+    cache = tmp_path_factory.mktemp("cache")  # a fresh one: the appends encode their frames
     sizes = [*splits, len(episode)]
     memory = build_memory(_prefix(episode, sizes[0]), model, cache, SMALL, show_progress=False)
     if load_first:  # buffers loaded before the appends grow them; else the grown memory loads its own once
@@ -77,7 +83,6 @@ def test_appends_equal_a_build_over_all_frames(models, episode, tmp_path_factory
     memories = [memory]
     for n in sizes[1:]:
         memories.append(memories[-1].extended(_prefix(episode, n)))
-    clean = tmp_path_factory.mktemp("clean")
     for n, grown in zip(sizes, memories):  # every memory still holds exactly its own first frames' views
         _assert_same(grown, build_memory(_prefix(episode, n), model, clean, SMALL, show_progress=False))
 

@@ -366,7 +366,7 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     cache = Path(cache_dir or default_cache_dir())
     key = settings_key(model, settings, keep)
     store = FrameStore(cache / key)
-    if base is not None and base.key == key and base.root == store.root and encode:
+    if base is not None and base.key == key and base.root == store.root and encode and not must_exist:
         return base.extended(episode, batch_frames)
     manifest = manifest_path(store.root, episode_id(episode.name, episode.root))
     known = known_hashes(manifest, key)
