@@ -60,7 +60,7 @@ torch.set_num_threads(2)
 from omnieqa.episode import load_episode
 from omnieqa.memory import ProjectionSettings, build_memory
 from omnieqa.models import load_model
-build_memory(load_episode({str(episode)!r}), load_model({'blip2:' + str(model_dir)!r}, device='cpu'),
+build_memory(load_episode({str(episode)!r}), load_model({'blip2:local:' + str(model_dir)!r}, device='cpu'),
              {str(cache)!r}, ProjectionSettings(face_size={face}), show_progress=False)
 print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 """
