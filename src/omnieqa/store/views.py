@@ -139,7 +139,7 @@ class ViewStore:
         self._inode = inode  # the file `_replace_damaged` removes if it turns out damaged
         con = sqlite3.connect(self.path, timeout=600, isolation_level=None, check_same_thread=False)
         try:
-            con.execute("PRAGMA journal_mode=WAL")
+            _write_ahead_log(con, self.path, new=inode is None)
             con.execute("PRAGMA synchronous=FULL")  # a view is on disk when `write` returns, as a frame file is
         except BaseException:
             con.close()
@@ -180,6 +180,24 @@ def _claim(con: sqlite3.Connection, settings_key: str) -> None:
     con.execute("DELETE FROM views")
     con.execute("DELETE FROM meta")
     con.executemany("INSERT INTO meta VALUES (?, ?)", [("format", VIEW_FORMAT), ("settings_key", settings_key)])
+
+
+def _write_ahead_log(con: sqlite3.Connection, path: Path, new: bool) -> None:
+    """Put the database in WAL mode (a no-op once it is). Switching a new file takes an exclusive lock that
+    sqlite's busy timeout does not wait for, so two processes opening a new store at once would fail with
+    "database is locked": a new file is switched under the store's file lock, and an opener that meets a switch
+    in progress waits for that lock and tries again."""
+    if new:
+        with locked(path):
+            con.execute("PRAGMA journal_mode=WAL")
+        return
+    try:
+        con.execute("PRAGMA journal_mode=WAL")
+    except sqlite3.OperationalError as exc:
+        if exc.sqlite_errorname != "SQLITE_BUSY":
+            raise
+        with locked(path):
+            con.execute("PRAGMA journal_mode=WAL")
 
 
 @contextmanager
