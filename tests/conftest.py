@@ -100,3 +100,19 @@ def seed_lite():
         return Path(cache)
 
     return seed
+
+
+class CountingModel:
+    """Wraps a relevance model, counting encoded views; can fail after a number of views (a killed build)."""
+
+    def __init__(self, model, fail_after: int | None = None):
+        self.inner, self.fail_after, self.encoded = model, fail_after, 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def encode(self, views):
+        if self.fail_after is not None and self.encoded + len(views) > self.fail_after:
+            raise KeyboardInterrupt("simulated kill")
+        self.encoded += len(views)
+        return self.inner.encode(views)

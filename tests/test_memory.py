@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import CountingModel
 from omnieqa.episode import load_episode
 from omnieqa.images import read_image, write_image
 from omnieqa.memory import ProjectionSettings, build_memory
@@ -23,22 +24,6 @@ from omnieqa.views import candidate_views, materialize
 
 QUESTIONS = ["where is the bed", "is there a tv in the room"]
 SMALL = ProjectionSettings(face_size=48)
-
-
-class CountingModel:
-    """Wraps a relevance model, counting encoded views; can fail after a number of views (a killed build)."""
-
-    def __init__(self, model, fail_after: int | None = None):
-        self.inner, self.fail_after, self.encoded = model, fail_after, 0
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def encode(self, views):
-        if self.fail_after is not None and self.encoded + len(views) > self.fail_after:
-            raise KeyboardInterrupt("simulated kill")
-        self.encoded += len(views)
-        return self.inner.encode(views)
 
 
 @pytest.fixture(scope="module")

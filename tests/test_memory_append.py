@@ -17,25 +17,12 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from omnieqa.episode import load_episode
 from omnieqa.errors import EpisodeError
+from conftest import CountingModel
 from omnieqa.memory import ProjectionSettings, build_memory
 from omnieqa.models import load_model
 
 SMALL = ProjectionSettings(face_size=32)
 QUESTIONS = ["where is the bed", "is there a tv"]
-
-
-class CountingModel:
-    """Wraps a relevance model, counting the views it encodes."""
-
-    def __init__(self, model):
-        self.inner, self.encoded = model, 0
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def encode(self, views):
-        self.encoded += len(views)
-        return self.inner.encode(views)
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from chat_server import ChatServer, completion  # noqa: E402
+from conftest import CountingModel  # noqa: E402
 from omnieqa.answer import load_answerer  # noqa: E402
 from omnieqa.cli import app as cli  # noqa: E402
 from omnieqa.episode import load_episode  # noqa: E402
@@ -347,18 +348,7 @@ def test_each_snapshot_extends_the_last_and_keeps_its_own_frames(tiny_blip2, mod
     and every earlier snapshot still scores exactly its own frames, as a memory built from them alone does."""
     from omnieqa.memory import build_memory
 
-    class Counting:
-        def __init__(self, inner):
-            self.inner, self.encoded = inner, 0
-
-        def __getattr__(self, name):
-            return getattr(self.inner, name)
-
-        def encode(self, views):
-            self.encoded += len(views)
-            return self.inner.encode(views)
-
-    counting = Counting(model)
+    counting = CountingModel(model)
     service = Service(ServeConfig(model=f"blip2:local:{tiny_blip2}", cache=tmp_path / "cache", batch_frames=2),
                       model=counting)
     snapshots = []

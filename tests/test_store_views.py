@@ -19,6 +19,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import CountingModel
 from omnieqa.episode import load_episode
 from omnieqa.layouts import ViewSpec
 from omnieqa.memory import ProjectionSettings, build_memory
@@ -192,20 +193,6 @@ def test_two_processes_appending_at_once_lose_nothing(tmp_path):
     assert sqlite3.connect(ViewStore(tmp_path, "key").path).execute("SELECT count(*) FROM views").fetchone() == (150,)
 
 
-class _Counting:
-    """A relevance model that counts the views it encodes."""
-
-    def __init__(self, model):
-        self.inner, self.encoded = model, 0
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def encode(self, views):
-        self.encoded += len(views)
-        return self.inner.encode(views)
-
-
 @pytest.fixture(scope="module")
 def blip2(tiny_blip2):
     return load_model(f"blip2:local:{tiny_blip2}", device="cpu")
@@ -219,19 +206,19 @@ def test_a_second_memory_reads_the_probed_views_and_encodes_nothing(blip2, sampl
                                    ViewSpec(*rng.uniform([-180, -90, 60], [180, 90, 120])))
              for _ in range(12)]
     views += [views[3], CandidateView(0, "front")]  # a repeat, and a layout view asked for as a refined one
-    first = _Counting(blip2)
+    first = CountingModel(blip2)
     memory = build_memory(episode, first, tmp_path, small, show_progress=False)
     built = first.encoded
     reference = memory.view_features(views)
     assert first.encoded - built == 13 and set(reference) == set(blip2.feature_keys)
-    second = _Counting(blip2)
+    second = CountingModel(blip2)
     memory = build_memory(episode, second, tmp_path, small, show_progress=False)
     assert _same(memory.view_features(views), reference) and second.encoded == 0
     # the last row written cut short: that view only is encoded again, and its features are the view's
     with sqlite3.connect(memory.view_store.path) as con:
         con.execute("UPDATE views SET data = substr(data, 1, length(data) - 10) WHERE rowid = "
                     "(SELECT max(rowid) FROM views)")
-    third = _Counting(blip2)
+    third = CountingModel(blip2)
     memory = build_memory(episode, third, tmp_path, small, show_progress=False)
     assert third.encoded == 0
     again = memory.view_features(views)
@@ -242,7 +229,7 @@ def test_a_second_memory_reads_the_probed_views_and_encodes_nothing(blip2, sampl
     lean = build_memory(episode, blip2, tmp_path, small, keep="embeddings", show_progress=False)
     lean.view_features(views)
     size = lean.view_store.size()
-    counting = _Counting(blip2)
+    counting = CountingModel(blip2)
     lean = build_memory(episode, counting, tmp_path, small, keep="embeddings", show_progress=False)
     features = lean.view_features(views)
     assert counting.encoded == 13 and lean.view_store.size() == size
