@@ -6,7 +6,9 @@
 - `view_01_000123_front.png` ...: the selected views at answer resolution, in selection order;
 - `where_01_000123_front.png` ...: each selected view's footprint on a thumbnail of its 360-degree frame;
 - `scores.png`: the distribution of relevance over all candidates, gamma and the chosen ones marked;
-- `timeline.png`: relevance of every candidate over the episode (by frame), the chosen ones numbered;
+- `timeline.png`: relevance of every candidate over the episode (by frame), the chosen ones numbered; past
+  `SUMMARY_ABOVE` candidates both plots summarise (per-bin lines and a band, counts on a log scale) rather than
+  draw a mark per view, and report.html holds nothing per candidate, so neither grows with the episode;
 - `report.html`: all of it on one page that references only these files, so it opens offline: the settings
   (gamma and tau among them), each view with its scores, whether it passed gamma, its largest cosine to the views
   chosen before it and how many candidates tau turned away as too like it, and what the scores mean.
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import html
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -66,23 +69,51 @@ def _figure(width_in: float = 8.0, height_in: float = 3.2):
     return fig, fig.add_subplot()
 
 
+SUMMARY_ABOVE = 2000  # candidate views past which the plots summarise: one mark each was a smear of colour
+TIME_BINS = 200       # the summary timeline's most bins: about 4 px each on its axes
+MAX_GROUPS = 8        # face groups the summary draws a line each for; more are pooled into one
+_LABEL_GAP = 0.012    # ranks whose relevance lies closer than this share of the axis share one label
+
+
 def score_distribution_figure(relevance: np.ndarray, chosen: Sequence[int], label: str, gamma: float | None):
     """The histogram of (N,) relevance with gamma's line and a numbered marker above each chosen candidate (in
     selection order), as a matplotlib Figure. The legend sits above the axes: inside them it covered the markers
-    of the most relevant views, which are the chosen ones."""
+    of the most relevant views, which are the chosen ones. Past `SUMMARY_ABOVE` candidates the counts are on a
+    log scale, so the few views above gamma still show beside the many below; ranks of near-equal relevance share
+    one label ("1,3"). Views without a score (-inf: outside a shortlist) are counted in the axis label."""
     fig, ax = _figure()
-    ax.hist(relevance, bins=min(60, max(10, relevance.size // 8)), color="#8aa4c8", edgecolor="white")
+    finite = relevance[np.isfinite(relevance)]
+    ax.hist(finite, bins=min(60, max(10, finite.size // 8)), color="#8aa4c8", edgecolor="white")
+    if relevance.size > SUMMARY_ABOVE:
+        ax.set_yscale("log")
     if gamma is not None:
         ax.axvline(gamma, color="#c0392b", linestyle="--", label=f"gamma = {gamma:g}")
-    ymax = ax.get_ylim()[1]
-    for rank, i in enumerate(chosen, 1):
-        ax.plot([relevance[i]], [ymax * 0.92], marker="v", color="#e67e22", markersize=9)
-        ax.annotate(str(rank), (relevance[i], ymax * 0.95), ha="center", fontsize=8)
+    top = ax.get_xaxis_transform()  # x in data, y in axes fractions: the same place on a linear or log scale
+    for i in chosen:
+        ax.plot([relevance[i]], [0.92], marker="v", color="#e67e22", markersize=9, transform=top)
+    span = float(np.ptp(finite)) if finite.size else 0.0
+    for x, text in rank_labels(relevance[list(chosen)], _LABEL_GAP * (span or 1.0)):
+        ax.annotate(text, (x, 0.95), xycoords=top, ha="center", fontsize=8)
     ax.plot([], [], marker="v", color="#e67e22", linestyle="none", label="selected (rank)")
-    ax.set_xlabel(label)
-    ax.set_ylabel("candidate views")
+    unscored = relevance.size - finite.size
+    ax.set_xlabel(label + (f" ({counted(unscored, 'view')} without a score left out)" if unscored else ""))
+    ax.set_ylabel("candidate views" + (" (log scale)" if relevance.size > SUMMARY_ABOVE else ""))
     fig.legend(loc="outside upper center", fontsize=8, ncol=2, frameon=False)
     return fig
+
+
+def rank_labels(values: np.ndarray, gap: float) -> list[tuple[float, str]]:
+    """The labels of ranked marks at (K,) `values` (rank r at values[r - 1]): marks closer than `gap` to the
+    previous one in value order share one label at their first mark, ranks joined by commas."""
+    labels: list[tuple[float, list[int]]] = []
+    last = None
+    for i in np.argsort(values, kind="stable"):
+        if last is not None and values[i] - last < gap:
+            labels[-1][1].append(int(i) + 1)
+        else:
+            labels.append((float(values[i]), [int(i) + 1]))
+        last = values[i]
+    return [(x, ",".join(map(str, sorted(ranks)))) for x, ranks in labels]
 
 
 def score_distribution_plot(path: Path, relevance: np.ndarray, chosen: Sequence[int], label: str,
@@ -91,14 +122,76 @@ def score_distribution_plot(path: Path, relevance: np.ndarray, chosen: Sequence[
     return save_figure(score_distribution_figure(relevance, chosen, label, gamma), path)
 
 
-def timeline_plot(path: Path, views: Sequence[CandidateView], relevance: np.ndarray, chosen: Sequence[int],
-                  label: str, gamma: float | None) -> Path:
+@dataclass(frozen=True)
+class TimeBins:
+    """Relevance summarised over bins of frames: bin j holds the views of frames edges[j] <= frame < edges[j+1].
+    count (B,) views per bin; max and median (B,) their relevance's, NaN where a bin is empty."""
+
+    edges: np.ndarray
+    count: np.ndarray
+    max: np.ndarray
+    median: np.ndarray
+
+
+def frame_bin_edges(frames: np.ndarray, bins: int = TIME_BINS) -> np.ndarray:
+    """(B + 1,) int edges of at most `bins` bins of whole frames, of equal width, covering (N,) `frames`."""
+    lo, span = int(frames.min()), int(frames.max() - frames.min()) + 1
+    width = -(-span // bins)
+    return lo + width * np.arange(-(-span // width) + 1)
+
+
+def time_bins(frames: np.ndarray, relevance: np.ndarray, edges: np.ndarray) -> TimeBins:
+    """Bin (N,) views by their frame into `edges` (increasing, covering every frame) and summarise each bin's
+    relevance. One sort: within a bin sorted by relevance, the max is its last value and the median its middle."""
+    which = np.searchsorted(edges, frames, side="right") - 1
+    values = relevance[np.lexsort((relevance, which))]
+    count = np.bincount(which, minlength=len(edges) - 1)
+    start = np.cumsum(count) - count
+    full = count > 0
+    peak, median = np.full(count.shape, np.nan), np.full(count.shape, np.nan)
+    peak[full] = values[start[full] + count[full] - 1]
+    median[full] = (values[start[full] + (count[full] - 1) // 2] + values[start[full] + count[full] // 2]) / 2
+    return TimeBins(edges, count, peak, median)
+
+
+def _steps(values: np.ndarray) -> np.ndarray:
+    """(B,) per-bin values as (B + 1,) y values for a step plot over the bins' edges ("steps-post")."""
+    return np.append(values, values[-1])
+
+
+def _timeline_summary(ax, frames: np.ndarray, names: np.ndarray, relevance: np.ndarray) -> int:
+    """Draws per-bin relevance instead of a mark per view: the band from median to max of all views, and each
+    face group's max as a line (one pooled line past `MAX_GROUPS` groups: more lines would not be told apart).
+    Views without a score (-inf: outside a shortlist) are left out, as the marks leave them. Returns the bins'
+    width in frames."""
+    scored = np.isfinite(relevance)
+    frames, names, relevance = frames[scored], names[scored], relevance[scored]
+    edges = frame_bin_edges(frames)
+    pooled = time_bins(frames, relevance, edges)
+    ax.fill_between(edges, _steps(pooled.median), _steps(pooled.max), step="post", color="#c8c8c8", linewidth=0,
+                    label="all views: median to max")
+    groups = list(dict.fromkeys(names))
+    for name in groups if len(groups) <= MAX_GROUPS else [None]:
+        peak = pooled.max if name is None else time_bins(frames[names == name], relevance[names == name], edges).max
+        ax.plot(edges, _steps(peak), drawstyle="steps-post", linewidth=1.2, label=f"{name or 'all views'}: max")
+    return int(edges[1] - edges[0])
+
+
+def timeline_figure(views: Sequence[CandidateView], relevance: np.ndarray, chosen: Sequence[int], label: str,
+                    gamma: float | None):
+    """Relevance of every candidate over the episode, by frame and face group, gamma's line and the chosen ones
+    ringed and numbered, as a matplotlib Figure. Past `SUMMARY_ABOVE` candidates, per-bin summaries
+    (`_timeline_summary`) instead of a mark per view; the chosen ones are still drawn one by one."""
     fig, ax = _figure(9.0, 3.2)
     frames = np.array([v.frame for v in views])
-    names = [v.face or "frame" for v in views]
-    for name in dict.fromkeys(names):
-        sel = np.array([n == name for n in names])
-        ax.plot(frames[sel], relevance[sel], marker="o", markersize=3, linestyle="none", label=name, alpha=0.8)
+    names = np.array([v.face or "frame" for v in views])
+    xlabel = "frame (time order)"
+    if len(views) > SUMMARY_ABOVE:
+        xlabel += f", bins of {counted(_timeline_summary(ax, frames, names, relevance), 'frame')}"
+    else:
+        for name in dict.fromkeys(names):
+            sel = names == name
+            ax.plot(frames[sel], relevance[sel], marker="o", markersize=3, linestyle="none", label=name, alpha=0.8)
     if gamma is not None:
         ax.axhline(gamma, color="#c0392b", linestyle="--", linewidth=1)
     for rank, i in enumerate(chosen, 1):
@@ -107,11 +200,17 @@ def timeline_plot(path: Path, views: Sequence[CandidateView], relevance: np.ndar
     from matplotlib.ticker import MaxNLocator
 
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_xlabel("frame (time order)")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(label)
     ax.margins(y=0.15)
     fig.legend(loc="outside upper center", fontsize=7, ncol=7, frameon=False)
-    return save_figure(fig, path)
+    return fig
+
+
+def timeline_plot(path: Path, views: Sequence[CandidateView], relevance: np.ndarray, chosen: Sequence[int],
+                  label: str, gamma: float | None) -> Path:
+    """`timeline_figure` saved as a PNG at `path`."""
+    return save_figure(timeline_figure(views, relevance, chosen, label, gamma), path)
 
 
 # what a model's raw score is (`Scores.score`), by the kind its description names
