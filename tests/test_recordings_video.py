@@ -22,7 +22,7 @@ from omnieqa.episode import load_episode  # noqa: E402
 from omnieqa.errors import EpisodeError  # noqa: E402
 from omnieqa.images import read_image  # noqa: E402
 from omnieqa.recordings import RecordingOptions, load_recording  # noqa: E402
-from omnieqa.recordings.matroska import projection_types  # noqa: E402
+from omnieqa.recordings.matroska import Projection, projections  # noqa: E402
 from omnieqa.recordings.video import iter_video_frames  # noqa: E402
 
 runner = CliRunner()
@@ -314,15 +314,17 @@ def _vint(data: bytes, pos: int) -> tuple[int, int]:
     return int.from_bytes(data[pos:pos + length], "big") & ((1 << 7 * length) - 1), length
 
 
-def with_projection_element(data: bytes, projection_type: int, unknown_segment: bool = False) -> bytes:
+def with_projection_element(data: bytes, projection_type: int, unknown_segment: bool = False,
+                            private: bytes | None = None) -> bytes:
     """A Matroska/WebM file with a Projection element (ProjectionType `projection_type`: 1 equirectangular,
     2 cubemap, 3 mesh) appended to its first video
     track's Video element; the sizes of Video, TrackEntry, Tracks and Segment grow to hold it, each in its own
     number of bytes. `unknown_segment`: the Segment's size is then written as unknown (all ones), as a live
-    recorder writes it."""
-    # Projection > ProjectionType; a cubemap carries ProjectionPrivate too (version, flags, layout, padding: 12
-    # bytes, all 0), without which FFmpeg refuses to open the file
-    private = bytes([0x76, 0x72, 0x8C]) + bytes(12) if projection_type == 2 else b""
+    recorder writes it. `private`: the ProjectionPrivate's bytes (b"": none); by default a cubemap's 12 (version,
+    flags, layout, padding, all 0), without which FFmpeg refuses to open the file, and none for the others."""
+    if private is None:
+        private = bytes(12) if projection_type == 2 else b""
+    private = bytes([0x76, 0x72, 0x80 | len(private)]) + private if private else b""
     body = bytes([0x76, 0x71, 0x81, projection_type]) + private
     projection = bytes([0x76, 0x70, 0x80 | len(body)]) + body
     pos, enclosing = 0, []  # (offset of the size, its length, the size) of each enclosing master element
@@ -375,12 +377,12 @@ def test_the_matroska_reader_finds_the_projection_type_before_the_first_cluster(
     plain = encode(tmp_path / "plain.mkv", *held(panoramas[:2])).read_bytes()
     mesh = with_projection_element(plain, 3, unknown_segment=True)
     cluster = mesh.index(bytes.fromhex("1F43B675"))
-    for name, data, expected in (("plain.mkv", plain, []), ("mesh.mkv", mesh, [3]),
-                                 ("cut.mkv", mesh[:cluster + 40], [3]),  # a recording cut in its first Cluster
+    for name, data, expected in (("plain.mkv", plain, []), ("mesh.mkv", mesh, [Projection(3)]),
+                                 ("cut.mkv", mesh[:cluster + 40], [Projection(3)]),  # cut in its first Cluster
                                  ("mesh.mp4", with_spherical_box(encode(tmp_path / "a.mp4", *held(panoramas[:1]),
                                                                         faststart=False).read_bytes(), b"mshp"), [])):
         (tmp_path / name).write_bytes(data)
-        assert projection_types(tmp_path / name) == expected, name
+        assert projections(tmp_path / name) == expected, name
 
 
 def test_bad_recording_options_are_one_line(panoramas, tmp_path):

@@ -20,7 +20,7 @@ from typing import Iterator, Literal
 import numpy as np
 
 from ..errors import EpisodeError, MissingPackageError
-from .matroska import PROJECTION_TYPES, projection_types
+from .matroska import PROJECTION_TYPES, projections
 
 Stereo = Literal["mono", "top-bottom"]
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".mkv", ".webm", ".avi")
@@ -54,6 +54,9 @@ def _av():
 def open_video(path: Path):
     """(container, its best video stream), closed on exit; EpisodeError when FFmpeg cannot read one."""
     av = _av()
+    refused = _unread_projection(path) if path.is_file() else None  # before FFmpeg: it cannot open some of them
+    if refused is not None:
+        raise refused
     try:
         container = av.open(str(path))
     except av.error.FFmpegError as exc:
@@ -64,9 +67,6 @@ def open_video(path: Path):
     try:
         if not container.streams.video:
             raise EpisodeError(path, "holds no video stream")
-        refused = _unread_projection(path)
-        if refused is not None:
-            raise _not_equirectangular(path, refused)
         yield container, container.streams.video[0]
     finally:
         container.close()
@@ -119,18 +119,28 @@ def _sv3d_projections(path: Path) -> set[bytes]:
     return found - {b"prhd"}
 
 
-def _unread_projection(path: Path) -> str | None:
-    """The refused projection ("mesh projection (sv3d mshp, ...)") of a declaration that FFmpeg turns into no side
-    data though it is not equirectangular, so that the file would pass as a plain video: an MP4's sv3d mesh box,
-    or a Matroska video track's ProjectionType other than rectangular (the default: no 360 projection) and
-    equirectangular (FFmpeg reads a cubemap, but refusing it here names it before any frame is decoded); None when
-    the file declares no such projection."""
+def _unread_projection(path: Path) -> EpisodeError | None:
+    """The refusal of a projection declared so that FFmpeg turns it into no side data though it is not
+    equirectangular, and the file would pass as a plain video (an MP4's sv3d mesh box, a Matroska mesh), or so that
+    FFmpeg cannot open the file at all (a Matroska cubemap without the 12 bytes of ProjectionPrivate that give its
+    layout, an equirectangular one whose ProjectionPrivate is neither absent nor the 20 bytes of its crop bounds);
+    a Matroska cubemap FFmpeg reads is refused here too, to name it before any frame is decoded. None when the file
+    declares none of these."""
     if b"mshp" in _sv3d_projections(path):
-        return f"mesh projection (sv3d mshp, {_EAC})"
-    for code in projection_types(path):
+        return _not_equirectangular(path, f"mesh projection (sv3d mshp, {_EAC})")
+    for projection in projections(path):
+        code, private = projection.type, projection.private_size
+        named = f"{PROJECTION_TYPES.get(code, 'non-standard')} projection (Matroska ProjectionType {code}"
+        if code == 1 and private not in (0, 20):
+            return EpisodeError(path, f"declares an {named}) whose ProjectionPrivate is {private} bytes, not the 20 "
+                                      "of its crop bounds, so FFmpeg cannot open it; write the file again without "
+                                      "that element (e.g. export it again from the camera's software)")
+        if code == 2 and private != 12:
+            return EpisodeError(path, f"declares a {named}) without the 12 bytes of ProjectionPrivate that give its "
+                                      "layout, so FFmpeg cannot open it; only equirectangular 360 videos can be read "
+                                      "(export it as equirectangular from the camera's software)")
         if code not in (0, 1):
-            eac = f", {_EAC}" if code == 3 else ""
-            return f"{PROJECTION_TYPES.get(code, 'non-standard')} projection (Matroska ProjectionType {code}{eac})"
+            return _not_equirectangular(path, named + (f", {_EAC})" if code == 3 else ")"))
     return None
 
 
