@@ -214,7 +214,6 @@ def gpu_section(tmp: Path, views: int, arch: str) -> None:
     for precision in ("highest", "high"):  # full fp32 (LAVIS) and TF32 matmuls
         model.matmul_precision = precision
         per_q[precision] = median_seconds(lambda: (model.score(prepared, [QUESTIONS[1]]), sync()), 5)
-    model.itc_features(prepared)  # derived once per memory, as a memory's prepared features keep them
     short = median_seconds(lambda: (model.score(prepared, [QUESTIONS[1]], shortlist=SHORTLIST), sync()), 5)
     peak = torch.cuda.max_memory_allocated() / 2**30 if device == "cuda" else float("nan")
     name = torch.cuda.get_device_name() if device == "cuda" else "CPU"

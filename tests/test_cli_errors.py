@@ -415,7 +415,7 @@ def test_ctrl_c_exits_130_saying_whether_a_rerun_resumes(command, patched, said,
 def test_ctrl_c_while_select_builds_a_memory_says_rerun_to_resume(tiny_episode, tiny_siglip, tmp_path, monkeypatch):
     """The memory keeps the frames it encoded, so a rerun resumes; interrupted after it (while selecting),
     there is nothing to resume."""
-    import omnieqa.memory
+    import omnieqa.memory_encode
     import omnieqa.pipeline
 
     def interrupt(*args, **kwargs):
@@ -424,7 +424,7 @@ def test_ctrl_c_while_select_builds_a_memory_says_rerun_to_resume(tiny_episode, 
     select = ["select", str(tiny_episode), "where is the bed?", "--model", f"siglip:local:{tiny_siglip}", "--cache",
               str(tmp_path / "c"), "--device", "cpu", "-q"]
     with monkeypatch.context() as patch:
-        patch.setattr(omnieqa.memory, "_encode_frames", interrupt)
+        patch.setattr(omnieqa.memory_encode, "encode_frames", interrupt)
         result = runner.invoke(app, select)
     assert result.exit_code == 130 and result.stderr == "interrupted; rerun to resume\n", result.output
     with monkeypatch.context() as patch:

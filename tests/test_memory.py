@@ -191,8 +191,9 @@ def test_disk_budget_keeps_embeddings_and_recomputes_states(blip2, episode_dir, 
     episode = load_episode(episode_dir)
     full = build_memory(episode, blip2, tmp_path / "cache", SMALL, show_progress=False)
     lean = build_memory(episode, blip2, tmp_path / "cache", SMALL, keep="embeddings", show_progress=False)
-    assert set(lean.features()) == {"embedding"}
-    assert lean.disk_bytes() < full.disk_bytes() / 2
+    assert set(lean.features()) == {"embedding", "itc"}
+    # the vision states' bytes are what the disk budget saves (give or take the safetensors header's padding)
+    assert full.disk_bytes() - lean.disk_bytes() >= full.features()["vision"].nbytes - 8 * len(episode.frames)
     np.testing.assert_allclose(lean.score(QUESTIONS).score, full.score(QUESTIONS).score, atol=1e-6)
     np.testing.assert_allclose(lean.embeddings(), full.embeddings(), atol=1e-7)
 

@@ -37,9 +37,6 @@ def test_itc_equals_transformers_retrieval_without_the_itm_head(model, views, fe
     reference = out.logits_per_image.T.numpy()  # (N, Q) there, (Q, N) here
     assert features["itc"].shape == (12, 32, model.model.config.image_text_hidden_size)
     np.testing.assert_allclose(model.itc(features, QUESTIONS), reference, atol=1e-5)
-    # derived from the vision states when a memory did not keep them: the same
-    without = {k: v for k, v in features.items() if k != "itc"}
-    np.testing.assert_allclose(model.itc(without, QUESTIONS), reference, atol=1e-5)
     assert np.ptp(reference) > 1e-3, "the similarity must depend on the view"
 
 
@@ -131,16 +128,22 @@ def test_a_shortlist_is_refused_for_a_model_without_two_stages():
         load_method("ours:shortlist=0")
 
 
-def test_a_memory_derives_the_itc_features_once_for_all_its_questions(tiny_blip2, sample_episode_dir, tmp_path,
-                                                                      monkeypatch):
+def test_a_memory_keeps_the_itc_features_so_a_shortlist_runs_no_image_pass(tiny_blip2, sample_episode_dir, tmp_path,
+                                                                             monkeypatch):
+    """ITC features are stored in the frame files (with --keep embeddings too): questions never run the
+    image-only Q-Former pass that made them."""
     import omnieqa.models.blip2 as blip2
     from omnieqa.episode import load_episode
+    from omnieqa.memory import build_memory
 
     memory = _pipeline(tiny_blip2, tmp_path).memory(load_episode(sample_episode_dir))
     passes = []
-    real = blip2.itc_image_features
-    monkeypatch.setattr(blip2, "itc_image_features", lambda m, v: passes.append(v.shape[0]) or real(m, v))
+    real = blip2.query_outputs
+    monkeypatch.setattr(blip2, "query_outputs", lambda m, v: passes.append(v.shape[0]) or real(m, v))
     first = memory.score(QUESTIONS, shortlist=6)
-    again = memory.score(QUESTIONS[:1], shortlist=6)
-    assert sum(passes) == len(memory.views)  # every view once, for four questions
-    assert np.array_equal(first.probability[:1], again.probability)
+    assert passes == [] and memory.features()["itc"].shape[0] == len(memory.views)
+    lean = build_memory(memory.episode, memory.model, tmp_path / "lean", keep="embeddings", show_progress=False,
+                        settings=memory.settings)
+    assert set(lean.features()) == {"embedding", "itc"}
+    assert np.array_equal(lean.features()["itc"], memory.features()["itc"])
+    assert np.array_equal(lean.score(QUESTIONS, shortlist=6).probability, first.probability)

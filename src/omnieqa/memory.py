@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Sequence
 
@@ -29,14 +29,17 @@ import numpy as np
 
 from .checks import check_choice
 from .episode import Episode, Frame
-from .errors import EpisodeError, resumable
+from .errors import EpisodeError, ParameterError, resumable
 from .growth import GrowingFeatures, Lineage
-from .memory_settings import MemoryNotFoundError, ProjectionSettings, frame_views, missing_memory
+from .memory_encode import batched_frames, encode_frames, encode_missing, split_per_frame
+from .memory_settings import (MemoryNotFoundError, ProjectionSettings, frame_record, frame_views, missing_memory,
+                              settings_key, write_records)
 from .models.base import Features, RelevanceModel, Scores, concat_features, description_key
 from .progress import progress_bar
+from .residency import MemoryBudget, joined, lower, state_bytes_per_view
 from .store import default_cache_dir, hash_recorded
 from .store.frames import FORMAT, FrameStore
-from .store.manifests import append_records, episode_id, known_hashes, manifest_path, write_manifest, write_settings
+from .store.manifests import append_records, episode_id, known_hashes, manifest_path
 from .store.views import ViewStore
 from .views import CandidateView, candidate_views, materialize
 
@@ -59,6 +62,7 @@ class EpisodeMemory:
     root: Path
     views: list[CandidateView]
     frame_hashes: list[str]
+    budget: MemoryBudget = MemoryBudget()
 
     def __post_init__(self):
         self._features: Features | None = None
@@ -113,38 +117,71 @@ class EpisodeMemory:
         return dict(loaded)
 
     def _read_features(self) -> Features:
+        """Every frame's stored features joined; the state keys memory-mapped (`omnieqa.residency`) when the
+        budget puts them there, which is decided here, from the first frame, for the lineage."""
         store = FrameStore(self.root)
-        parts = []
-        for frame, frame_hash in zip(self.episode.frames, self.frame_hashes):
-            part = store.read(frame_hash, self.key, self.stored_keys)
-            if part is None:
-                part = _encode_frames(self.model, self.episode, [frame], self.settings, self.stored_keys)[0]
-                store.write(frame_hash, part, self.key)
-            parts.append(part)
-        return concat_features(parts)
+        first = self._frame_features(store, self.episode.frames[0], self.frame_hashes[0], mapped=True)
+        mapped = self._level(state_bytes_per_view(first, self.model.state_keys) * len(self.views)) == "mapped"
+        parts = [first if i == 0 else self._frame_features(store, frame, frame_hash, mapped)
+                 for i, (frame, frame_hash) in enumerate(zip(self.episode.frames, self.frame_hashes))]
+        return joined(parts, self._mapped_keys() if mapped else ())
+
+    def _frame_features(self, store: FrameStore, frame: Frame, frame_hash: str, mapped: bool) -> Features:
+        """A frame's stored features, read (or mapped), or encoded and stored again when unreadable."""
+        part = (store.map if mapped else store.read)(frame_hash, self.key, self.stored_keys)
+        if part is None:
+            part = encode_frames(self.model, self.episode, [frame], self.settings, self.stored_keys)[0]
+            store.write(frame_hash, part, self.key)
+            part = store.map(frame_hash, self.key, self.stored_keys) if mapped else part
+        return part
+
+    def _mapped_keys(self) -> tuple[str, ...]:
+        return tuple(k for k in self.model.state_keys if k in self.stored_keys)
+
+    def _level(self, state_bytes: int, lineage: Lineage | None = None) -> str:
+        """The level (`omnieqa.residency`) of this memory's lineage (or `lineage`) for states of `state_bytes`
+        in all: decided on first use, and only ever lowered (an append past the budget), never raised."""
+        lineage = lineage or self._lineage
+        with lineage.lock:
+            level = self.budget.level(state_bytes, getattr(self.model, "device", "cpu"))
+            lineage.level = level if lineage.level is None else lower(lineage.level, level)
+            return lineage.level
 
     def embeddings(self) -> np.ndarray:
         """(N, D) L2-normalised view embeddings."""
         return self.model.embed(self.features())
 
     def scoring_features(self) -> Features:
-        """Features for `score`, placed on the model's device; state keys recomputed if the disk budget dropped
-        them. Kept for the life of this object, so every later question costs only the question-dependent part."""
+        """Features for `score`: the model's `prepare` of them (on its device), the state keys where the budget
+        puts them (`omnieqa.residency`), recomputed if the disk budget dropped them. Kept for the life of this
+        object, so every later question costs only the question-dependent part."""
         if self._prepared is None:
-            self._prepared = self._shared("prepared", lambda: self._prepare(self.episode, self.episode.frames,
-                                                                            self.features()))
+            features = self.features()
+            prepared = self._shared("prepared", lambda: self._prepare(self.episode, self.episode.frames, features,
+                                                                      len(self.views)))
+            # the states are placed by the prepared buffers only on the device; else they are the features' own
+            self._prepared = {**{k: features[k] for k in self.model.state_keys if k in features}, **prepared}
         return self._prepared
 
-    def _prepare(self, episode: Episode, frames: Sequence[Frame], features: Features) -> Features:
-        """`model.prepare` of the stored features of `frames`, the state keys the disk budget dropped encoded
-        again. Per view, so the prepared rows of appended frames are those a build over all of them gives."""
-        features = dict(features)
+    def _prepare(self, episode: Episode, frames: Sequence[Frame], features: Features, rows: int,
+                 lineage: Lineage | None = None) -> Features:
+        """`model.prepare` of the stored features of `frames` (per view, so the prepared rows of appended frames
+        are those a build over all of them gives), of the memory of `rows` views in all. The state keys go with
+        them only to the device; those the disk budget dropped are encoded again, kept here, and must fit in RAM."""
+        light = {k: v for k, v in features.items() if k not in self.model.state_keys}
         missing = tuple(k for k in self.model.state_keys if k not in features)
+        states = {k: features[k] for k in self.model.state_keys if k in features}
         if missing:
-            parts = [part for chunk in _batched_frames(frames, 8)
-                     for part in _encode_frames(self.model, episode, chunk, self.settings, missing)]
-            features.update(concat_features(parts))
-        return self.model.prepare(features)
+            parts = [part for chunk in batched_frames(frames, 8)
+                     for part in encode_frames(self.model, episode, chunk, self.settings, missing)]
+            states.update(concat_features(parts))
+            if self._level(state_bytes_per_view(states, missing) * rows, lineage) == "mapped":
+                raise ParameterError(f"the memory of {self.episode.root} keeps no {', '.join(missing)} on disk "
+                                     f"(--keep embeddings) and {rows} views' do not fit --ram-budget: ingest "
+                                     "with --keep all, or raise --ram-budget")
+        on_device = (lineage or self._lineage).level == "device"
+        prepared = self.model.prepare({**light, **states} if on_device else light)
+        return prepared if on_device or not missing else {**prepared, **states}
 
     def extended(self, episode: Episode, batch_frames: int = 8) -> "EpisodeMemory":
         """The memory of `episode`, whose first frames are this memory's (the same files, in order): only the
@@ -161,31 +198,53 @@ class EpisodeMemory:
         parts = {h: part for h, part in ((h, store.read(h, self.key, self.stored_keys)) for h in dict.fromkeys(hashes)
                                          if store.looks_complete(h, self.key)) if part is not None}
         todo = [(f, h) for f, h in zip(frames, hashes) if h not in parts]
-        _encode_missing(episode, self.model, self.settings, self.keep, store, self.key, todo, batch_frames,
-                        False, into=parts)
+        encode_missing(episode, self.model, self.settings, self.stored_keys, store, self.key, todo, batch_frames,
+                       False, into=parts)
         views = self.views + [v for f in frames for v in frame_views(f, self.settings)]
         memory = EpisodeMemory(episode, self.model, self.settings, self.keep, self.key, self.root, views,
-                               self.frame_hashes + hashes)
+                               self.frame_hashes + hashes, self.budget)
         memory._lineage = self._grown_lineage(episode, frames, hashes, parts, store)
         append_records(manifest_path(self.root, episode_id(episode.name, episode.root)), self.key,
-                       [_frame_record(f, r) for f, r in zip(frames, records)])
+                       [frame_record(f, r) for f, r in zip(frames, records)])
         return memory
 
     def _grown_lineage(self, episode: Episode, frames: Sequence[Frame], hashes: Sequence[str],
                        parts: dict[str, Features], store: FrameStore) -> Lineage:
-        """This memory's lineage (a fork of it when this memory is not its tip) grown by `frames`."""
+        """This memory's lineage (a fork of it when this memory is not its tip) grown by `frames`; its state
+        features placed lower first when the new size no longer fits where they are (`omnieqa.residency`)."""
         n = len(self.episode.frames)
         with self._lineage.lock:
             lineage = self._lineage if self._lineage.frames == n else self._lineage.fork(n, len(self.views))
             new = concat_features([parts[h] for h in hashes])
+            rows = len(self.views) + next(iter(new.values())).shape[0]
             if lineage.features is not None:
+                new = self._placed(lineage, new, hashes, store)
                 lineage.features.append(new)
             if lineage.prepared is not None:
-                lineage.prepared.append(self._prepare(episode, frames, new))
+                lineage.prepared.append(self._prepare(episode, frames, new, rows, lineage))
             if lineage.disk_bytes is not None:
                 lineage.count_bytes(hashes, [lambda h=h: store.path(h).stat().st_size for h in hashes])
             lineage.frames += len(frames)
         return lineage
+
+    def _placed(self, lineage: Lineage, new: Features, hashes: Sequence[str], store: FrameStore) -> Features:
+        """`new` rows' features as the lineage keeps them after lowering its level if they do not fit: mapped
+        states are the new frames' mapped files; states leaving the device leave the prepared buffers, whose
+        memories keep their own."""
+        before = lineage.level
+        rows = lineage.features.length + next(iter(new.values())).shape[0]
+        level = self._level(state_bytes_per_view(new, self.model.state_keys) * rows, lineage)
+        if before == "device" and level != "device" and lineage.prepared is not None:
+            for key in self._mapped_keys():
+                lineage.prepared.drop(key)
+        if level != "mapped":
+            return new
+        if before != "mapped":  # every frame's states mapped once, O(frames), then only new frames'
+            tip = [store.map(h, self.key, self.stored_keys) for h in self.frame_hashes]
+            for key in self._mapped_keys():
+                lineage.features.replace(key, joined(tip, (key,))[key])
+        mapped = [store.map(h, self.key, self.stored_keys) for h in hashes]
+        return {**new, **{k: joined(mapped, (k,))[k] for k in self._mapped_keys()}}
 
     def score(self, questions: str | Sequence[str], shortlist: int | None = None) -> Scores:
         """(Q, N) relevance of every candidate view to each question; with a `shortlist` (BLIP-2), ITM on each
@@ -268,37 +327,6 @@ def _stored_keys(model: RelevanceModel, keep: Keep) -> tuple[str, ...]:
     return keys if keep == "all" else tuple(k for k in keys if k not in model.state_keys)
 
 
-def _batched_frames(frames: Sequence[Frame], size: int):
-    for start in range(0, len(frames), size):
-        yield list(frames[start:start + size])
-
-
-def _encode_frames(model: RelevanceModel, episode: Episode, frames: Sequence[Frame], settings: ProjectionSettings,
-                   keys: Sequence[str]) -> list[Features]:
-    """Encode the views of `frames` in one batch; split back per frame, keeping the features named by `keys`."""
-    views = [v for f in frames for v in frame_views(f, settings)]
-    encoded = model.encode(materialize(episode, views, settings.face_size or 0, settings.interpolation,
-                                       settings.decode_fov))
-    return split_per_frame(encoded, len(frames), keys)
-
-
-def split_per_frame(encoded: Features, n_frames: int, keys: Sequence[str]) -> list[Features]:
-    """Features of a batch of `n_frames` frames' views (frame by frame, equally many each) split back per frame,
-    keeping the features named by `keys`."""
-    per_frame = next(iter(encoded.values())).shape[0] // n_frames
-    return [{k: encoded[k][i * per_frame:(i + 1) * per_frame].clone() for k in keys} for i in range(n_frames)]
-
-
-def _model_description(model: RelevanceModel) -> dict:
-    """What the features depend on: the model's description without its scoring-only part."""
-    return {k: v for k, v in model.describe().items() if k != "scoring"}
-
-
-def settings_key(model: RelevanceModel, settings: ProjectionSettings, keep: Keep) -> str:
-    return description_key({"format": FORMAT, "model": _model_description(model), "projection": asdict(settings),
-                            "keep": keep})
-
-
 def _check_extends(memory: EpisodeMemory, episode: Episode) -> None:
     """EpisodeError unless `episode` is `memory`'s episode with frames after its own (the same files first)."""
     mine = memory.episode.frames
@@ -310,43 +338,11 @@ def _check_extends(memory: EpisodeMemory, episode: Episode) -> None:
                                          f"({len(mine)} frames): its first frames must be that memory's")
 
 
-def _encode_missing(episode: Episode, model: RelevanceModel, settings: ProjectionSettings, keep: Keep,
-                    store: FrameStore, key: str, todo: Sequence[tuple[Frame, str]], batch_frames: int,
-                    show_progress: bool, into: dict[str, Features] | None = None) -> None:
-    """Encode and store the frames of `todo` ((frame, hash)), each distinct content once, `batch_frames` at a
-    time; their stored features also go `into` a dict by hash when one is given (an append keeps them)."""
-    unique = list({h: f for f, h in todo}.items())  # identical frames are encoded once
-    chunks = list(_batched_frames([f for _, f in unique], batch_frames))
-    hash_of = {id(f): h for h, f in unique}
-    for chunk in progress_bar(chunks, len(chunks), f"encoding {len(unique)} frames ({model.spec})",
-                              enabled=show_progress):
-        for frame, features in zip(chunk, _encode_frames(model, episode, chunk, settings, _stored_keys(model, keep))):
-            store.write(hash_of[id(frame)], features, key)
-            if into is not None:
-                into[hash_of[id(frame)]] = features
-
-
-def _write_records(memory: EpisodeMemory, manifest: Path, resolved: Sequence[str], records: Sequence[dict]) -> None:
-    """The memory's settings.json and the episode's manifest (once every frame is stored)."""
-    model = memory.model
-    write_settings(memory.root, {"model": model.spec, "fingerprint": description_key(_model_description(model)),
-                                 "description": model.describe(), "projection": asdict(memory.settings),
-                                 "keep": memory.keep, "stored_keys": list(memory.stored_keys)})
-    frames = [_frame_record(f, record, r) for f, r, record in zip(memory.episode.frames, resolved, records)]
-    write_manifest(manifest, memory.key, {"episode": memory.episode.name, "root": str(memory.episode.root)},
-                   frames, memory.view_ids)
-
-
-def _frame_record(frame: Frame, record: dict, resolved: str | None = None) -> dict:
-    """A frame's line of the manifest: its hash record, index, path and resolved path."""
-    return {**record, "index": frame.index, "path": str(frame.path), "resolved": resolved or str(frame.path.resolve())}
-
-
 @resumable()  # what it wrote stays: a rerun encodes only the rest
 def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path | None = None,
                  settings: ProjectionSettings = ProjectionSettings(), keep: Keep = "all", batch_frames: int = 8,
                  show_progress: bool = True, must_exist: bool = False, encode: bool = True,
-                 base: EpisodeMemory | None = None) -> EpisodeMemory:
+                 base: EpisodeMemory | None = None, budget: MemoryBudget = MemoryBudget()) -> EpisodeMemory:
     """Build (or update, or simply open) the memory of an episode; see the module docstring.
 
     Frames are decoded, projected and encoded `batch_frames` at a time and written as they are done, so peak RAM
@@ -356,7 +352,8 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     its `missing()` frames elsewhere, and a build after it writes the settings and the manifest. Those two are
     written only once every frame is there, so a failed build leaves no memory but the frames it finished.
     `base`: an open memory of the same settings and cache whose frames `episode` begins with: it is extended
-    (`EpisodeMemory.extended`), so nothing of its own frames is read again.
+    (`EpisodeMemory.extended`), so nothing of its own frames is read again. `budget`: where its state features
+    may be kept while questions are scored (`omnieqa.residency`); an extended memory keeps its base's.
     """
     check_choice(keep, KEEPS, "keep")
     settings = settings.resolved(episode)
@@ -378,10 +375,11 @@ def build_memory(episode: Episode, model: RelevanceModel, cache_dir: str | Path 
     if must_exist and todo:
         raise missing_memory(episode, model, settings, keep, cache)
     memory = EpisodeMemory(episode, model, settings, keep, key, store.root,
-                           candidate_views(episode, settings.candidates), hashes)
+                           candidate_views(episode, settings.candidates), hashes, budget)
     if encode:  # the records only once every frame is encoded: a failed build leaves its finished frames
         if todo:
             store.remove_orphans()  # a build killed mid-write, now resumed
-            _encode_missing(episode, model, settings, keep, store, key, todo, batch_frames, show_progress)
-        _write_records(memory, manifest, resolved, records)
+            encode_missing(episode, model, settings, _stored_keys(model, keep), store, key, todo, batch_frames,
+                           show_progress)
+        write_records(memory, manifest, resolved, records)
     return memory

@@ -5,15 +5,16 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Sequence
 
 from .checks import check_at_least, check_face_size
 from .episode import Episode, Frame
 from .errors import OmniEQAError
-from .models.base import RelevanceModel
+from .models.base import RelevanceModel, description_key
 from .layouts import Layout, check_candidates, parse_layout
 from .projection.maps import check_interpolation
 from .store.frames import FORMAT
-from .store.manifests import episode_id, existing_settings
+from .store.manifests import episode_id, existing_settings, write_manifest, write_settings
 from .views import CandidateView, auto_face_size
 
 
@@ -81,3 +82,29 @@ def missing_memory(episode: Episode, model: RelevanceModel, settings: Projection
     return MemoryNotFoundError(f"no complete memory of {episode.root} for {wanted} in {cache}{have}. "
                                f"Run `omnieqa ingest {episode.root} --model {model.spec}` with these settings, "
                                "or allow building")
+
+
+def _model_description(model: RelevanceModel) -> dict:
+    """What the features depend on: the model's description without its scoring-only part."""
+    return {k: v for k, v in model.describe().items() if k != "scoring"}
+
+
+def settings_key(model: RelevanceModel, settings: ProjectionSettings, keep: str) -> str:
+    return description_key({"format": FORMAT, "model": _model_description(model), "projection": asdict(settings),
+                            "keep": keep})
+
+
+def write_records(memory, manifest: Path, resolved: Sequence[str], records: Sequence[dict]) -> None:
+    """The memory's settings.json and the episode's manifest (once every frame is stored)."""
+    model = memory.model
+    write_settings(memory.root, {"model": model.spec, "fingerprint": description_key(_model_description(model)),
+                                 "description": model.describe(), "projection": asdict(memory.settings),
+                                 "keep": memory.keep, "stored_keys": list(memory.stored_keys)})
+    frames = [frame_record(f, record, r) for f, r, record in zip(memory.episode.frames, resolved, records)]
+    write_manifest(manifest, memory.key, {"episode": memory.episode.name, "root": str(memory.episode.root)},
+                   frames, memory.view_ids)
+
+
+def frame_record(frame: Frame, record: dict, resolved: str | None = None) -> dict:
+    """A frame's line of the manifest: its hash record, index, path and resolved path."""
+    return {**record, "index": frame.index, "path": str(frame.path), "resolved": resolved or str(frame.path.resolve())}

@@ -25,6 +25,7 @@ from .models import Blip2Spec, LiteSpec, Scores, load_model, parse_spec
 from .store import default_cache_dir
 from .models.base import description_key
 from .refine import Reserve, refine_views
+from .residency import MemoryBudget
 from .selection import Selection, earlier_similarity
 from .selectors import run_selector
 from .views import CandidateView, auto_face_size, candidate_views, materialize
@@ -168,7 +169,8 @@ class Pipeline:
 
     def __init__(self, config: MethodConfig | str, model=None, device: str | None = None,
                  cache_dir: str | Path | None = None, keep: str = "all", show_progress: bool = True,
-                 require_memory: bool = False, memories: "MemoryPool | None" = None):
+                 require_memory: bool = False, memories: "MemoryPool | None" = None,
+                 budget: MemoryBudget = MemoryBudget()):
         self.config = load_method(config) if isinstance(config, str) else config
         # checked here, before the model loads on first use
         check_choice(keep, KEEPS, "keep")
@@ -176,6 +178,7 @@ class Pipeline:
         if self.config.model is not None or model is not None:
             check_folder(cache_dir or default_cache_dir(), "the memory cache")
         self.device, self.cache_dir, self.keep, self.show_progress = device, cache_dir, keep, show_progress
+        self.budget = budget  # where the memories' states are kept (`omnieqa.residency`)
         self.require_memory = require_memory
         self._model = model
         self.memories = memories or MemoryPool()
@@ -212,11 +215,12 @@ class Pipeline:
         settings = self.settings(episode)  # checks the settings before the model loads
         if self.model is None:
             return None
-        key = (id(self.model), settings, self.keep, str(self.cache_dir), str(episode.root.resolve()),
+        key = (id(self.model), settings, self.keep, self.budget, str(self.cache_dir), str(episode.root.resolve()),
                tuple(f.path for f in episode.frames))
         return self.memories.get(key, lambda: build_memory(episode, self.model, self.cache_dir, settings,
                                                            keep=self.keep, show_progress=self.show_progress,
-                                                           must_exist=self.require_memory, base=base))
+                                                           must_exist=self.require_memory, base=base,
+                                                           budget=self.budget))
 
     def candidates(self, episode: Episode) -> list[CandidateView]:
         return candidate_views(episode, self.candidate_kind(episode))

@@ -22,7 +22,8 @@ app.add_typer(eval_app, name="eval")
 @resumable()
 @takes(evaluation=pick(EvalPart), method=pick(MethodPart, "method", "config", "k"),
        answering=pick(AnswererPart, "answerer", "base_url"), projection=pick(ProjectionPart, "interpolation"),
-       relevance=pick(RelevancePart, "keep"), run=pick(RunPart, "out", "cache", "device", "quiet"),
+       relevance=pick(RelevancePart, "keep", "ram_budget", "device_budget"),
+       run=pick(RunPart, "out", "cache", "device", "quiet"),
        engine=pick(EnginePart), recording=pick(RecordingPart))
 def eval_run(*, evaluation: EvalPart, method: MethodPart, answering: AnswererPart, projection: ProjectionPart,
              relevance: RelevancePart, run: RunPart, engine: EnginePart, recording: RecordingPart):
@@ -39,6 +40,7 @@ def eval_run(*, evaluation: EvalPart, method: MethodPart, answering: AnswererPar
     check_at_least(evaluation.limit, 1, "--limit")
     check_answerer_spec(answerer)
     check_engine(engine)
+    budget = relevance.budget()
     sampling = recording.options()
     qs = load_questions(evaluation.source, evaluation.subset, evaluation.questions)[:evaluation.limit]
     k_values, share, device = list(method.k or (5,)), parse_shard(engine.shard), run.device
@@ -49,7 +51,7 @@ def eval_run(*, evaluation: EvalPart, method: MethodPart, answering: AnswererPar
     runner = _ray_runner(engine, device) if engine.engine == "ray" else None
     vlm = load_answerer(answerer, base_url=answering.base_url, device=device)
     summary = run_evaluation(*args, vlm, out, share, evaluation.strict, run.cache, device,
-                             show_progress=show_progress(run.quiet), keep=relevance.keep,
+                             show_progress=show_progress(run.quiet), keep=relevance.keep, budget=budget,
                              interpolation=projection.interpolation, engine=runner, report=warn,
                              recording=sampling)
     missing = sum(summary.missing_episodes.values())

@@ -38,10 +38,11 @@ def _pipeline(episode: Path, method: MethodPart, relevance: RelevancePart, proje
         parse_spec(config.model)
     if run.out is not None:
         check_folder(run.out, "the report folder")
+    budget = relevance.budget()
     ep = load_episode(episode, recording=recording.options(), cache_dir=run.cache)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        pipeline = Pipeline(config, device=run.device, cache_dir=run.cache, keep=relevance.keep,
+        pipeline = Pipeline(config, device=run.device, cache_dir=run.cache, keep=relevance.keep, budget=budget,
                             show_progress=show_progress(run.quiet) and not run.as_json, require_memory=run.no_ingest)
     pipeline.settings(ep)  # checks the face size against the frames
     for warning in caught:

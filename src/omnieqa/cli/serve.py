@@ -13,7 +13,7 @@ _SERVED_MODEL = "lite"  # the relevance model kept loaded without --model (Relev
 
 @app.command()
 @user_errors
-@takes(serving=pick(ServePart), relevance=pick(RelevancePart, "model"), method=pick(MethodPart, "method", "config"),
+@takes(serving=pick(ServePart), relevance=pick(RelevancePart, "model", "ram_budget", "device_budget"), method=pick(MethodPart, "method", "config"),
        answering=pick(AnswererPart, "answerer", "base_url"), projection=pick(ProjectionPart, "face_size"),
        run=pick(RunPart, "cache", "device"))
 def serve(*, serving: ServePart, relevance: RelevancePart, method: MethodPart, answering: AnswererPart,
@@ -25,6 +25,7 @@ def serve(*, serving: ServePart, relevance: RelevancePart, method: MethodPart, a
 
     check_token(serving.token, serving.host)  # before the banner and the imports of the serving stack
     check_at_least(serving.batch_frames, 1, "--batch-frames")
+    budget = relevance.budget()
     own = chosen_methods(method)[0] if method.config is not None else None
     from ..store import default_cache_dir
     from ..service import ServeConfig, serve as run_server
@@ -33,7 +34,7 @@ def serve(*, serving: ServePart, relevance: RelevancePart, method: MethodPart, a
                              method.method, "--method", "ours"), own_method=own, face_size=projection.face_size,
                          cache=run.cache or default_cache_dir(), data=tuple(serving.data or ()),
                          answerer=answering.answerer, base_url=answering.base_url, device=run.device,
-                         batch_frames=serving.batch_frames)
+                         batch_frames=serving.batch_frames, budget=budget)
     err.print(f"omnieqa serve: http://{serving.host}:{serving.port}/ (API docs at /docs), cache {config.cache}",
               highlight=False)
     run_server(config, serving.host, serving.port, serving.token, int(serving.max_upload_mb * (1 << 20)))

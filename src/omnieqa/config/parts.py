@@ -105,6 +105,17 @@ class RelevancePart(_Part):
                                show="the method's; ingest: none (no memory); serve: lite")
     keep: str = option("all", "all, or embeddings: a disk budget that recomputes vision states on demand; part of "
                        "the memory's key.")
+    ram_budget: str = option("auto", "RAM the memory's vision states (BLIP-2) may take while questions are scored, "
+                             "e.g. 8G; beyond it they stay memory-mapped from the frame files (docs/scale.md).",
+                             show="auto: half the available RAM")
+    device_budget: str = option("auto", "GPU memory the vision states may take; beyond it they stay in RAM and "
+                                "move to the GPU chunk by chunk.", show="auto: half the free GPU memory")
+
+    def budget(self):
+        """The `omnieqa.residency.MemoryBudget` of these settings (ParameterError for a bad size)."""
+        from ..residency import MemoryBudget
+
+        return MemoryBudget.parse(self.ram_budget, self.device_budget)
 
 
 class AnswererPart(_Part):

@@ -32,6 +32,7 @@ from ..store import append_jsonl, cut_torn_line, default_cache_dir, read_jsonl, 
 from ..models import Scores, load_model
 from ..pipeline import MemoryPool, Pipeline
 from ..progress import progress_bar
+from ..residency import MemoryBudget
 from ..projection.maps import check_interpolation
 from .openeqa import SETTINGS, Question, by_episode, episode_path, load_setting, shard_episodes
 
@@ -263,6 +264,7 @@ class SelectionJob:
     keep: str = "all"
     interpolation: str | None = None  # None: each method's own
     recording: object = None  # RecordingOptions of the episodes that are recordings (None: the defaults)
+    budget: MemoryBudget = MemoryBudget()  # where the memories' states are kept (`omnieqa.residency`)
 
     def worker_job(self) -> WorkerJob:
         """This job as an engine runs it: each process or actor builds one `EpisodeWorker` of it."""
@@ -284,7 +286,7 @@ class EpisodeWorker:
                 models[config.model] = load_model(config.model, device=job.device)
             self.pipelines.append(Pipeline(config, model=models.get(config.model), device=job.device,
                                            cache_dir=job.cache_dir, keep=job.keep, show_progress=False,
-                                           memories=pool))
+                                           memories=pool, budget=job.budget))
         self.scores = ScoreStore(Path(job.cache_dir or default_cache_dir()) / "scores")
 
     def run(self, group: EpisodeGroup) -> GroupResult:
@@ -315,12 +317,13 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[Method], ks:
                    settings: Sequence[str], frames_root: str | Path, answerer: Answerer, out: str | Path,
                    shard: tuple[int, int] = (0, 1), strict: bool = False, cache_dir: str | Path | None = None,
                    device: str | None = None, show_progress: bool = True, report=print, keep: str = "all",
-                   interpolation: str | None = None, engine=None, recording=None) -> RunSummary:
+                   interpolation: str | None = None, engine=None, recording=None,
+                   budget: MemoryBudget = MemoryBudget()) -> RunSummary:
     """Run (or resume) an evaluation; see the module docstring. `report(message)` receives warnings such as a
     missing episode folder (once per episode, with the number of questions it affects). `keep` and
     `interpolation` (None: each method's own) are the memory settings of `omnieqa.memory.build_memory`. `engine`
     (an `omnieqa.engines` engine, default local) runs the selections; answers and the predictions file stay here.
-    `recording` (RecordingOptions) samples the episodes that are recordings (a video or a ROS bag)."""
+    `recording` (RecordingOptions) samples the episodes that are recordings; `budget` places the memories' states."""
     here = engine is None or engine.local_device  # a Ray engine checks its actors' device on the cluster
     configs = {c.name: c for c in check_run(questions, methods, ks, settings, frames_root, out, shard, cache_dir,
                                             device if here else None, keep, interpolation, answerer.spec)}
@@ -348,7 +351,8 @@ def run_evaluation(questions: Sequence[Question], methods: Sequence[Method], ks:
                 pending[setting] = keys
         if pending:
             work.append(EpisodeGroup(episode_id, qs, list(ks), pending))
-    job = SelectionJob(tuple(methods), tuple(settings), frames_root, cache_dir, device, keep, interpolation, recording)
+    job = SelectionJob(tuple(methods), tuple(settings), frames_root, cache_dir, device, keep, interpolation, recording,
+                       budget)
     for outcome in progress_bar(engine.run_groups(job.worker_job(), work), len(work), "episodes",
                                 enabled=show_progress):
         for item in outcome.selected:

@@ -2,7 +2,8 @@
 
 Split so the vision encoder runs once per view:
 - `encode`: pixels -> ViT-g vision states (N, 677, 1408) at 364 px, kept in fp16 on a GPU; plus the view embedding,
-  the mean of the 32 query outputs of an image-only Q-Former pass (N, 768), as the paper's diversity embedding;
+  the mean of the 32 query outputs of an image-only Q-Former pass (N, 768), as the paper's diversity embedding,
+  and the same pass's ITC features (N, 32, 256), kept by the memory so a shortlist costs no pass per question;
 - `score`: per question only the Q-Former and the ITM head run over the kept states, in chunks of views. With a
   `shortlist` of N, BLIP-2's two-stage retrieval: the contrastive (ITC) similarity ranks every view (the max over
   the 32 query features against the question's, as `Blip2ForImageTextRetrieval` computes with
@@ -34,7 +35,7 @@ from .hub import ModelLoadError, adapter_identity, checkpoint_identity, load_pre
 from .preprocess import ImageTransform
 from .spec import DEFAULT_CHECKPOINT, Source
 
-FEATURE_FORMAT = 1  # the version of what `encode` returns; bump it when that changes, so old memories rebuild
+FEATURE_FORMAT = 2  # the version of what `encode` returns; bump it when that changes, so old memories rebuild
 MAX_TEXT_TOKENS = 32
 MAX_WORDS = 50
 _STRIP = re.compile(r"([.!\"()*#:;~])")
@@ -67,12 +68,6 @@ def query_outputs(model, vision: torch.Tensor) -> torch.Tensor:
                          encoder_hidden_states=vision,
                          encoder_attention_mask=torch.ones(vision.shape[:-1], dtype=torch.long,
                                                            device=vision.device)).last_hidden_state
-
-
-def itc_image_features(model, vision: torch.Tensor) -> torch.Tensor:
-    """(N, 32, Dp) normalised ITC features of kept vision states (N, S, Dv): the image-only Q-Former's query
-    outputs through `vision_projection`."""
-    return projected_queries(model, query_outputs(model, vision))
 
 
 def projected_queries(model, queries: torch.Tensor) -> torch.Tensor:
@@ -123,7 +118,7 @@ def itm_logits(model, vision: torch.Tensor, input_ids: torch.Tensor, attention_m
 class Blip2Relevance:
     """Relevance model `blip2:<source>[+local:<LoRA adapter folder>]` (`spec.Source`)."""
 
-    feature_keys = ("vision", "embedding")
+    feature_keys = ("vision", "embedding", "itc")
     state_keys = ("vision",)
     embedding_key = "embedding"
     has_probability = True
@@ -211,11 +206,15 @@ class Blip2Relevance:
         ids = tokens["input_ids"][q:q + 1, : int(tokens["attention_mask"][q].sum())]
         return ids, torch.ones_like(ids)
 
-    def _itm(self, vision: torch.Tensor, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """(N, 2) ITM logits of one question against vision states (N, S, Dv), in chunks of `score_batch`."""
-        logits = torch.empty(vision.shape[0], 2)
-        for chunk in batches(vision.shape[0], self.score_batch):
-            logits[chunk] = itm_logits(self.model, vision[chunk].to(self.device), ids, mask).cpu()
+    def _itm(self, vision, ids: torch.Tensor, mask: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, 2) ITM logits of one question against vision states (N, S, Dv: a tensor on any device, or rows
+        memory-mapped, `omnieqa.growth.PartedRows`), or against their `rows` only, in chunks of `score_batch`
+        (so only a chunk of states is ever gathered and moved)."""
+        n = vision.shape[0] if rows is None else rows.shape[0]
+        logits = torch.empty(n, 2)
+        for chunk in batches(n, self.score_batch):
+            states = vision[chunk] if rows is None else vision[rows[chunk]]
+            logits[chunk] = itm_logits(self.model, states.to(self.device), ids, mask).cpu()
         return logits
 
     def _score(self, features: Features, questions: Sequence[str]) -> Scores:
@@ -227,22 +226,11 @@ class Blip2Relevance:
         return Scores(score=score, probability=probability)
 
     @torch.inference_mode()
-    def itc_features(self, features: Features) -> torch.Tensor:
-        """(N, 32, Dp) ITC image features on the model's device: `features["itc"]`, else derived from the vision
-        states (an image-only Q-Former pass, what the embedding cost at ingest) and kept in `features`, so a
-        memory's prepared features derive them once for all its questions."""
-        if "itc" not in features:
-            vision = features["vision"]
-            features["itc"] = torch.cat([itc_image_features(self.model, vision[c].to(self.device))
-                                         for c in batches(vision.shape[0], self.score_batch)])
-        return features["itc"].to(self.device)
-
-    @torch.inference_mode()
     def itc(self, features: Features, questions: Sequence[str]) -> np.ndarray:
-        """(Q, N) ITC similarity of the questions to the views (`itc_features`)."""
+        """(Q, N) ITC similarity of the questions to the views (their `features["itc"]`)."""
         tokens = self.tokenize(questions)
         text = itc_text_features(self.model, tokens["input_ids"], tokens["attention_mask"])
-        return itc_similarity(self.itc_features(features), text).float().cpu().numpy()
+        return itc_similarity(features["itc"].to(self.device), text).float().cpu().numpy()
 
     def _score_shortlist(self, features: Features, questions: Sequence[str], n: int) -> Scores:
         similarity = torch.from_numpy(self.itc(features, questions))
@@ -252,7 +240,7 @@ class Blip2Relevance:
         probability = np.zeros(tuple(similarity.shape), dtype=np.float32)
         for q in range(len(questions)):
             rows = picked[q]
-            logits = self._itm(features["vision"][rows], *self._question_tokens(tokens, q))
+            logits = self._itm(features["vision"], *self._question_tokens(tokens, q), rows=rows)
             score[q, rows.numpy()] = (logits[:, 1] - logits[:, 0]).numpy()
             p = logits.softmax(dim=-1)[:, 1].numpy()
             probability[q, rows.numpy()] = np.maximum(p, np.finfo(np.float32).tiny)

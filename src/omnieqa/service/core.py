@@ -27,6 +27,7 @@ import numpy as np
 from ..config import MethodConfig, load_method
 from ..errors import OmniEQAError
 from ..memory import EpisodeMemory
+from ..residency import MemoryBudget
 from ..store import default_cache_dir
 from ..pipeline import MemoryPool, Pipeline, SelectionResult
 from ..views import CandidateView
@@ -51,6 +52,7 @@ class ServeConfig:
     batch_frames: int = 8                 # frames encoded per published snapshot
     open_memories: int = 16               # memories kept open (about one per live episode)
     own_method: MethodConfig | None = None  # a user's own preset (serve --config), asked for by its name (`method`)
+    budget: MemoryBudget = MemoryBudget()  # where the memories' states are kept (`omnieqa.residency`)
 
 
 class SharedPool(MemoryPool):
@@ -213,7 +215,8 @@ class Service:
             with warnings.catch_warnings(record=True) as caught:  # said once in the log, not on every request
                 warnings.simplefilter("always")
                 self._pipelines[key] = Pipeline(config, model=self.model if config.model else None,
-                                                cache_dir=self.cache, show_progress=False, memories=self._pool)
+                                                cache_dir=self.cache, show_progress=False, memories=self._pool,
+                                                budget=self.config.budget)
             for warning in caught:
                 log.warning("%s", warning.message)
         return self._pipelines[key]

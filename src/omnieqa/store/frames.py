@@ -12,16 +12,22 @@ atomically (`store.files`), so concurrent writers of the same frame (engines' wo
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 from typing import Mapping, Sequence
 
+import numpy as np
 import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save as save_safetensors
 
 from .files import atomic_write, remove_orphans
 
-FORMAT = "omnieqa-memory-2"  # the memory's format: frame files, manifests and the settings key all name it
+FORMAT = "omnieqa-memory-2"
+# safetensors' dtype names (its format's header)
+_DTYPES = {"F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16,
+           "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8, "U8": torch.uint8,
+           "BOOL": torch.bool}  # the memory's format: frame files, manifests and the settings key all name it
 
 Features = dict[str, torch.Tensor]
 
@@ -67,6 +73,27 @@ class FrameStore:
                     return None
                 tensors = {k: f.get_tensor(k) for k in f.keys()}
         except (OSError, SafetensorError):
+            return None
+        return tensors if metadata.get("checksum") == tensor_checksum(tensors) else None
+
+    def map(self, frame_hash: str, settings_key: str, keys: Sequence[str]) -> Features | None:
+        """As `read`, but every tensor is a view of the file's own pages (a private, read-only-in-effect memory
+        map), so what is not being read stays in the page cache, which the kernel may reclaim, and out of this
+        process's allocations. The checksum is verified through the map. The file must not be truncated while
+        mapped (the store only ever replaces files, which leaves a mapped one intact)."""
+        try:
+            with open(self.path(frame_hash), "rb") as f:
+                size = int.from_bytes(f.read(8), "little")
+                header = json.loads(f.read(size))
+            data = np.memmap(self.path(frame_hash), dtype=np.uint8, mode="c")
+            metadata = header.pop("__metadata__", None) or {}
+            if not _belongs(metadata, settings_key, frame_hash) or set(header) != set(keys):
+                return None
+            tensors = {}
+            for name, info in header.items():
+                begin, end = (8 + size + offset for offset in info["data_offsets"])
+                tensors[name] = torch.from_numpy(data[begin:end]).view(_DTYPES[info["dtype"]]).reshape(info["shape"])
+        except (OSError, ValueError, KeyError, TypeError, RuntimeError):
             return None
         return tensors if metadata.get("checksum") == tensor_checksum(tensors) else None
 
