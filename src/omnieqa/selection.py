@@ -96,8 +96,9 @@ def _spread_in_time(frames: np.ndarray, pool: np.ndarray, k: int) -> list[int]:
     """k of the candidates `pool` (indices in view order) spread over their frames: each round gives every frame
     that has a view left one more, the last round only round(linspace) of them; the j-th moment in time takes
     its frame's views in turn from the (j mod m)-th of its m views."""
-    moments = np.unique(frames[pool])
-    views = [pool[frames[pool] == t] for t in moments]
+    moments, inverse = np.unique(frames[pool], return_inverse=True)
+    # each moment's views in pool order, grouped by one stable sort rather than a scan of the pool per moment
+    views = np.split(pool[np.argsort(inverse, kind="stable")], np.cumsum(np.bincount(inverse))[:-1])
     counts = np.zeros(moments.size, dtype=int)
     left = k
     while left:
@@ -141,11 +142,11 @@ def _tie_rank(n: int, k: int, layout: tuple[np.ndarray, np.ndarray] | None) -> n
     choice of k first, then the other horizontal views, then the rest, each in index order."""
     if layout is None:
         return np.arange(n)
-    spread = list(uniform(n, k, *layout).indices)
-    taken = set(spread)
-    order = spread + [int(i) for i in np.argsort(~layout[1], kind="stable") if int(i) not in taken]
+    spread = np.array(uniform(n, k, *layout).indices, dtype=int)
+    rest = np.argsort(~layout[1], kind="stable")
+    rest = rest[~np.isin(rest, spread)]
     rank = np.empty(n, dtype=int)
-    rank[order] = np.arange(n)
+    rank[np.concatenate([spread, rest])] = np.arange(n)
     return rank
 
 

@@ -57,8 +57,9 @@ def view_layout(views: Iterable[CandidateView]) -> tuple[np.ndarray, np.ndarray]
     looks sideways (|pitch| < 45 degrees, e.g. a front, right, back or left face, or a whole frame) rather than
     up or down."""
     views = list(views)
+    sideways = {face: face is None or CandidateView(0, face).spec.horizontal for face in {v.face for v in views}}
     return (np.array([v.frame for v in views], dtype=np.int64),
-            np.array([v.face is None or v.spec.horizontal for v in views], dtype=bool))
+            np.array([sideways[v.face] for v in views], dtype=bool))
 
 
 def auto_face_size(episode: Episode) -> int:
