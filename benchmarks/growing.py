@@ -11,6 +11,8 @@ lineage lock, which an append holds while it adds the new rows: its longest hold
 wait for the encoder, and is printed too.
 
     python benchmarks/growing.py --frames 2000     # the issue's size; --frames 400 runs in minutes on 2 cores
+    python benchmarks/growing.py --questions       # also questions at 1k, 5k, 20k views (growing_questions.py)
+    python benchmarks/growing.py --questions --gpu # and the real-size BLIP-2 on the GPU at 1020 and 20k views
 """
 
 from __future__ import annotations
@@ -122,6 +124,9 @@ def main() -> None:
     parser.add_argument("--size", default="256x128", help="frame width x height")
     parser.add_argument("--models", default="lite,tiny-blip2")
     parser.add_argument("--no-baseline", action="store_true", help="skip the rebuild-per-snapshot baseline")
+    parser.add_argument("--questions", action="store_true", help="also per-question latency at 1k, 5k and 20k "
+                        "views (benchmarks/growing_questions.py)")
+    parser.add_argument("--gpu", action="store_true", help="with --questions: the real-size BLIP-2 on the GPU")
     args = parser.parse_args()
     width, height = (int(v) for v in args.size.split("x"))
     with tempfile.TemporaryDirectory() as tmp, StoreReads() as reads:
@@ -140,6 +145,12 @@ def main() -> None:
                   f"longest {max(holds) * 1000:.2f} ms")
             if not args.no_baseline:  # in a cache of its own, so it encodes each frame once as well
                 report("rebuild", stream(episode, model, tmp / f"rebuild-{name}", settings, False, reads), every)
+        if args.questions:
+            from growing_questions import cpu_section, gpu_section
+
+            cpu_section(tmp / "questions", [1000, 5000, 20000], 7)
+            if args.gpu:
+                gpu_section(tmp / "questions", [1020, 20000], "real", 7)
 
 
 if __name__ == "__main__":

@@ -86,6 +86,7 @@ def per_question(pipeline: Pipeline, episode, questions: list[str]) -> tuple[flo
 
 
 def cpu_section(tmp: Path, sizes: list[int], repeats: int) -> None:
+    tmp.mkdir(parents=True, exist_ok=True)
     questions = [q.question for q in load_questions("hm3d")[:repeats]]
     settings = ProjectionSettings(face_size=SIZE[0] // 4)
     blip2 = f"blip2:local:{make_tiny_blip2(tmp / 'blip2')}"
@@ -114,6 +115,7 @@ def cpu_section(tmp: Path, sizes: list[int], repeats: int) -> None:
 
 
 def gpu_section(tmp: Path, sizes: list[int], arch: str, repeats: int) -> None:
+    tmp.mkdir(parents=True, exist_ok=True)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     folder = make_tiny_blip2(tmp / "gpu_tiny") if arch == "tiny" else make_real_size_blip2(tmp / "real", torch.float16)
     model = load_model(f"blip2:local:{folder}", device=device)
