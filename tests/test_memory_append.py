@@ -106,6 +106,17 @@ def test_a_second_branch_from_an_old_memory_leaves_the_first_intact(models, epis
     _assert_same(branch, build_memory(other, model, clean, SMALL, show_progress=False))
 
 
+def test_an_append_under_the_disk_budget_equals_a_lean_build(models, episode, tmp_path):
+    """--keep embeddings: the appended frames' vision states are recomputed, and the prepared rows grow with them."""
+    model = models["blip2"]
+    lean = build_memory(_prefix(episode, 2), model, tmp_path / "cache", SMALL, keep="embeddings", show_progress=False)
+    lean.scoring_features()
+    grown = lean.extended(episode)
+    assert set(grown.features()) == {"embedding", "itc"}
+    _assert_same(grown, build_memory(episode, model, tmp_path / "clean", SMALL, keep="embeddings",
+                                     show_progress=False))
+
+
 def test_an_episode_that_does_not_begin_with_the_memory_is_refused(models, episode, tmp_path):
     base = build_memory(_prefix(episode, 2), models["lite"], tmp_path, SMALL, show_progress=False)
     with pytest.raises(EpisodeError, match=r"does not extend the memory of .* \(2 frames\): its first frames"):
