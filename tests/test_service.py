@@ -362,3 +362,25 @@ def test_each_snapshot_extends_the_last_and_keeps_its_own_frames(tiny_blip2, mod
         clean = build_memory(snapshot.episode, model, tmp_path / "clean", memory.settings, show_progress=False)
         assert memory.view_ids == clean.view_ids and snapshot.memory_bytes == clean.disk_bytes()
         np.testing.assert_array_equal(memory.score(QUESTION).probability, clean.score(QUESTION).probability)
+
+
+def test_a_question_on_a_snapshot_the_pool_let_go_reads_no_frame_again(tiny_blip2, model, tmp_path, monkeypatch):
+    from omnieqa.store.frames import FrameStore
+
+    service = Service(ServeConfig(model=f"blip2:local:{tiny_blip2}", cache=tmp_path / "cache", open_memories=1),
+                      model=model)
+    for data in frame_bytes(3):
+        service.add_frame("first", data)
+    while service.encode_step():
+        pass
+    expected = service.select("first", QUESTION)[2]
+    service.add_frame("second", frame_bytes(4)[3])
+    while service.encode_step():  # the pool now holds the second episode's memory only
+        pass
+    reads = []
+    for name in ("read", "map"):
+        real = getattr(FrameStore, name)
+        monkeypatch.setattr(FrameStore, name, lambda self, *a, real=real: reads.append(a) or real(self, *a))
+    again = service.select("first", QUESTION)[2]
+    assert reads == [] and again.selection == expected.selection
+    np.testing.assert_array_equal(again.probability, expected.probability)

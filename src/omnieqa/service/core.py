@@ -232,6 +232,9 @@ class Service:
                            f"ask again when GET /episodes/{episode_id} reports frames_encoded > 0")
         pipeline = self.pipeline(config)
         with self.question_lock:
+            # the snapshot's own memory, when the pool let it go and the method's settings are the snapshot's: an
+            # O(1) reopen instead of reading every frame again (`build_memory`'s base with no new frames)
+            pipeline.memory(snapshot.episode, base=snapshot.memory)
             result = pipeline.select(snapshot.episode, question)
         return pipeline, snapshot.episode, result
 
