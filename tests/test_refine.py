@@ -278,6 +278,25 @@ def test_contains_cone_matches_sampled_directions(yaw, pitch, fov, c_yaw, c_pitc
         assert not in_view(rim(radius + 0.5), yaw, pitch, fov).all()
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-180, 180), st.floats(-90, 90), st.floats(1, 179), st.floats(0.2, 3.0), st.floats(-180, 180),
+       st.floats(-90, 90), st.floats(0, 89), st.floats(0.01, 100), st.booleans())
+def test_contains_cone_is_the_side_planes_test(yaw, pitch, fov, aspect, c_yaw, c_pitch, radius, length, lattice):
+    """contains_cone (in scalars) against the test it restates, in arrays of `view_planes`: the axis at least
+    sin(radius) inside each of the four side planes; also on the 15-degree lattice refinement probes, where views
+    and kept regions share axes and the cone may touch a side."""
+    from omnieqa.projection.coverage import view_planes
+
+    if lattice:  # what refinement asks: a chosen face's 25 degrees against a turned and framed view
+        yaw, pitch, c_yaw, c_pitch = (round(a / 15.0) * 15.0 for a in (yaw, pitch, c_yaw, c_pitch))
+        fov, aspect, radius = (60.0, 90.0, 120.0)[int(length) % 3], 1.0, (25.0, 30.0, 45.0)[int(length * 7) % 3]
+    axis = _direction(c_yaw, c_pitch) * length
+    planes = view_planes(yaw, pitch, fov, aspect)
+    margin = (planes / np.linalg.norm(planes, axis=1, keepdims=True)) @ (axis / np.linalg.norm(axis))
+    assert contains_cone(axis, radius, yaw, pitch, fov, aspect) == bool(np.all(margin >= np.sin(np.radians(radius))
+                                                                               - 1e-9))
+
+
 def test_turned_panoramas_move_every_direction_by_the_turn(sample_episode_dir):
     """benchmarks/real_seams.py's turned episodes: what the recorded panorama shows at (yaw, pitch) the turned one
     shows at (yaw + 45, pitch), pixel for pixel, so each face centre (where its object is taken to be) lies on a

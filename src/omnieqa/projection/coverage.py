@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from ..errors import ParameterError
-from .geometry import FACE_ANGLES, FACES, _half_extent, camera_rotation
+from .geometry import FACE_ANGLES, FACES, _exact_cos_sin, _half_extent, camera_rotation
 
 _EDGE_TOLERANCE = 1e-9
 
@@ -64,10 +64,22 @@ def contains_cone(axis: np.ndarray, radius_deg: float, yaw_deg: float, pitch_deg
     the cone is inside the view's convex cone iff its axis is at least sin(radius) inside each side plane."""
     if not 0.0 <= radius_deg < 90.0:
         raise ParameterError(f"radius_deg {radius_deg}: must be in [0, 90) degrees")
-    d = _directions(np.reshape(axis, (1, 3)))[0]
-    planes = view_planes(yaw_deg, pitch_deg, fov_deg, aspect)
-    margin = (planes / np.linalg.norm(planes, axis=1, keepdims=True)) @ (d / np.linalg.norm(d))
-    return bool(np.all(margin >= math.sin(math.radians(radius_deg)) - _EDGE_TOLERANCE))
+    half_x, half_y = _extents(fov_deg, aspect)
+    x, y, z = _directions(np.reshape(axis, (1, 3)))[0].tolist()
+    length = math.sqrt(x * x + y * y + z * z)
+    if length == 0.0:  # no direction: no cone
+        return False
+    # In scalars, not `view_planes`' arrays: refinement asks this ~100 times a question, and NumPy's overhead on
+    # (3,)-vectors made it a third of a warm question's refinement. The planes h f -+ r and h' f -+ u of unit
+    # right r, up u and forward f (`camera_rotation`'s columns) have lengths sqrt(h^2 + 1), sqrt(h'^2 + 1).
+    cy, sy = _exact_cos_sin(yaw_deg)
+    cp, sp = _exact_cos_sin(pitch_deg)
+    forward = (sy * cp * x + sp * y + cy * cp * z) / length
+    right = (cy * x - sy * z) / length
+    up = (-sy * sp * x + cp * y - cy * sp * z) / length
+    least = math.sin(math.radians(radius_deg)) - _EDGE_TOLERANCE
+    return (half_x * forward - abs(right) >= least * math.sqrt(half_x * half_x + 1.0)
+            and half_y * forward - abs(up) >= least * math.sqrt(half_y * half_y + 1.0))
 
 
 def _clip(polygon: np.ndarray, normal: np.ndarray) -> np.ndarray:
