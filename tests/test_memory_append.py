@@ -153,3 +153,22 @@ def test_a_kill_inside_an_append_then_a_reopen_equals_an_uninterrupted_build(mod
     reopened = build_memory(episode, counting, tmp_path / "cache", SMALL, show_progress=False)
     assert counting.encoded == 6 * (len(episode) - 3)
     _assert_same(reopened, build_memory(episode, models["blip2"], tmp_path / "clean", SMALL, show_progress=False))
+
+
+def test_embeddings_are_each_memorys_own_rows(models, episode, tmp_path):
+    """`embeddings()` is kept per memory object: one computed before an append stays the short memory's, and the
+    grown memory and a second branch from the short one get rows for all of their own views."""
+    import numpy as np
+
+    model = models["lite"]
+    base = build_memory(_prefix(episode, 2), model, tmp_path, SMALL, show_progress=False)
+    short = base.embeddings()
+    assert short.shape[0] == len(base.views) and base.embeddings() is short and not short.flags.writeable
+    grown = base.extended(episode)
+    branch = base.extended(replace(episode, frames=(*episode.frames[:2], episode.frames[3])))
+    for memory in (grown, branch):
+        got = memory.embeddings()
+        assert got.shape[0] == len(memory.views) > len(base.views)
+        np.testing.assert_array_equal(got, model.embed(memory.features()))
+        np.testing.assert_array_equal(got[:len(base.views)], short)
+    assert base.embeddings().shape == short.shape

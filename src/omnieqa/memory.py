@@ -124,8 +124,14 @@ class EpisodeMemory:
         return concat_features(parts)
 
     def embeddings(self) -> np.ndarray:
-        """(N, D) L2-normalised view embeddings."""
-        return self.model.embed(self.features())
+        """(N, D) L2-normalised view embeddings, read-only: computed once per memory object from its own
+        `features()` (every question needs them; an extended memory is another object, with its own rows)."""
+        embedded = self.__dict__.get("_embeddings")  # not in __post_init__: kept apart from the scoring state
+        if embedded is None:
+            embedded = self.model.embed(self.features())
+            embedded.setflags(write=False)  # one array for every question and thread
+            self.__dict__["_embeddings"] = embedded
+        return embedded
 
     def scoring_features(self) -> Features:
         """Features for `score`, placed on the model's device; state keys recomputed if the disk budget dropped
