@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
@@ -418,3 +419,40 @@ def test_select_json_carries_angles_and_origins(sample_episode_dir, tmp_path, se
     assert data["method"] == "ours" and data["refinement"]["probed"] > 0
     assert all(r["refined_from"].split("/")[0] == r["view"].split("/")[0] for r in data["selected"])
     assert "refinement" in data["seconds"]
+
+
+def test_kept_probe_rows_change_no_result_and_are_each_memorys_own(lite_pipeline, sample_episode_dir, tmp_path):
+    """Probed views' prepared rows and embeddings are kept per memory (`probe_rows`): a question asked after others
+    gives, bit for bit, what a pipeline that keeps nothing gives; and an episode whose frames hold other pictures
+    under the same view names (the frames in reverse order) gets rows of its own."""
+    from omnieqa.probe_rows import probe_rows
+
+    pipeline, cache = lite_pipeline
+    episode = load_episode(sample_episode_dir)
+    frames = sorted(sample_episode_dir.glob("*.jpg"))
+    reverse = tmp_path / "reverse"
+    reverse.mkdir()
+    for i, frame in enumerate(reversed(frames)):
+        (reverse / f"{i:02d}.jpg").symlink_to(frame)
+    turned = load_episode(reverse)
+    questions = ["Where is the bed?", "Where is the sofa?", "Is there a television?"]
+
+    def same(a, b):
+        assert a.selected == b.selected and a.refined.origins == b.refined.origins
+        assert a.refined.score.tolist() == b.refined.score.tolist()
+        assert a.refined.probability.tolist() == b.refined.probability.tolist()
+
+    for q in questions:
+        pipeline.select(episode, q)
+    probed = list(probe_rows(pipeline.memory(episode))._rows)
+    assert probed
+    for ep in (episode, turned):  # the same view names, other pixels: each memory's rows are its own
+        memory = pipeline.memory(ep)
+        prepared, embedded = probe_rows(memory).get(memory, probed)
+        features = memory.view_features(probed)
+        assert torch.equal(prepared["log_lift"], memory.model.prepare(features)["log_lift"])
+        assert np.array_equal(embedded, memory.model.embed(features))
+    for ep in (turned, episode):
+        warm = pipeline.select(ep, questions[-1])
+        fresh = Pipeline(pipeline.config, model=pipeline.model, cache_dir=cache, show_progress=False)
+        same(warm, fresh.select(ep, questions[-1]))
