@@ -81,6 +81,7 @@ class ViewSpec:
 _FACE_OF = {(*FACE_ANGLES[f], 90.0): f for f in FACES}
 
 
+@lru_cache(maxsize=16384)  # refinement names every view it probes, and probes the same views again and again
 def view_name(yaw_deg: float, pitch_deg: float, fov_deg: float) -> str:
     """The name of a view: its cube face's when it is one, else "y<yaw>p<pitch>f<fov>" (0.1 degree)."""
     key = (_wrap_yaw(yaw_deg), _round(pitch_deg), _round(fov_deg))

@@ -57,10 +57,15 @@ Scorer = Callable[[Sequence[CandidateView]], tuple[np.ndarray, np.ndarray]]
 def turns(spec: ViewSpec, step: float) -> list[ViewSpec]:
     """The 8 views turned by -step, 0 or +step degrees in yaw and in pitch from `spec` (pitch clamped to the
     poles, repeats and `spec` itself left out)."""
+    return list(_turns(spec, step))
+
+
+@lru_cache(maxsize=4096)  # every question that refines a view turns it the same ways
+def _turns(spec: ViewSpec, step: float) -> tuple[ViewSpec, ...]:
     yaw, pitch, fov = spec.angles
     moved = [ViewSpec(yaw + dy * step, min(90.0, max(-90.0, pitch + dp * step)), fov)
              for dp in (-1, 0, 1) for dy in (-1, 0, 1) if dy or dp]
-    return [v for v in dict.fromkeys(moved) if v != spec]
+    return tuple(v for v in dict.fromkeys(moved) if v != spec)
 
 
 def zooms(spec: ViewSpec, step: float, fov_range: tuple[float, float]) -> list[ViewSpec]:
@@ -219,6 +224,9 @@ def kept_region(origin: ViewSpec, config: RefineConfig) -> tuple[np.ndarray, flo
     return _axis(origin), min(config.keep_deg, origin.fov_deg / 2.0)
 
 
+# a pure function of its (hashable) arguments, asked ~100 times a question and again for the same probes by every
+# question whose chosen views are the same: kept, as a warm question's search costs little else
+@lru_cache(maxsize=1 << 16)
 def keeps_region(spec: ViewSpec, origin: CandidateView, config: RefineConfig, framed: bool = True) -> bool:
     """Whether `spec`, once framed (`final_view`; as it is, with framed False), still shows the kept region of
     `origin` (a whole frame has none: it is never moved)."""
