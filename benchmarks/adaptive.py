@@ -21,7 +21,10 @@
    memory encodes only the distinct ones; 1020 cube faces to score) and on a seam episode itself (two frames,
    where the ~105 views refinement probes outnumber the 12 candidates).
    Beside it, a user's first question: `omnieqa select` in a fresh process on the ingested episode, its view
-   store removed (so refinement encodes every view it probes), wall seconds against `ours`' own first question.
+   store removed (so refinement encodes every view it probes), wall seconds against `ours`' own first question,
+   on both episodes, the best of `--first-passes` (each measuring every method in turn). What a first use of the
+   cache does once, whatever the question (hashing the models' weights, exporting lite's ONNX model), is done
+   by one unmeasured `select` before them and printed apart: it fell on whichever method came first.
 4. Real panoramas cut at their seams (`benchmarks/real_seams.py`): hit and whole of the objects of the labelled
    and unseen rooms, on the panoramas as recorded and turned 45 degrees, per split (fit, test, unseen).
 
@@ -161,6 +164,24 @@ def first_question_seconds(spec: str, method: str, episode, question: str, cache
     return wall, sum(seconds.get(k, 0.0) for k in ("scoring", "selection", "refinement"))
 
 
+def first_questions(spec: str, runs: dict, episodes: dict, question: str, cache: Path, device: str,
+                    passes: int) -> tuple[dict, float]:
+    """({(method, episode name): `first_question_seconds`, the best wall of `passes`}, wall seconds of the one
+    unmeasured `select` before them that does the cache's one-time work: refinement on the last episode, so that
+    every model it needs is loaded and exported once)."""
+    last = list(episodes.values())[-1]
+    setup = first_question_seconds(spec, METHODS["refine"], last, question, cache, runs["refine"].memory(last).root,
+                                   device)[0]
+    best: dict = {}
+    for _ in range(passes):
+        for where, episode in episodes.items():
+            for name in runs:
+                got = first_question_seconds(spec, METHODS[name], episode, question, cache,
+                                             runs[name].memory(episode).root, device)
+                best[name, where] = min(got, best.get((name, where), (float("inf"),)))
+    return best, setup
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", nargs="+", default=["lite", "tiny-blip2"],
@@ -169,6 +190,8 @@ def main(argv=None) -> int:
     parser.add_argument("--width", type=int, default=1024, help="seam frames' width in px")
     parser.add_argument("--device", default="cpu", help="where the models run (cuda for a real BLIP-2)")
     parser.add_argument("--keep", type=Path, default=None, help="render the seam episodes here and keep them")
+    parser.add_argument("--first-passes", type=int, default=2, help="first questions measured per method and "
+                        "episode, the best kept (each a fresh process)")
     parser.add_argument("--no-real", dest="real", action="store_false", help="skip part 4 (benchmarks/real_seams.py "
                         "prints it alone)")
     args = parser.parse_args(argv)
@@ -212,9 +235,7 @@ def main(argv=None) -> int:
             for episode in episodes.values():
                 per_question_seconds(pipeline, episode, texts)  # this episode's memory and probes, on disk
         cost = warm_seconds(spec, args.device, cache, episodes, texts)
-        first = {(name, where): first_question_seconds(spec, METHODS[name], episode, texts[0], cache,
-                                                       runs[name].memory(episode).root, args.device)
-                 for where, episode in episodes.items() for name in runs}
+        first, setup = first_questions(spec, runs, episodes, texts[0], cache, args.device, args.first_passes)
         for name, pipeline in runs.items():
             results = [r for ep, qs in seam_sets for r in pipeline.select_many(ep, [q.question for q in qs])]
             whole, shown = whole_object(results, [q for _, qs in seam_sets for q in qs])
@@ -228,11 +249,13 @@ def main(argv=None) -> int:
         for name in runs:
             print(f"{'':<11} {name:<8} first question's own seconds (scoring + selection + refinement, cold view "
                   f"store): 170 frames {first[name, 'long'][1]:.3f}, seam {first[name, 'seam'][1]:.3f}")
+        print(f"{'':<11} the cache's one-time work (weights hashed, lite's ONNX export; one unmeasured select "
+              f"before the first questions): {setup:.2f} s")
     print("whole: share of questions with a selected view holding the whole object; shown: mean largest share of "
           "the object in one view;\nr@1/r@5: evidence recall on the labelled real panoramas; s/q: seconds per "
           "question, warm memory and view store, median (scoring + selection + refinement), on the 170-frame "
           "episode and on the seam episode;\n1st: wall seconds of a user's first question, `omnieqa select` in a "
-          "fresh process on the ingested episode with its view store removed")
+          "fresh process on the ingested episode with its view store removed, the best of --first-passes")
     if not args.real:
         return 0
     print(f"\nreal panoramas cut at their seams (benchmarks/real_seams.py): {real_seams.__doc__.split(chr(10) * 2)[2]}")
