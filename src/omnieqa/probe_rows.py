@@ -3,8 +3,8 @@
 Why: refinement scores 50-150 probe views a question, in a few rounds of 5-40. Each round took the views'
 features from the memory (`EpisodeMemory.view_features`) and had the model prepare and embed them, though both
 are question-independent; at a round's size these small tensor operations cost more than the scoring (lite's
-log-lift of 13 views took about 1 ms on a 2-core CPU, up to 8 ms while other processes held the cores, where
-torch's two threads wait for each other). So each probed view's prepared features and embedding are kept with the
+log-lift of 13 views took 0.8-8 ms on a 2-core machine shared with other jobs, 0.04 ms with torch on one thread:
+its two threads wait for each other). So each probed view's prepared features and embedding are kept with the
 memory they came from, as `EpisodeMemory.scoring_features` keeps the layout views', and a later round, of this
 question or another, only stacks them and scores.
 """
