@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
@@ -278,6 +279,25 @@ def test_contains_cone_matches_sampled_directions(yaw, pitch, fov, c_yaw, c_pitc
         assert not in_view(rim(radius + 0.5), yaw, pitch, fov).all()
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-180, 180), st.floats(-90, 90), st.floats(1, 179), st.floats(0.2, 3.0), st.floats(-180, 180),
+       st.floats(-90, 90), st.floats(0, 89), st.floats(0.01, 100), st.booleans())
+def test_contains_cone_is_the_side_planes_test(yaw, pitch, fov, aspect, c_yaw, c_pitch, radius, length, lattice):
+    """contains_cone (in scalars) against the test it restates, in arrays of `view_planes`: the axis at least
+    sin(radius) inside each of the four side planes; also on the 15-degree lattice refinement probes, where views
+    and kept regions share axes and the cone may touch a side."""
+    from omnieqa.projection.coverage import view_planes
+
+    if lattice:  # what refinement asks: a chosen face's 25 degrees against a turned and framed view
+        yaw, pitch, c_yaw, c_pitch = (round(a / 15.0) * 15.0 for a in (yaw, pitch, c_yaw, c_pitch))
+        fov, aspect, radius = (60.0, 90.0, 120.0)[int(length) % 3], 1.0, (25.0, 30.0, 45.0)[int(length * 7) % 3]
+    axis = _direction(c_yaw, c_pitch) * length
+    planes = view_planes(yaw, pitch, fov, aspect)
+    margin = (planes / np.linalg.norm(planes, axis=1, keepdims=True)) @ (axis / np.linalg.norm(axis))
+    assert contains_cone(axis, radius, yaw, pitch, fov, aspect) == bool(np.all(margin >= np.sin(np.radians(radius))
+                                                                               - 1e-9))
+
+
 def test_turned_panoramas_move_every_direction_by_the_turn(sample_episode_dir):
     """benchmarks/real_seams.py's turned episodes: what the recorded panorama shows at (yaw, pitch) the turned one
     shows at (yaw + 45, pitch), pixel for pixel, so each face centre (where its object is taken to be) lies on a
@@ -399,3 +419,40 @@ def test_select_json_carries_angles_and_origins(sample_episode_dir, tmp_path, se
     assert data["method"] == "ours" and data["refinement"]["probed"] > 0
     assert all(r["refined_from"].split("/")[0] == r["view"].split("/")[0] for r in data["selected"])
     assert "refinement" in data["seconds"]
+
+
+def test_kept_probe_rows_change_no_result_and_are_each_memorys_own(lite_pipeline, sample_episode_dir, tmp_path):
+    """Probed views' prepared rows and embeddings are kept per memory (`probe_rows`): a question asked after others
+    gives, bit for bit, what a pipeline that keeps nothing gives; and an episode whose frames hold other pictures
+    under the same view names (the frames in reverse order) gets rows of its own."""
+    from omnieqa.probe_rows import probe_rows
+
+    pipeline, cache = lite_pipeline
+    episode = load_episode(sample_episode_dir)
+    frames = sorted(sample_episode_dir.glob("*.jpg"))
+    reverse = tmp_path / "reverse"
+    reverse.mkdir()
+    for i, frame in enumerate(reversed(frames)):
+        (reverse / f"{i:02d}.jpg").symlink_to(frame)
+    turned = load_episode(reverse)
+    questions = ["Where is the bed?", "Where is the sofa?", "Is there a television?"]
+
+    def same(a, b):
+        assert a.selected == b.selected and a.refined.origins == b.refined.origins
+        assert a.refined.score.tolist() == b.refined.score.tolist()
+        assert a.refined.probability.tolist() == b.refined.probability.tolist()
+
+    for q in questions:
+        pipeline.select(episode, q)
+    probed = list(probe_rows(pipeline.memory(episode))._rows)
+    assert probed
+    for ep in (episode, turned):  # the same view names, other pixels: each memory's rows are its own
+        memory = pipeline.memory(ep)
+        prepared, embedded = probe_rows(memory).get(memory, probed)
+        features = memory.view_features(probed)
+        assert torch.equal(prepared["log_lift"], memory.model.prepare(features)["log_lift"])
+        assert np.array_equal(embedded, memory.model.embed(features))
+    for ep in (turned, episode):
+        warm = pipeline.select(ep, questions[-1])
+        fresh = Pipeline(pipeline.config, model=pipeline.model, cache_dir=cache, show_progress=False)
+        same(warm, fresh.select(ep, questions[-1]))
