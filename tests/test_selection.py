@@ -361,3 +361,24 @@ def test_layout_is_validated():
         top_k(np.zeros(6), 2, np.zeros(5), np.ones(5, dtype=bool))
     with pytest.raises(ValueError, match="bool array"):
         dags(np.zeros(6), np.eye(6), 2, 0.1, 0.97, np.zeros(6), np.ones(6))
+
+
+def test_a_read_only_embedding_array_is_checked_once_and_selects_as_a_fresh_copy():
+    """The checked float64 form of a read-only array is reused for it alone: a writable copy, another array of
+    the same values, or one written in place is checked again, and every path selects the same."""
+    from omnieqa import selection
+
+    rng = np.random.default_rng(3)
+    emb = rng.normal(size=(40, 8)).astype(np.float32)
+    scores = rng.uniform(size=40)
+    emb.setflags(write=False)
+    first = dags(scores, emb, 5, 0.2, 0.9)
+    kept = selection._last_checked[1]
+    assert selection._last_checked[0]() is emb and dags(scores, emb, 5, 0.2, 0.9) == first
+    assert selection._last_checked[1] is kept, "the same read-only array: its checked form reused"
+    writable = emb.copy()
+    assert dags(scores, writable, 5, 0.2, 0.9) == first and selection._last_checked[0]() is emb
+    writable[:] = rng.normal(size=(40, 8))
+    assert dags(scores, writable, 5, 0.2, 0.9) == dags(scores, writable.copy(), 5, 0.2, 0.9)
+    with pytest.raises(ValueError, match="must be \\(39, D\\) for 39 scores"):
+        dags(scores[:39], emb, 5, 0.2, 0.9)

@@ -67,6 +67,7 @@ class EpisodeMemory:
     def __post_init__(self):
         self._features: Features | None = None
         self._prepared: Features | None = None
+        self._embeddings: np.ndarray | None = None
         self._views: OrderedDict[str, Features] = OrderedDict()  # view store reads by name, latest last
         self._views_bytes = 0
         self._view_store: ViewStore | None = None
@@ -150,12 +151,11 @@ class EpisodeMemory:
     def embeddings(self) -> np.ndarray:
         """(N, D) L2-normalised view embeddings, read-only: computed once per memory object from its own
         `features()` (every question needs them; an extended memory is another object, with its own rows)."""
-        embedded = self.__dict__.get("_embeddings")  # not in __post_init__: kept apart from the scoring state
-        if embedded is None:
+        if self._embeddings is None:
             embedded = self.model.embed(self.features())
             embedded.setflags(write=False)  # one array for every question and thread
-            self.__dict__["_embeddings"] = embedded
-        return embedded
+            self._embeddings = embedded
+        return self._embeddings
 
     def scoring_features(self) -> Features:
         """Features for `score`: the model's `prepare` of them (on its device), the state keys where the budget

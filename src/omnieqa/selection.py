@@ -13,6 +13,7 @@ the candidate indices and ties break towards the lower index (the earlier view):
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -50,7 +51,17 @@ def _check_k(k: int) -> int:
     return int(k)
 
 
+_last_checked: tuple | None = None  # (weak reference to the last read-only input, its checked form)
+
+
 def _check_embeddings(embeddings, n: int) -> np.ndarray:
+    """(N, D) float64 unit rows of `embeddings`, checked. The checked form of a read-only array (a memory's
+    embeddings, which every question selects with) is kept for the next call with that same array: converting
+    20k views' embeddings to float64 and checking them took longer than the rest of DAGS."""
+    global _last_checked
+    last = _last_checked
+    if last is not None and last[0]() is embeddings and last[1].shape[0] == n:
+        return last[1]
     emb = np.asarray(embeddings, dtype=np.float64)
     if emb.ndim != 2 or emb.shape[0] != n:
         raise ValueError(f"embeddings must be ({n}, D) for {n} scores, got shape {emb.shape}")
@@ -59,7 +70,11 @@ def _check_embeddings(embeddings, n: int) -> np.ndarray:
         raise ValueError("embeddings must be finite")
     if np.any(squared == 0):
         raise ValueError(f"embedding {int(np.flatnonzero(squared == 0)[0])} is zero; it has no direction")
-    return emb if np.all(np.abs(squared - 1.0) < 2e-6) else emb / np.sqrt(squared)[:, None]
+    checked = emb if np.all(np.abs(squared - 1.0) < 2e-6) else emb / np.sqrt(squared)[:, None]
+    if isinstance(embeddings, np.ndarray) and not embeddings.flags.writeable:
+        checked.setflags(write=False)
+        _last_checked = (weakref.ref(embeddings), checked)
+    return checked
 
 
 def earlier_similarity(embeddings, indices: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
