@@ -113,18 +113,20 @@ def _spread_in_time(frames: np.ndarray, pool: np.ndarray, k: int) -> list[int]:
     its frame's views in turn from the (j mod m)-th of its m views."""
     moments, inverse = np.unique(frames[pool], return_inverse=True)
     # each moment's views in pool order, grouped by one stable sort rather than a scan of the pool per moment
-    views = np.split(pool[np.argsort(inverse, kind="stable")], np.cumsum(np.bincount(inverse))[:-1])
+    sizes = np.bincount(inverse)
+    grouped = pool[np.argsort(inverse, kind="stable")]
+    starts = np.cumsum(sizes) - sizes
     counts = np.zeros(moments.size, dtype=int)
     left = k
     while left:
-        open_ = np.flatnonzero(counts < [v.size for v in views])
+        open_ = np.flatnonzero(counts < sizes)
         take = open_ if left >= open_.size else open_[np.round(np.linspace(0, open_.size - 1, left)).astype(int)]
         counts[take] += 1
         left -= take.size
     chosen, turn = [], 0
-    for v, c in zip(views, counts):
-        chosen += [int(v[(turn + j) % v.size]) for j in range(c)]
-        turn += c
+    for m in np.flatnonzero(counts):
+        chosen += [int(grouped[starts[m] + (turn + j) % sizes[m]]) for j in range(counts[m])]
+        turn += counts[m]
     return chosen
 
 
