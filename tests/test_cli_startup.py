@@ -1,6 +1,7 @@
 """The command line's start-up: a command imports its own module of `omnieqa.cli` and no other command's (every
-command imported all of them, with their configurations, before doing anything), and the table that says which
-module registers which command is what the modules register."""
+command imported all of them, with their configurations, before doing anything), nor the libraries and modules
+that only other work needs (OpenCV, refinement, the report, transformers), and the table that says which module
+registers which command is what the modules register."""
 
 from __future__ import annotations
 
@@ -8,16 +9,23 @@ import json
 import subprocess
 import sys
 
-# Runs `omnieqa ARGS` in a fresh Python and prints, as the last line of stderr, the JSON list of the modules of
-# omnieqa.cli and omnieqa.config it imported.
-_REPORTING_MODULES = """
+from conftest import SAMPLE_EPISODE
+
+# What a `select` that only opens a memory, embeds the question and selects has no use for: OpenCV decodes and
+# projects frames, refinement and the report run only when asked for, transformers loads transformers models.
+_NOT_FOR_SELECT = ["cv2", "omnieqa.refine", "omnieqa.report", "transformers"]
+
+# Runs `omnieqa ARGS` in a fresh Python and prints, as the last line of stderr, a JSON object: "own", the modules
+# of omnieqa.cli and omnieqa.config it imported; "others", those of _NOT_FOR_SELECT it imported.
+_REPORTING_MODULES = f"""
 import json, sys
 from omnieqa.cli import main
 sys.argv = ["omnieqa", *sys.argv[1:]]
 try:
     main()
 finally:
-    print(json.dumps(sorted(m for m in sys.modules if m.startswith(("omnieqa.cli", "omnieqa.config")))),
+    print(json.dumps({{"own": sorted(m for m in sys.modules if m.startswith(("omnieqa.cli", "omnieqa.config"))),
+                      "others": sorted(m for m in {_NOT_FOR_SELECT!r} if m in sys.modules)}}),
           file=sys.stderr)
 """
 
@@ -60,9 +68,14 @@ print(json.dumps({"owners": owners, "order": names()}))
 """
 
 
-def _modules_imported_by(*args: str) -> tuple[int, list[str]]:
-    done = subprocess.run([sys.executable, "-c", _REPORTING_MODULES, *args], capture_output=True, text=True)
+def _report_of(*args: str, env: dict | None = None) -> tuple[int, dict]:
+    done = subprocess.run([sys.executable, "-c", _REPORTING_MODULES, *args], capture_output=True, text=True, env=env)
     return done.returncode, json.loads(done.stderr.splitlines()[-1])
+
+
+def _modules_imported_by(*args: str) -> tuple[int, list[str]]:
+    code, report = _report_of(*args)
+    return code, report["own"]
 
 
 def _parts_built(*args: str) -> list[str]:
@@ -77,6 +90,26 @@ def test_select_imports_no_other_commands_module(tmp_path):
            "omnieqa.config.method", "omnieqa.config.parts"]
     assert _modules_imported_by("select", "--help") == (0, own)
     assert _modules_imported_by("select", str(tmp_path / "missing"), "where is the bed?") == (2, own)
+
+
+def test_a_warm_select_imports_neither_opencv_nor_what_only_other_work_needs(tmp_path, seed_lite):
+    """A `select --model lite` on an existing memory imports none of _NOT_FOR_SELECT: an eager import of one of
+    them at the top of a module the select path imports, or a call into one on the way, makes this fail."""
+    from typer.testing import CliRunner
+
+    from omnieqa.cli import app
+
+    cache = seed_lite(tmp_path / "cache")
+    episode = tmp_path / "episode"
+    episode.mkdir()
+    for photo in sorted(SAMPLE_EPISODE.glob("*.jpg"))[:2]:  # two frames: 60 views to ingest, not 150
+        (episode / photo.name).write_bytes(photo.read_bytes())
+    made = CliRunner().invoke(app, ["ingest", str(episode), "--model", "lite", "--cache", str(cache), "-q",
+                                    "--out", str(tmp_path / "ingest")])
+    assert made.exit_code == 0, made.output
+    select = ["select", str(episode), "where is the bed?", "--model", "lite", "--cache", str(cache), "-q", "--json"]
+    code, report = _report_of(*select)
+    assert (code, report["others"]) == (0, [])
 
 
 def test_every_command_is_listed_by_the_module_that_registers_it():

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
@@ -22,8 +21,10 @@ from .errors import ImageError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp")
 
-_REDUCED_FLAGS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-                  8: cv2.IMREAD_REDUCED_COLOR_8}
+# OpenCV's decode flag of each reduction, by name: OpenCV is imported when an image is first decoded (listing an
+# episode's frames reads only their headers, with Pillow)
+_REDUCED_FLAGS = {1: "IMREAD_COLOR", 2: "IMREAD_REDUCED_COLOR_2", 4: "IMREAD_REDUCED_COLOR_4",
+                  8: "IMREAD_REDUCED_COLOR_8"}
 
 
 def image_size(path: str | Path) -> tuple[int, int]:
@@ -56,6 +57,8 @@ def read_image(path: str | Path, reduce: int = 1) -> np.ndarray:
     decoded at full size and shrunk with area averaging so that callers get the same size either way.
     Raises ImageError naming the file if it is missing, empty, not an image, or truncated.
     """
+    import cv2
+
     path = Path(path)
     if reduce not in _REDUCED_FLAGS:
         raise ValueError(f"reduce must be one of 1, 2, 4, 8, not {reduce}")
@@ -63,7 +66,7 @@ def read_image(path: str | Path, reduce: int = 1) -> np.ndarray:
     kind = _sniff(data)
     _check_complete(path, data, kind)
     if kind == "jpeg":
-        image = cv2.imdecode(data, _REDUCED_FLAGS[reduce])
+        image = cv2.imdecode(data, getattr(cv2, _REDUCED_FLAGS[reduce]))
         if image is None:
             raise ImageError(path, "corrupt JPEG data (the decoder rejected it)")
         return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
@@ -80,6 +83,8 @@ def read_image(path: str | Path, reduce: int = 1) -> np.ndarray:
 
 def write_image(path: str | Path, image: np.ndarray) -> Path:
     """Write a uint8 (H, W, 3) RGB array; the format follows the suffix (PNG, JPEG, WEBP)."""
+    import cv2
+
     from .store import atomic_write
 
     path = Path(path)
@@ -155,6 +160,8 @@ def _jpeg_problem(buf: bytes) -> str | None:
 
 
 def _to_rgb8(path: Path, image: np.ndarray) -> np.ndarray:
+    import cv2
+
     if image.dtype == np.uint16:
         image = ((image.astype(np.uint32) + 128) // 257).astype(np.uint8)
     elif image.dtype in (np.float32, np.float64):

@@ -24,7 +24,6 @@ from .memory import KEEPS, EpisodeMemory, ProjectionSettings, build_memory
 from .models import Blip2Spec, LiteSpec, Scores, load_model, parse_spec
 from .store import default_cache_dir
 from .models.base import description_key
-from .refine import Reserve, refine_views
 from .selection import Selection, earlier_similarity
 from .selectors import run_selector
 from .views import CandidateView, auto_face_size, candidate_views, materialize
@@ -294,6 +293,8 @@ class Pipeline:
                 index: dict[CandidateView, int]) -> RefinedViews:
         """`omnieqa.refine` of the result's chosen views; probes that are candidates (`index`: candidate -> its
         position) reuse their scores."""
+        from .refine import Reserve, refine_views  # only a method that refines needs it
+
         on = self.config.selector.threshold_on
         probed: dict[CandidateView, tuple] = {}  # view -> (raw score, probability or None, relevance, embedding)
 

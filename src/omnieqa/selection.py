@@ -96,9 +96,9 @@ def _spread_in_time(frames: np.ndarray, pool: np.ndarray, k: int) -> list[int]:
     """k of the candidates `pool` (indices in view order) spread over their frames: each round gives every frame
     that has a view left one more, the last round only round(linspace) of them; the j-th moment in time takes
     its frame's views in turn from the (j mod m)-th of its m views."""
-    moments = np.unique(frames[pool])
+    moments = sorted(set(frames[pool].tolist()))  # not np.unique: its first call imports numpy.ma (~15 ms)
     views = [pool[frames[pool] == t] for t in moments]
-    counts = np.zeros(moments.size, dtype=int)
+    counts = np.zeros(len(moments), dtype=int)
     left = k
     while left:
         open_ = np.flatnonzero(counts < [v.size for v in views])

@@ -14,13 +14,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
-import cv2
 import numpy as np
 
 from ..errors import ParameterError
 from .geometry import FACE_ANGLES, FACES, camera_rotation, direction_to_equirect, equirect_directions, view_directions
 
-INTERPOLATIONS = {"nearest": cv2.INTER_NEAREST, "bilinear": cv2.INTER_LINEAR, "bicubic": cv2.INTER_CUBIC}
+# each interpolation's OpenCV flag, by name: OpenCV is imported when a map is first built, not by the modules that
+# only check an interpolation's name (a `select` on an existing memory samples no image)
+_CV2_FLAGS = {"nearest": "INTER_NEAREST", "bilinear": "INTER_LINEAR", "bicubic": "INTER_CUBIC"}
+INTERPOLATIONS = tuple(_CV2_FLAGS)
 # cv2.remap refuses an output of SHRT_MAX (32767) rows or more: all the views of a frame are one stacked map (128
 # views of 256 px, or six faces of 5462 px, pass it), rendered in blocks of rows below the limit.
 MAX_REMAP_ROWS = 32766
@@ -58,10 +60,12 @@ class SamplingMap:
         return out
 
     def _remap_rows(self, image: np.ndarray, start: int, stop: int) -> np.ndarray:
+        import cv2
+
         m1, m2 = self.fixed
         border = cv2.BORDER_WRAP if self.wrap_columns else cv2.BORDER_REPLICATE
         out = cv2.remap(image, m1[start:stop], None if m2 is None else m2[start:stop],
-                        INTERPOLATIONS[self.interpolation], borderMode=border)
+                        getattr(cv2, _CV2_FLAGS[self.interpolation]), borderMode=border)
         return out[..., None] if image.ndim == 3 and out.ndim == 2 else out  # OpenCV drops a single channel
 
 
@@ -78,6 +82,8 @@ def _readonly(array: np.ndarray) -> np.ndarray:
 
 def _build(x: np.ndarray, y: np.ndarray, src_shape: tuple[int, int], interpolation: str,
            wrap_columns: bool) -> SamplingMap:
+    import cv2
+
     x32 = np.ascontiguousarray(x, dtype=np.float32)
     y32 = np.ascontiguousarray(y, dtype=np.float32)
     # For nearest, OpenCV rounds into integer maps and returns no interpolation table (m2 is None).

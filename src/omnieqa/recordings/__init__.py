@@ -26,12 +26,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Iterator, Literal
 
-import cv2
 import numpy as np
 
 from ..checks import check_choice
 from ..episode_types import Episode, Frame, Pose, classify_frame
 from ..errors import EpisodeError, ParameterError
+from ..images import image_size
 from ..store import HashLedger, atomic_write, default_cache_dir, remove_orphans
 from .video import VIDEO_SUFFIXES
 
@@ -127,6 +127,8 @@ def _pose_list(pose: np.ndarray | None) -> list[float] | None:
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
+    import cv2
+
     # compression 1: lossless like any level, several times faster to write than OpenCV's default 3
     ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:
@@ -186,9 +188,9 @@ def load_recording(path: str | Path, options: RecordingOptions | None = None,
     frames = tuple(Frame(index=i, path=index.parent / entry["file"], timestamp=entry["timestamp"],
                          pose=Pose.from_matrix(np.reshape(entry["pose"], (4, 4))) if entry["pose"] else None)
                    for i, entry in enumerate(listing))
-    height, width = cv2.imread(str(frames[0].path), cv2.IMREAD_UNCHANGED).shape[:2]
+    size = image_size(frames[0].path)  # (width, height), from the PNG's header
     return Episode(name=path.stem if path.is_file() else path.name, root=path, frames=frames,
-                   kind=classify_frame((width, height)), size=(width, height))
+                   kind=classify_frame(size), size=size)
 
 
 def describe_recording(path: str | Path, options: RecordingOptions | None = None, report=None) -> dict:
