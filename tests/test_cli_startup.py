@@ -6,6 +6,7 @@ registers which command is what the modules register."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -16,17 +17,27 @@ from conftest import SAMPLE_EPISODE
 _NOT_FOR_SELECT = ["cv2", "omnieqa.refine", "omnieqa.report", "transformers"]
 
 # Runs `omnieqa ARGS` in a fresh Python and prints, as the last line of stderr, a JSON object: "own", the modules
-# of omnieqa.cli and omnieqa.config it imported; "others", those of _NOT_FOR_SELECT it imported.
+# of omnieqa.cli and omnieqa.config it imported; "others", those of _NOT_FOR_SELECT it imported; "omp", the
+# OMP_WAIT_POLICY in the environment when torch was imported (libgomp reads it then), null without torch.
 _REPORTING_MODULES = f"""
-import json, sys
+import json, os, sys
+
+
+class _TorchWatch:
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" and "omp" not in seen:
+            seen["omp"] = os.environ.get("OMP_WAIT_POLICY")
+
+seen = {{}}
+sys.meta_path.insert(0, _TorchWatch())
 from omnieqa.cli import main
 sys.argv = ["omnieqa", *sys.argv[1:]]
 try:
     main()
 finally:
     print(json.dumps({{"own": sorted(m for m in sys.modules if m.startswith(("omnieqa.cli", "omnieqa.config"))),
-                      "others": sorted(m for m in {_NOT_FOR_SELECT!r} if m in sys.modules)}}),
-          file=sys.stderr)
+                      "others": sorted(m for m in {_NOT_FOR_SELECT!r} if m in sys.modules),
+                      "omp": seen.get("omp")}}), file=sys.stderr)
 """
 
 # Runs `omnieqa ARGS` in a fresh Python, then prints the JSON list of the configuration parts whose validators
@@ -110,6 +121,16 @@ def test_a_warm_select_imports_neither_opencv_nor_what_only_other_work_needs(tmp
     select = ["select", str(episode), "where is the bed?", "--model", "lite", "--cache", str(cache), "-q", "--json"]
     code, report = _report_of(*select)
     assert (code, report["others"]) == (0, [])
+
+
+def test_commands_let_torch_threads_wait_passively_unless_the_user_says_otherwise(tmp_path):
+    """The command line sets OMP_WAIT_POLICY=PASSIVE before torch is imported (libgomp's spinning threads took a
+    loaded machine's cores from those that work), and keeps a user's own OMP_WAIT_POLICY."""
+    env = {name: value for name, value in os.environ.items() if name != "OMP_WAIT_POLICY"}  # conftest sets it
+    missing = ("select", str(tmp_path / "missing"), "where is the bed?")
+    code, report = _report_of(*missing, env=env)
+    assert (code, report["omp"]) == (2, "PASSIVE")
+    assert _report_of(*missing, env={**env, "OMP_WAIT_POLICY": "ACTIVE"})[1]["omp"] == "ACTIVE"
 
 
 def test_every_command_is_listed_by_the_module_that_registers_it():

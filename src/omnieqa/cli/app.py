@@ -110,7 +110,13 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, cls=_App,
 
 
 @app.callback()
-def _quiet_libraries() -> None:
+def _library_settings() -> None:
+    # torch's OpenMP threads (libgomp) spin after each parallel region by default: where other processes want the
+    # cores, the spinning threads take them from those that work (a warm `select` took 0.6 s more CPU time,
+    # measured on a loaded 2-core machine: more than half of its time beyond `import torch`). Waiting passively
+    # keeps the thread count and every result. libgomp reads the variable when torch loads, which no
+    # command has done before this callback; a user's own setting wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     # transformers and huggingface_hub draw a bar for every checkpoint they load or fetch; ours already say what
     # is happening. Their switch is read when they are imported, which most commands never do (importing
     # transformers here cost a third of a warm `select`); a user's own setting wins.
