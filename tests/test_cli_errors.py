@@ -434,8 +434,10 @@ def test_ctrl_c_while_select_builds_a_memory_says_rerun_to_resume(tiny_episode, 
     assert runner.invoke(app, select).exit_code == 0
 
 
-# Prints which heavy packages the command imported (the last line of stderr, or the one before `then`'s).
-_REPORT_IMPORTS = 'print("imported:", *sorted({"torch", "transformers"} & set(sys.modules)), file=sys.stderr)'
+# Prints which heavy packages (and modules of work a select does only when asked: refinement, the report) the
+# command imported (the last line of stderr, or the one before `then`'s).
+_HEAVY = {"torch", "transformers", "cv2", "omnieqa.refine", "omnieqa.report"}
+_REPORT_IMPORTS = f'print("imported:", *sorted({_HEAVY!r} & set(sys.modules)), file=sys.stderr)'
 
 
 def _run_reporting_imports(*args: str, then: str = "") -> tuple[list[str], list[str], str]:
@@ -454,13 +456,14 @@ def _run_reporting_imports(*args: str, then: str = "") -> tuple[list[str], list[
 def test_commands_import_only_what_they_use(tiny_episode, tmp_path):
     """Every command imported transformers (to switch its progress bars off) before doing anything: the help
     and `project` import neither torch nor transformers, `select --model lite` on an existing memory no
-    transformers; the bars stay off for a transformers imported later."""
+    transformers, nor OpenCV (it decodes no frame), refinement or the report (an eager import at the top of a
+    module on its way fails this); the bars stay off for a transformers imported later."""
     for args in (["--help"], ["select", "--help"], ["eval", "run", "--help"]):
         assert _run_reporting_imports(*args)[0] == [], args
     bars = "print('bars on:', __import__('transformers').utils.logging.is_progress_bar_enabled(), file=sys.stderr)"
     imported, lines, _ = _run_reporting_imports("project", str(tiny_episode / "00000.png"), "--out",
                                                 str(tmp_path / "faces"), then=bars)
-    assert imported == [] and lines[-1] == "bars on: False"
+    assert imported == ["cv2"] and lines[-1] == "bars on: False"  # project decodes and resamples the frame
     select = ["select", str(tiny_episode), "where is the bed?", "--model", "lite", "--json", "-q"]
     built = runner.invoke(app, select)  # the memory, in the session's cache ($OMNIEQA_CACHE)
     assert built.exit_code == 0, built.output

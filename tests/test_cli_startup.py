@@ -1,7 +1,6 @@
 """The command line's start-up: a command imports its own module of `omnieqa.cli` and no other command's (every
-command imported all of them, with their configurations, before doing anything), nor the libraries and modules
-that only other work needs (OpenCV, refinement, the report, transformers), and the table that says which module
-registers which command is what the modules register."""
+command imported all of them, with their configurations, before doing anything), lets torch's threads wait
+passively, and the table that says which module registers which command is what the modules register."""
 
 from __future__ import annotations
 
@@ -10,16 +9,10 @@ import os
 import subprocess
 import sys
 
-from conftest import SAMPLE_EPISODE
-
-# What a `select` that only opens a memory, embeds the question and selects has no use for: OpenCV decodes and
-# projects frames, refinement and the report run only when asked for, transformers loads transformers models.
-_NOT_FOR_SELECT = ["cv2", "omnieqa.refine", "omnieqa.report", "transformers"]
-
 # Runs `omnieqa ARGS` in a fresh Python and prints, as the last line of stderr, a JSON object: "own", the modules
-# of omnieqa.cli and omnieqa.config it imported; "others", those of _NOT_FOR_SELECT it imported; "omp", the
-# OMP_WAIT_POLICY in the environment when torch was imported (libgomp reads it then), null without torch.
-_REPORTING_MODULES = f"""
+# of omnieqa.cli and omnieqa.config it imported; "omp", the OMP_WAIT_POLICY in the environment when torch was
+# imported (libgomp reads it then), null where it was not.
+_REPORTING_MODULES = """
 import json, os, sys
 
 
@@ -28,16 +21,16 @@ class _TorchWatch:
         if name == "torch" and "omp" not in seen:
             seen["omp"] = os.environ.get("OMP_WAIT_POLICY")
 
-seen = {{}}
+
+seen = {}
 sys.meta_path.insert(0, _TorchWatch())
 from omnieqa.cli import main
 sys.argv = ["omnieqa", *sys.argv[1:]]
 try:
     main()
 finally:
-    print(json.dumps({{"own": sorted(m for m in sys.modules if m.startswith(("omnieqa.cli", "omnieqa.config"))),
-                      "others": sorted(m for m in {_NOT_FOR_SELECT!r} if m in sys.modules),
-                      "omp": seen.get("omp")}}), file=sys.stderr)
+    print(json.dumps({"own": sorted(m for m in sys.modules if m.startswith(("omnieqa.cli", "omnieqa.config"))),
+                      "omp": seen.get("omp")}), file=sys.stderr)
 """
 
 # Runs `omnieqa ARGS` in a fresh Python, then prints the JSON list of the configuration parts whose validators
@@ -79,14 +72,11 @@ print(json.dumps({"owners": owners, "order": names()}))
 """
 
 
-def _report_of(*args: str, env: dict | None = None) -> tuple[int, dict]:
+def _report_of(*args: str) -> tuple[int, dict]:
+    """(exit code, report) of `omnieqa ARGS`, run without the OMP_WAIT_POLICY that conftest sets for the tests."""
+    env = {name: value for name, value in os.environ.items() if name != "OMP_WAIT_POLICY"}
     done = subprocess.run([sys.executable, "-c", _REPORTING_MODULES, *args], capture_output=True, text=True, env=env)
     return done.returncode, json.loads(done.stderr.splitlines()[-1])
-
-
-def _modules_imported_by(*args: str) -> tuple[int, list[str]]:
-    code, report = _report_of(*args)
-    return code, report["own"]
 
 
 def _parts_built(*args: str) -> list[str]:
@@ -99,38 +89,22 @@ def test_select_imports_no_other_commands_module(tmp_path):
     of omnieqa.cli that select uses, none of another command's."""
     own = ["omnieqa.cli", "omnieqa.cli.app", "omnieqa.cli.options", "omnieqa.cli.select", "omnieqa.config",
            "omnieqa.config.method", "omnieqa.config.parts"]
-    assert _modules_imported_by("select", "--help") == (0, own)
-    assert _modules_imported_by("select", str(tmp_path / "missing"), "where is the bed?") == (2, own)
+    assert _report_of("select", "--help") == (0, {"own": own, "omp": None})
+    # torch is imported once the command runs, and by then the command line has asked libgomp's threads to wait
+    # passively (spinning, they took a loaded machine's cores from the threads that work)
+    assert _report_of("select", str(tmp_path / "missing"), "where is the bed?") == (2, {"own": own, "omp": "PASSIVE"})
 
 
-def test_a_warm_select_imports_neither_opencv_nor_what_only_other_work_needs(tmp_path, seed_lite):
-    """A `select --model lite` on an existing memory imports none of _NOT_FOR_SELECT: an eager import of one of
-    them at the top of a module the select path imports, or a call into one on the way, makes this fail."""
-    from typer.testing import CliRunner
+def test_a_users_own_omp_wait_policy_is_kept(monkeypatch):
+    from omnieqa.cli.app import _library_settings
 
-    from omnieqa.cli import app
-
-    cache = seed_lite(tmp_path / "cache")
-    episode = tmp_path / "episode"
-    episode.mkdir()
-    for photo in sorted(SAMPLE_EPISODE.glob("*.jpg"))[:2]:  # two frames: 60 views to ingest, not 150
-        (episode / photo.name).write_bytes(photo.read_bytes())
-    made = CliRunner().invoke(app, ["ingest", str(episode), "--model", "lite", "--cache", str(cache), "-q",
-                                    "--out", str(tmp_path / "ingest")])
-    assert made.exit_code == 0, made.output
-    select = ["select", str(episode), "where is the bed?", "--model", "lite", "--cache", str(cache), "-q", "--json"]
-    code, report = _report_of(*select)
-    assert (code, report["others"]) == (0, [])
-
-
-def test_commands_let_torch_threads_wait_passively_unless_the_user_says_otherwise(tmp_path):
-    """The command line sets OMP_WAIT_POLICY=PASSIVE before torch is imported (libgomp's spinning threads took a
-    loaded machine's cores from those that work), and keeps a user's own OMP_WAIT_POLICY."""
-    env = {name: value for name, value in os.environ.items() if name != "OMP_WAIT_POLICY"}  # conftest sets it
-    missing = ("select", str(tmp_path / "missing"), "where is the bed?")
-    code, report = _report_of(*missing, env=env)
-    assert (code, report["omp"]) == (2, "PASSIVE")
-    assert _report_of(*missing, env={**env, "OMP_WAIT_POLICY": "ACTIVE"})[1]["omp"] == "ACTIVE"
+    monkeypatch.setenv("HF_HUB_DISABLE_PROGRESS_BARS", "1")  # the callback's other switch, left as it is
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    _library_settings()
+    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
+    monkeypatch.delenv("OMP_WAIT_POLICY")
+    _library_settings()
+    assert os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
 
 
 def test_every_command_is_listed_by_the_module_that_registers_it():
