@@ -149,17 +149,18 @@ def test_inspect_prints_streams_and_frames(panoramas, tmp_path):
     assert "4 frames at 2.0 fps" in shown.output and "1.500" in shown.output
 
 
-def test_select_on_a_video_equals_select_on_a_folder_of_its_frames(panoramas, tmp_path):
+def test_select_on_a_video_equals_select_on_a_folder_of_its_frames(panoramas, tmp_path, seed_lite):
     video = encode(tmp_path / "walk.mp4", *held(panoramas, each=5))
     args = ["Where is the bed?", "--model", "lite", "--face-size", "32", "--json", "--scores", "-q"]
-    on_video = runner.invoke(app, ["select", str(video), *args, "--fps", "2", "--cache", str(tmp_path / "c1")])
+    c1, c2 = seed_lite(tmp_path / "c1"), seed_lite(tmp_path / "c2")  # lite's exports, made once per session
+    on_video = runner.invoke(app, ["select", str(video), *args, "--fps", "2", "--cache", str(c1)])
     assert on_video.exit_code == 0, on_video.output
     folder = tmp_path / "frames"
     folder.mkdir()
-    episode = load_recording(video, RecordingOptions(fps=2), tmp_path / "c1")
+    episode = load_recording(video, RecordingOptions(fps=2), c1)
     for frame in episode:
         shutil.copy(frame.path, folder / f"{frame.index:04d}.png")
-    on_folder = runner.invoke(app, ["select", str(folder), *args, "--cache", str(tmp_path / "c2")])
+    on_folder = runner.invoke(app, ["select", str(folder), *args, "--cache", str(c2)])
     assert on_folder.exit_code == 0, on_folder.output
     video_json, folder_json = json.loads(on_video.stdout), json.loads(on_folder.stdout)
     assert len(episode) == 5
@@ -167,9 +168,10 @@ def test_select_on_a_video_equals_select_on_a_folder_of_its_frames(panoramas, tm
     assert video_json["candidates"] == folder_json["candidates"]
 
 
-def test_a_second_ingest_encodes_nothing_and_a_denser_grid_reuses_frames(panoramas, tmp_path):
+def test_a_second_ingest_encodes_nothing_and_a_denser_grid_reuses_frames(panoramas, tmp_path, seed_lite):
     video = encode(tmp_path / "walk.mp4", *held(panoramas[:3]))
-    args = ["ingest", str(video), "--model", "lite", "--face-size", "32", "--cache", str(tmp_path / "cache"), "-q"]
+    args = ["ingest", str(video), "--model", "lite", "--face-size", "32", "--cache",
+            str(seed_lite(tmp_path / "cache")), "-q"]
     first = runner.invoke(app, [*args, "--out", str(tmp_path / "o1")])
     assert first.exit_code == 0, first.output
     assert "encoded 3 frames" in first.output
@@ -411,7 +413,7 @@ def test_the_service_opens_a_video(panoramas, tmp_path):
     assert all(f.path.is_relative_to(tmp_path / "cache" / "recordings") for f in service.stores["walk"].frames)
 
 
-def test_inspect_and_select_take_a_bag(panoramas, tmp_path):
+def test_inspect_and_select_take_a_bag(panoramas, tmp_path, seed_lite):
     """A bag through the same path as a video (its reader is omnieqa.recordings.rosbag): inspect lists its topics
     and each frame's pose, and select on it equals select on a folder of its frames."""
     pytest.importorskip("omnieqa.recordings.rosbag", reason="the ROS bag reader is not in this checkout")
@@ -432,17 +434,18 @@ def test_inspect_and_select_take_a_bag(panoramas, tmp_path):
     positions = np.array([np.reshape(f["pose"], (4, 4))[:3, 3] for f in info["frames"]])
     assert np.allclose(positions, [[0.0, 1.0, 0.0], [0.0, 1.0, -1.0], [0.0, 1.0, -2.0]], atol=1e-9)
     args = ["Where is the bed?", "--model", "lite", "--face-size", "32", "--json", "--scores", "-q"]
-    on_bag = runner.invoke(app, ["select", str(bag.path), *args, "--cache", str(tmp_path / "c1")])
+    c1, c2 = seed_lite(tmp_path / "c1"), seed_lite(tmp_path / "c2")  # lite's exports, made once per session
+    on_bag = runner.invoke(app, ["select", str(bag.path), *args, "--cache", str(c1)])
     assert on_bag.exit_code == 0, on_bag.output
     folder = tmp_path / "frames"
     folder.mkdir()
-    for frame in load_recording(bag.path, cache_dir=tmp_path / "c1"):
+    for frame in load_recording(bag.path, cache_dir=c1):
         shutil.copy(frame.path, folder / f"{frame.index:04d}.png")
-    on_folder = runner.invoke(app, ["select", str(folder), *args, "--cache", str(tmp_path / "c2")])
+    on_folder = runner.invoke(app, ["select", str(folder), *args, "--cache", str(c2)])
     assert json.loads(on_bag.stdout)["candidates"] == json.loads(on_folder.stdout)["candidates"]
 
 
-def test_eval_run_takes_an_episode_that_is_a_video_as_the_folder_of_its_frames(panoramas, tmp_path):
+def test_eval_run_takes_an_episode_that_is_a_video_as_the_folder_of_its_frames(panoramas, tmp_path, seed_lite):
     """A frames root may hold an episode as `<episode history>.mp4`: its predictions are those of the folder of the
     frames it samples, and the run's check counts it as present."""
     from omnieqa.testing import make_tiny_qwen_vl
@@ -452,7 +455,7 @@ def test_eval_run_takes_an_episode_that_is_a_video_as_the_folder_of_its_frames(p
     video = encode(tmp_path / "videos" / "hm3d-v0" / "000-hm3d-walk.mp4", *held(panoramas[:3]))
     folder = tmp_path / "folders" / history
     folder.mkdir(parents=True)
-    sampled = load_recording(video, cache_dir=tmp_path / "cache")
+    sampled = load_recording(video, cache_dir=seed_lite(tmp_path / "cache"))
     for frame in sampled.frames:  # the very files the recording extracted, so the memory knows them as the same
         shutil.copy(frame.path, folder / f"{frame.index:05d}.png")
     questions = tmp_path / "questions.json"
