@@ -8,6 +8,11 @@ temporary cache, so it only opens them, embeds the question and selects) and of 
 the select's ratio to that import: the median of each repeat's own ratio, the two timed back to back, so a change
 of the machine's load moves both sides together. Goals: `--help` under 1 s; the ratio at most 1.2. On a shared
 machine the CPU-time ratio is the steadier one.
+
+Every command runs with Python's bytecode cache on, as an installed package has it (`PYTHONDONTWRITEBYTECODE` is
+dropped from their environment): torch's modules are compiled when it is installed, and with the variable set each
+`select` would compile omnieqa's own ~50 modules again (0.11 s of CPU time measured on a loaded 2-core machine),
+which is no start-up a user pays twice. The first, untimed `select` writes them.
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     cache = Path(tempfile.mkdtemp()) / "cache"
     env = {**os.environ, "OMNIEQA_CACHE": str(cache), "HF_HUB_OFFLINE": "1"}
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
     omnieqa = str(Path(sys.executable).with_name("omnieqa"))
     select = [omnieqa, "select", str(REPO / "examples" / "sample_episode"), QUESTION, "--model", "lite",
               "--cache", str(cache), "-q"]
