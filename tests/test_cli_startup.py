@@ -1,24 +1,36 @@
 """The command line's start-up: a command imports its own module of `omnieqa.cli` and no other command's (every
-command imported all of them, with their configurations, before doing anything), and the table that says which
-module registers which command is what the modules register."""
+command imported all of them, with their configurations, before doing anything), lets torch's threads wait
+passively, and the table that says which module registers which command is what the modules register."""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
-# Runs `omnieqa ARGS` in a fresh Python and prints, as the last line of stderr, the JSON list of the modules of
-# omnieqa.cli and omnieqa.config it imported.
+# Runs `omnieqa ARGS` in a fresh Python and prints, as the last line of stderr, a JSON object: "own", the modules
+# of omnieqa.cli and omnieqa.config it imported; "omp", the OMP_WAIT_POLICY in the environment when torch was
+# imported (libgomp reads it then), null where it was not.
 _REPORTING_MODULES = """
-import json, sys
+import json, os, sys
+
+
+class _TorchWatch:
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" and "omp" not in seen:
+            seen["omp"] = os.environ.get("OMP_WAIT_POLICY")
+
+
+seen = {}
+sys.meta_path.insert(0, _TorchWatch())
 from omnieqa.cli import main
 sys.argv = ["omnieqa", *sys.argv[1:]]
 try:
     main()
 finally:
-    print(json.dumps(sorted(m for m in sys.modules if m.startswith(("omnieqa.cli", "omnieqa.config")))),
-          file=sys.stderr)
+    print(json.dumps({"own": sorted(m for m in sys.modules if m.startswith(("omnieqa.cli", "omnieqa.config"))),
+                      "omp": seen.get("omp")}), file=sys.stderr)
 """
 
 # Runs `omnieqa ARGS` in a fresh Python, then prints the JSON list of the configuration parts whose validators
@@ -60,8 +72,10 @@ print(json.dumps({"owners": owners, "order": names()}))
 """
 
 
-def _modules_imported_by(*args: str) -> tuple[int, list[str]]:
-    done = subprocess.run([sys.executable, "-c", _REPORTING_MODULES, *args], capture_output=True, text=True)
+def _report_of(*args: str) -> tuple[int, dict]:
+    """(exit code, report) of `omnieqa ARGS`, run without the OMP_WAIT_POLICY that conftest sets for the tests."""
+    env = {name: value for name, value in os.environ.items() if name != "OMP_WAIT_POLICY"}
+    done = subprocess.run([sys.executable, "-c", _REPORTING_MODULES, *args], capture_output=True, text=True, env=env)
     return done.returncode, json.loads(done.stderr.splitlines()[-1])
 
 
@@ -75,8 +89,22 @@ def test_select_imports_no_other_commands_module(tmp_path):
     of omnieqa.cli that select uses, none of another command's."""
     own = ["omnieqa.cli", "omnieqa.cli.app", "omnieqa.cli.options", "omnieqa.cli.select", "omnieqa.config",
            "omnieqa.config.method", "omnieqa.config.parts"]
-    assert _modules_imported_by("select", "--help") == (0, own)
-    assert _modules_imported_by("select", str(tmp_path / "missing"), "where is the bed?") == (2, own)
+    assert _report_of("select", "--help") == (0, {"own": own, "omp": None})
+    # torch is imported once the command runs, and by then the command line has asked libgomp's threads to wait
+    # passively (spinning, they took a loaded machine's cores from the threads that work)
+    assert _report_of("select", str(tmp_path / "missing"), "where is the bed?") == (2, {"own": own, "omp": "PASSIVE"})
+
+
+def test_a_users_own_omp_wait_policy_is_kept(monkeypatch):
+    from omnieqa.cli.app import _library_settings
+
+    monkeypatch.setenv("HF_HUB_DISABLE_PROGRESS_BARS", "1")  # the callback's other switch, left as it is
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    _library_settings()
+    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
+    monkeypatch.delenv("OMP_WAIT_POLICY")
+    _library_settings()
+    assert os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
 
 
 def test_every_command_is_listed_by_the_module_that_registers_it():

@@ -25,7 +25,6 @@ from .models import Blip2Spec, LiteSpec, Scores, load_model, parse_spec
 from .store import default_cache_dir
 from .models.base import description_key
 from .probe_rows import probe_rows
-from .refine import Reserve, refine_views
 from .residency import MemoryBudget
 from .selection import Selection, earlier_similarity
 from .selectors import run_selector
@@ -299,6 +298,8 @@ class Pipeline:
                 index: dict[CandidateView, int]) -> RefinedViews:
         """`omnieqa.refine` of the result's chosen views; probes that are candidates (`index`: candidate -> its
         position) reuse their scores, the others the memory's kept rows (`probe_rows`)."""
+        from .refine import Reserve, refine_views  # only a method that refines needs it
+
         on = self.config.selector.threshold_on
         probed: dict[CandidateView, tuple] = {}  # view -> (raw score, probability or None, relevance, embedding)
 

@@ -111,7 +111,9 @@ def _spread_in_time(frames: np.ndarray, pool: np.ndarray, k: int) -> list[int]:
     """k of the candidates `pool` (indices in view order) spread over their frames: each round gives every frame
     that has a view left one more, the last round only round(linspace) of them; the j-th moment in time takes
     its frame's views in turn from the (j mod m)-th of its m views."""
-    moments, inverse = np.unique(frames[pool], return_inverse=True)
+    # not np.unique, whose first call imports numpy.ma (~15 ms of a command's start-up)
+    moments = np.array(sorted(set(frames[pool].tolist())), dtype=frames.dtype)
+    inverse = np.searchsorted(moments, frames[pool])
     # each moment's views in pool order, grouped by one stable sort rather than a scan of the pool per moment
     sizes = np.bincount(inverse)
     grouped = pool[np.argsort(inverse, kind="stable")]
