@@ -6,7 +6,7 @@ frame's file holds the features of one of them, each value scaled by 1 + U(-0.05
 20k-view memory costs no encoding (question latency does not depend on the values beyond what the noise keeps:
 distinct embeddings, scores above and below gamma). For each size, a question is `Pipeline.select` (scoring and
 DAGS, the whole per-question path) on the memory of the first frames, opened beforehand: the median of
---repeats distinct questions. It prints the growth factor from the first size to the last (goals: lite <= 5x,
+--repeats questions, other ones at each size. It prints the growth factor from the first size to the last (goals: lite <= 5x,
 the tiny BLIP-2 with its shortlist <= 3x; without the shortlist ITM runs on every view, so it grows with them).
 
 With --gpu: the real-size BLIP-2 architecture (random weights, fp16 vision) on the GPU: 1020 views really
@@ -87,7 +87,8 @@ def per_question(pipeline: Pipeline, episode, questions: list[str]) -> tuple[flo
 
 def cpu_section(tmp: Path, sizes: list[int], repeats: int) -> None:
     tmp.mkdir(parents=True, exist_ok=True)
-    questions = [q.question for q in load_questions("hm3d")[:repeats]]
+    # distinct questions per size: lite keeps a question's label distribution, which a repeat would not pay for
+    asked = list(dict.fromkeys(q.question for q in load_questions("hm3d")))[:repeats * len(sizes)]
     settings = ProjectionSettings(face_size=SIZE[0] // 4)
     blip2 = f"blip2:local:{make_tiny_blip2(tmp / 'blip2')}"
     rows = {"lite": ("lite", ""), "tiny-blip2": (blip2, ""), f"tiny-blip2 shortlist={SHORTLIST}":
@@ -105,9 +106,9 @@ def cpu_section(tmp: Path, sizes: list[int], repeats: int) -> None:
             pipeline = Pipeline(f"ours:model={spec},face_size={settings.face_size}{variant}", model=model,
                                 device="cpu", cache_dir=cache, show_progress=False)
         latency = []
-        for views in sizes:
+        for i, views in enumerate(sizes):
             prefix = replace(episode, frames=episode.frames[:views // 6])
-            opened, seconds = per_question(pipeline, prefix, questions)
+            opened, seconds = per_question(pipeline, prefix, asked[i * repeats:(i + 1) * repeats])
             latency.append(seconds)
             print(f"  {name:24s} {views // 6 * 6:6d} views  open + first {opened:7.2f} s  "
                   f"per question {seconds * 1000:8.1f} ms")

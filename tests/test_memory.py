@@ -75,6 +75,28 @@ def test_changed_and_added_frames_encode_only_themselves(blip2, episode_dir, tmp
     assert len(memory.views) == 42
 
 
+def test_a_warm_build_writes_no_record_and_a_changed_frame_rewrites_the_manifest(blip2, episode_dir, tmp_path,
+                                                                                 monkeypatch):
+    import time
+    from types import SimpleNamespace
+
+    from omnieqa.store import hashes
+
+    cache = tmp_path / "cache"
+    with monkeypatch.context() as patch:  # hashed "10 s after" the frames were written: trusted from now on
+        patch.setattr(hashes, "time", SimpleNamespace(time_ns=lambda: time.time_ns() + 10**10))
+        build_memory(load_episode(episode_dir), blip2, cache, SMALL, show_progress=False)
+    records = [next(cache.glob("*/settings.json")), next(cache.glob("*/episodes/*.json"))]
+    before = [os.stat(r).st_ino for r in records]
+    build_memory(load_episode(episode_dir), blip2, cache, SMALL, show_progress=False)
+    assert [os.stat(r).st_ino for r in records] == before, "atomic writes replace the file: none happened"
+    image = read_image(episode_dir / "01_bedroom.jpg")
+    write_image(episode_dir / "01_bedroom.jpg", np.ascontiguousarray(image[::-1]))
+    memory = build_memory(load_episode(episode_dir), blip2, cache, SMALL, show_progress=False)
+    assert os.stat(records[0]).st_ino == before[0] and os.stat(records[1]).st_ino != before[1]
+    assert json.loads(records[1].read_text())["frames"][0]["hash"] == memory.frame_hashes[0]
+
+
 @pytest.mark.parametrize("change", ["face size", "adapter", "model", "keep"])
 def test_other_settings_rebuild(blip2, tiny_blip2, tiny_clip, episode_dir, tmp_path, change):
     cache = tmp_path / "cache"

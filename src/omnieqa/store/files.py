@@ -127,9 +127,18 @@ def atomic_write(path: Path, data: bytes) -> None:
         tmp.write_bytes(data)
 
 
-def write_json(path: Path, document, indent: int | None = None) -> None:
-    """`document` as JSON in `path`, through `atomic_write`."""
-    atomic_write(path, json.dumps(document, indent=indent).encode())
+def write_json(path: Path, document, indent: int | None = None, unless_same: bool = False) -> bool:
+    """`document` as JSON in `path`, through `atomic_write`; with `unless_same`, not when the file already holds
+    exactly these bytes (a warm command then writes and syncs nothing). Returns whether it wrote."""
+    data = json.dumps(document, indent=indent).encode()
+    if unless_same:
+        try:
+            if path.read_bytes() == data:
+                return False
+        except OSError:
+            pass
+    atomic_write(path, data)
+    return True
 
 
 def save_figure(figure, path: Path) -> Path:

@@ -7,8 +7,9 @@
 Both are written (atomically) only once every frame of the build is stored, so a failed build leaves no memory
 but the frames it finished. An append to an open memory (`EpisodeMemory.extended`) adds its frames' records to
 the journal, O(new frames) bytes, after their files are stored; a build writes the whole manifest and then drops
-the journal. The manifest's hash records (`store.hashes`) let the next build trust a frame's hash
-instead of reading the frame again; a manifest that is unreadable or of other settings is ignored.
+the journal. A warm build, whose records are those on disk already, writes neither. The manifest's hash records
+(`store.hashes`) let the next build trust a frame's hash instead of reading the frame again; a manifest that is
+unreadable or of other settings is ignored.
 """
 
 from __future__ import annotations
@@ -66,14 +67,14 @@ def append_records(path: Path, settings_key: str, frames: Sequence[dict]) -> Non
 
 def write_settings(memory_root: Path, settings: dict) -> None:
     """settings.json of a memory: `settings` (model, description, projection, keep, ...) with the format."""
-    write_json(memory_root / "settings.json", {"format": FORMAT, **settings}, indent=2)
+    write_json(memory_root / "settings.json", {"format": FORMAT, **settings}, indent=2, unless_same=True)
 
 
 def write_manifest(path: Path, settings_key: str, episode: dict, frames: Sequence[dict], views: Sequence[str]) -> None:
     """An episode's manifest: `episode` ({"episode": name, "root": folder}), every frame's record ({hash record,
     "index", "path", "resolved"}) in order, and the candidate view ids."""
     write_json(path, {"format": FORMAT, "settings_key": settings_key, **episode, "frames": list(frames),
-                      "views": list(views)}, indent=1)
+                      "views": list(views)}, indent=1, unless_same=True)
     journal_path(path).unlink(missing_ok=True)  # its records are in the manifest now
 
 
