@@ -402,7 +402,7 @@ def test_eval_run_sets_the_memory_settings(openeqa, tiny_blip2, qwen_path, tmp_p
     assert result.exit_code == 0, result.output
     (settings,) = [json.loads(p.read_text()) for p in cache.glob("*/settings.json")]
     assert settings["projection"] == {"candidates": "cube", "face_size": 32, "interpolation": "bicubic"}
-    assert settings["keep"] == "embeddings" and settings["stored_keys"] == ["embedding"]
+    assert settings["keep"] == "embeddings" and settings["stored_keys"] == ["embedding", "itc"]
 
 
 @pytest.mark.parametrize("with_categories", [True, False], ids=["manifest-categories", "shipped-categories"])
