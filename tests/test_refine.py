@@ -422,11 +422,9 @@ def test_select_json_carries_angles_and_origins(sample_episode_dir, tmp_path, se
 
 
 def test_kept_probe_rows_change_no_result_and_are_each_memorys_own(lite_pipeline, sample_episode_dir, tmp_path):
-    """Probed views' prepared rows and embeddings are kept per memory (`probe_rows`): a question asked after others
-    gives, bit for bit, what a pipeline that keeps nothing gives; and an episode whose frames hold other pictures
-    under the same view names (the frames in reverse order) gets rows of its own."""
-    from omnieqa.probe_rows import probe_rows
-
+    """Probed views' prepared rows and embeddings are kept per memory (`EpisodeMemory.probes`): a question asked
+    after others gives, bit for bit, what a pipeline that keeps nothing gives; and an episode whose frames hold
+    other pictures under the same view names (the frames in reverse order) gets rows of its own."""
     pipeline, cache = lite_pipeline
     episode = load_episode(sample_episode_dir)
     frames = sorted(sample_episode_dir.glob("*.jpg"))
@@ -444,11 +442,11 @@ def test_kept_probe_rows_change_no_result_and_are_each_memorys_own(lite_pipeline
 
     for q in questions:
         pipeline.select(episode, q)
-    probed = list(probe_rows(pipeline.memory(episode))._rows)
+    probed = list(pipeline.memory(episode).probes._rows)
     assert probed
     for ep in (episode, turned):  # the same view names, other pixels: each memory's rows are its own
         memory = pipeline.memory(ep)
-        prepared, embedded = probe_rows(memory).get(memory, probed)
+        prepared, embedded = memory.probes.get(memory, probed)
         features = memory.view_features(probed)
         assert torch.equal(prepared["log_lift"], memory.model.prepare(features)["log_lift"])
         assert np.array_equal(embedded, memory.model.embed(features))

@@ -35,6 +35,7 @@ from .memory_encode import batched_frames, encode_frames, encode_missing, split_
 from .memory_settings import (MemoryNotFoundError, ProjectionSettings, frame_record, frame_views, missing_memory,
                               settings_key, write_records)
 from .models.base import Features, RelevanceModel, Scores, concat_features, description_key
+from .probe_rows import ProbeRows
 from .progress import progress_bar
 from .residency import MemoryBudget, joined, lower, state_bytes_per_view
 from .store import default_cache_dir, hash_recorded
@@ -68,6 +69,7 @@ class EpisodeMemory:
         self._features: Features | None = None
         self._prepared: Features | None = None
         self._embeddings: np.ndarray | None = None
+        self.probes = ProbeRows()  # refinement's probed views outside the layout, prepared (`omnieqa.probe_rows`)
         self._views: OrderedDict[str, Features] = OrderedDict()  # view store reads by name, latest last
         self._views_bytes = 0
         self._view_store: ViewStore | None = None

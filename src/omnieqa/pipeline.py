@@ -24,7 +24,6 @@ from .memory import KEEPS, EpisodeMemory, ProjectionSettings, build_memory
 from .models import Blip2Spec, LiteSpec, Scores, load_model, parse_spec
 from .store import default_cache_dir
 from .models.base import description_key
-from .probe_rows import probe_rows
 from .residency import MemoryBudget
 from .selection import Selection, earlier_similarity
 from .selectors import run_selector
@@ -297,7 +296,7 @@ class Pipeline:
     def _refine(self, memory: EpisodeMemory, result: SelectionResult, embeddings: np.ndarray,
                 index: dict[CandidateView, int]) -> RefinedViews:
         """`omnieqa.refine` of the result's chosen views; probes that are candidates (`index`: candidate -> its
-        position) reuse their scores, the others the memory's kept rows (`probe_rows`)."""
+        position) reuse their scores, the others the memory's kept rows (`EpisodeMemory.probes`)."""
         from .refine import Reserve, refine_views  # only a method that refines needs it
 
         on = self.config.selector.threshold_on
@@ -313,7 +312,7 @@ class Pipeline:
         def score(probes: Sequence[CandidateView]) -> tuple[np.ndarray, np.ndarray]:
             new = [v for v in dict.fromkeys(probes) if v not in probed and v not in index]
             if new:
-                prepared, embedded = probe_rows(memory).get(memory, new)
+                prepared, embedded = memory.probes.get(memory, new)
                 fresh = memory.model.score(prepared, [result.question])
                 probability = repeat(None) if fresh.probability is None else fresh.probability[0]
                 probed.update(zip(new, zip(fresh.score[0], probability, fresh.relevance(on)[0], embedded)))

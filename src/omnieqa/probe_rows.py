@@ -12,7 +12,6 @@ question or another, only stacks them and scores.
 from __future__ import annotations
 
 import threading
-import weakref
 from collections import OrderedDict
 from typing import Sequence
 
@@ -27,7 +26,9 @@ BUDGET = 32 << 20
 
 class ProbeRows:
     """Prepared features ({key: (1, ...) tensor}) and (D,) embedding of the probed views of one memory, the latest
-    used last, up to `budget` bytes. Thread-safe."""
+    used last, up to `budget` bytes. Thread-safe. Each memory object holds its own (`EpisodeMemory.probes`): rows
+    are known by the view alone, which names the same pixels only within one memory (an extended memory, another
+    episode's or another model's, is another object)."""
 
     def __init__(self, budget: int = BUDGET):
         self.budget = budget
@@ -63,21 +64,3 @@ class ProbeRows:
 
 def _nbytes(row: tuple[Features, np.ndarray]) -> int:
     return sum(t.nbytes for t in row[0].values()) + row[1].nbytes
-
-
-_OF_MEMORY: dict[int, ProbeRows] = {}
-_OF_MEMORY_LOCK = threading.Lock()
-
-
-def probe_rows(memory) -> ProbeRows:
-    """The `ProbeRows` of one memory object, made on first use and dropped when the memory is: rows are known by
-    the view alone, which names the same pixels only within one memory (an extended memory, another episode's or
-    another model's, is another object and gets rows of its own)."""
-    key = id(memory)
-    with _OF_MEMORY_LOCK:
-        rows = _OF_MEMORY.get(key)
-        if rows is None:
-            rows = _OF_MEMORY[key] = ProbeRows()
-            # dropped when the memory dies, before its id can name another object
-            weakref.finalize(memory, _OF_MEMORY.pop, key, None)
-    return rows
