@@ -30,7 +30,7 @@ import numpy as np
 from .checks import check_choice
 from .episode import Episode, Frame
 from .errors import EpisodeError, ParameterError, resumable
-from .growth import GrowingFeatures, Lineage
+from .growth import GrowingFeatures, Lineage, PartedRows
 from .memory_encode import batched_frames, encode_frames, encode_missing, split_per_frame
 from .memory_settings import (MemoryNotFoundError, ProjectionSettings, frame_record, frame_views, missing_memory,
                               settings_key, write_records)
@@ -250,9 +250,9 @@ class EpisodeMemory:
         if before != "mapped":  # every frame's states mapped once, O(frames), then only new frames'
             tip = [store.map(h, self.key, self.stored_keys) for h in self.frame_hashes]
             for key in self._mapped_keys():
-                lineage.features.replace(key, joined(tip, (key,))[key])
+                lineage.features.replace(key, PartedRows([part[key] for part in tip]))
         mapped = [store.map(h, self.key, self.stored_keys) for h in hashes]
-        return {**new, **{k: joined(mapped, (k,))[k] for k in self._mapped_keys()}}
+        return {**new, **{k: PartedRows([part[k] for part in mapped]) for k in self._mapped_keys()}}
 
     def score(self, questions: str | Sequence[str], shortlist: int | None = None) -> Scores:
         """(Q, N) relevance of every candidate view to each question; with a `shortlist` (BLIP-2), ITM on each
