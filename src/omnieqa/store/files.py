@@ -127,18 +127,17 @@ def atomic_write(path: Path, data: bytes) -> None:
         tmp.write_bytes(data)
 
 
-def write_json(path: Path, document, indent: int | None = None, unless_same: bool = False) -> bool:
+def write_json(path: Path, document, indent: int | None = None, unless_same: bool = False) -> None:
     """`document` as JSON in `path`, through `atomic_write`; with `unless_same`, not when the file already holds
-    exactly these bytes (a warm command then writes and syncs nothing). Returns whether it wrote."""
+    exactly these bytes (a warm command then writes and syncs nothing)."""
     data = json.dumps(document, indent=indent).encode()
     if unless_same:
         try:
             if path.read_bytes() == data:
-                return False
+                return
         except OSError:
             pass
     atomic_write(path, data)
-    return True
 
 
 def save_figure(figure, path: Path) -> Path:
