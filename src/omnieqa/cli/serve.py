@@ -13,7 +13,8 @@ _SERVED_MODEL = "lite"  # the relevance model kept loaded without --model (Relev
 
 @app.command()
 @user_errors
-@takes(serving=pick(ServePart), relevance=pick(RelevancePart, "model", "ram_budget", "device_budget"), method=pick(MethodPart, "method", "config"),
+@takes(serving=pick(ServePart), relevance=pick(RelevancePart, "model", "ram_budget", "device_budget"),
+       method=pick(MethodPart, "method", "config"),
        answering=pick(AnswererPart, "answerer", "base_url"), projection=pick(ProjectionPart, "face_size"),
        run=pick(RunPart, "cache", "device"))
 def serve(*, serving: ServePart, relevance: RelevancePart, method: MethodPart, answering: AnswererPart,
