@@ -16,6 +16,7 @@ import typer.main
 from rich.console import Console
 from rich.markup import escape
 
+from ..collector import paused_during_startup
 from ..errors import OmniEQAError, ParameterError, resumes
 
 # the exceptions typer raises for what it validates itself: click's, or (typer >= 0.24) those of its vendored copy
@@ -90,11 +91,15 @@ class _LazyCommands(MutableMapping):
 
 class _App(typer.core.TyperGroup):
     """The app's command group, built by typer for every run: its commands load when looked up
-    (`_LazyCommands`), and it reports errors with `_one_line_errors` while parsing its own options and running a
-    command (which parses the command's)."""
+    (`_LazyCommands`), it reports errors with `_one_line_errors` while parsing its own options and running a
+    command (which parses the command's), and it starts without the cycle collector (`collector`)."""
 
     def __init__(self, *, commands=None, **kwargs):
         super().__init__(commands=_LazyCommands(commands or {}), **kwargs)
+
+    def main(self, *args, **kwargs):
+        with paused_during_startup():
+            return super().main(*args, **kwargs)
 
     def make_context(self, *args, **kwargs):
         with _one_line_errors():

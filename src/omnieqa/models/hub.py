@@ -16,6 +16,7 @@ from pathlib import Path
 import transformers
 from packaging.version import Version
 
+from ..collector import work_begins
 from ..errors import MissingPackageError, OmniEQAError
 from ..store import HashLedger
 from .base import description_key
@@ -96,7 +97,9 @@ def _hub_kwargs(cls, source: str) -> dict:
 
 
 def load_pretrained(cls, source: str, dtype=None, **kwargs):
-    """`cls.from_pretrained(source)` with an error that names the source and the likely fix."""
+    """`cls.from_pretrained(source)` with an error that names the source and the likely fix. A checkpoint's
+    tensors are work: the cycle collector that start-up paused is on again first (`collector`)."""
+    work_begins()
     if dtype is not None:
         kwargs[_DTYPE_KW] = dtype
     if not Path(source).exists():

@@ -21,6 +21,7 @@ from fastapi.responses import JSONResponse, RedirectResponse, Response
 from pydantic import BaseModel, Field
 
 from ..answer import AnswerError
+from ..collector import work_begins
 from ..config import preset_names
 from ..errors import OmniEQAError
 from ..report import THUMB_W, footprint_thumbnail
@@ -289,4 +290,5 @@ def serve(config, host: str = "127.0.0.1", port: int = 8080, token: str | None =
     answerer = load_answerer(config.answerer, base_url=config.base_url, device=config.device) \
         if config.answerer else None
     app = create_app(Service(config, answerer=answerer), token, max_upload_bytes)
+    work_begins()  # a server runs for days: the cycle collector that start-up paused is on again
     uvicorn.run(app, host=host, port=port, log_level="warning")
