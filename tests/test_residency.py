@@ -180,3 +180,65 @@ def test_the_cli_selects_the_same_under_any_budget_and_refuses_a_bad_one_in_one_
     bad = runner.invoke(app, [*base, "--ram-budget", "lots"])
     assert bad.exit_code == 2 and bad.stderr.strip().splitlines() == [
         "error: --ram-budget 'lots': a size such as 512M, 8G or 1.5G (bytes, binary units), or auto"], bad.output
+
+
+def test_each_mapped_frame_file_takes_one_of_the_kernels_map_slots(tmp_path):
+    from omnieqa.residency import free_map_slots
+
+    if free_map_slots() is None:
+        pytest.skip("the kernel does not say how many maps a process may make (not Linux)")
+    files = []
+    for i in range(12):
+        (tmp_path / f"{i}.bin").write_bytes(bytes(4096))
+    before = free_map_slots()
+    files = [np.memmap(tmp_path / f"{i}.bin", dtype=np.uint8, mode="c") for i in range(12)]
+    assert before - free_map_slots() == len(files)
+
+
+@pytest.mark.parametrize("when", ["open", "append"])
+def test_more_frames_to_map_than_the_kernel_allows_is_refused_before_any_is_mapped(blip2, episode, tmp_path,
+                                                                                   monkeypatch, when):
+    """A memory whose states must be mapped from more frame files than the kernel's vm.max_map_count leaves is a
+    one-line ParameterError naming the limit and the --ram-budget that would avoid it, before any is mapped (mmap
+    itself fails with ENOMEM, which used to read as an unreadable frame and re-encoded it)."""
+    import omnieqa.residency as residency
+    from omnieqa.store import FrameStore
+
+    cache = tmp_path / "cache"
+    frames = len(episode.frames)
+    build_memory(episode, blip2, cache, SMALL, show_progress=False)  # every frame stored
+    small = build_memory(replace(episode, frames=episode.frames[:2]), blip2, cache, SMALL, show_progress=False,
+                         budget=MemoryBudget(ram=_fitting(blip2, episode, cache, 2)))
+    held = small.features()["vision"]  # in RAM; an append past the budget maps every frame's states
+    mapped = []
+    real_map = FrameStore.map
+    monkeypatch.setattr(FrameStore, "map", lambda self, *a: mapped.append(a) or real_map(self, *a))
+    monkeypatch.setattr(residency, "free_map_slots", lambda: residency.MAP_MARGIN + 1)  # room for one file
+    with pytest.raises(ParameterError, match=rf"from {frames - 1 if when == 'open' else frames} frame files.*"
+                                             r"vm\.max_map_count.*--ram-budget of at least \d+M"):
+        if when == "open":
+            build_memory(episode, blip2, cache, SMALL, show_progress=False, budget=TINY).features()
+        else:
+            small.extended(episode)
+    assert len(mapped) == (1 if when == "open" else 0), "the first frame (which sizes the states) only"
+    if when == "append":
+        assert small._lineage.level == "ram" and small.features()["vision"] is held, \
+            "a refused append leaves the memory as it was"
+        monkeypatch.setattr(residency, "free_map_slots", lambda: None)
+        _assert_scores_equal(small.extended(episode), build_memory(episode, blip2, cache, SMALL, show_progress=False))
+
+
+def test_a_map_the_kernel_refuses_is_an_error_not_a_frame_to_encode_again(blip2, episode, tmp_path, monkeypatch):
+    import errno
+
+    from omnieqa.store import FrameStore
+
+    memory = build_memory(episode, blip2, tmp_path / "cache", SMALL, show_progress=False)
+    store = FrameStore(memory.root)
+
+    def refused(*args, **kwargs):
+        raise OSError(errno.ENOMEM, "Cannot allocate memory")
+
+    monkeypatch.setattr(np, "memmap", refused)
+    with pytest.raises(OSError, match="Cannot allocate memory"):
+        store.map(memory.frame_hashes[0], memory.key, memory.stored_keys)

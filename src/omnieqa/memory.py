@@ -23,7 +23,7 @@ import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Callable, Literal, Sequence
 
 import numpy as np
 
@@ -37,7 +37,7 @@ from .memory_settings import (MemoryNotFoundError, ProjectionSettings, frame_rec
 from .models.base import Features, RelevanceModel, Scores, concat_features, description_key
 from .probe_rows import ProbeRows
 from .progress import progress_bar
-from .residency import MemoryBudget, joined, lower, state_bytes_per_view
+from .residency import MemoryBudget, check_map_slots, joined, lower, state_bytes_per_view
 from .store import default_cache_dir, hash_recorded
 from .store.frames import FORMAT, FrameStore
 from .store.manifests import append_records, episode_id, known_hashes, manifest_path
@@ -124,7 +124,8 @@ class EpisodeMemory:
         budget puts them there, which is decided here, from the first frame, for the lineage."""
         store = FrameStore(self.root)
         first = self._frame_features(store, self.episode.frames[0], self.frame_hashes[0], mapped=True)
-        mapped = self._level(state_bytes_per_view(first, self.model.state_keys) * len(self.views)) == "mapped"
+        state_bytes = state_bytes_per_view(first, self.model.state_keys) * len(self.views)
+        mapped = self._level(state_bytes, files_to_map=lambda before: len(self.frame_hashes) - 1) == "mapped"
         parts = [first if i == 0 else self._frame_features(store, frame, frame_hash, mapped)
                  for i, (frame, frame_hash) in enumerate(zip(self.episode.frames, self.frame_hashes))]
         return joined(parts, self._mapped_keys() if mapped else ())
@@ -141,14 +142,20 @@ class EpisodeMemory:
     def _mapped_keys(self) -> tuple[str, ...]:
         return tuple(k for k in self.model.state_keys if k in self.stored_keys)
 
-    def _level(self, state_bytes: int, lineage: Lineage | None = None) -> str:
+    def _level(self, state_bytes: int, lineage: Lineage | None = None,
+               files_to_map: Callable[[str | None], int] | None = None) -> str:
         """The level (`omnieqa.residency`) of this memory's lineage (or `lineage`) for states of `state_bytes`
-        in all: decided on first use, and only ever lowered (an append past the budget), never raised."""
+        in all: decided on first use, and only ever lowered (an append past the budget), never raised. Where it
+        is "mapped", `files_to_map(level before)` frame files are about to be mapped: a ParameterError before
+        anything changes if the kernel would refuse that many maps."""
         lineage = lineage or self._lineage
         with lineage.lock:
             level = self.budget.level(state_bytes, getattr(self.model, "device", "cpu"))
-            lineage.level = level if lineage.level is None else lower(lineage.level, level)
-            return lineage.level
+            level = level if lineage.level is None else lower(lineage.level, level)
+            if level == "mapped" and files_to_map is not None:
+                check_map_slots(files_to_map(lineage.level), state_bytes)
+            lineage.level = level
+            return level
 
     def embeddings(self) -> np.ndarray:
         """(N, D) L2-normalised view embeddings, read-only: computed once per memory object from its own
@@ -241,7 +248,9 @@ class EpisodeMemory:
         memories keep their own."""
         before = lineage.level
         rows = lineage.features.length + next(iter(new.values())).shape[0]
-        level = self._level(state_bytes_per_view(new, self.model.state_keys) * rows, lineage)
+        state_bytes = state_bytes_per_view(new, self.model.state_keys) * rows
+        level = self._level(state_bytes, lineage, lambda before: len(hashes) + (
+            len(self.frame_hashes) if before != "mapped" else 0))
         if before == "device" and level != "device" and lineage.prepared is not None:
             for key in self._mapped_keys():
                 lineage.prepared.drop(key)

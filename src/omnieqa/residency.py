@@ -79,6 +79,36 @@ class MemoryBudget:
         return "ram" if state_bytes <= self.ram_bytes() else "mapped"
 
 
+# Maps left for what else the process maps while a memory is mapped: libraries, allocator arenas, torch's pools.
+MAP_MARGIN = 4096
+
+
+def free_map_slots() -> int | None:
+    """How many more memory maps this process may make: Linux's vm.max_map_count less the maps it holds; None
+    where the kernel does not say."""
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            limit = int(f.read())
+        with open("/proc/self/maps", "rb") as f:
+            held = sum(1 for _ in f)
+    except (OSError, ValueError):
+        return None
+    return limit - held
+
+
+def check_map_slots(files: int, state_bytes: int) -> None:
+    """ParameterError, before any is mapped, when mapping `files` more frame files (one map each) would pass the
+    kernel's limit on a process's maps, where mmap fails; `state_bytes`, the states' size, is named for the
+    --ram-budget that would hold them in RAM instead."""
+    free = free_map_slots()
+    if free is None or files <= free - MAP_MARGIN:
+        return
+    raise ParameterError(f"the states are memory-mapped from {files} frame files, one map each, but the kernel lets "
+                         f"this process make {max(free, 0)} more (vm.max_map_count): raise it (sysctl -w "
+                         f"vm.max_map_count={files + (1 << 16)}), or give a --ram-budget of at least "
+                         f"{-(-state_bytes // (1 << 20))}M to keep them in RAM")
+
+
 def lower(a: Level, b: Level) -> Level:
     """The leaner of two levels."""
     return a if LEVELS.index(a) >= LEVELS.index(b) else b

@@ -11,6 +11,7 @@ atomically (`store.files`), so concurrent writers of the same frame (engines' wo
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 from pathlib import Path
@@ -93,7 +94,11 @@ class FrameStore:
             for name, info in header.items():
                 begin, end = (8 + size + offset for offset in info["data_offsets"])
                 tensors[name] = torch.from_numpy(data[begin:end]).view(_DTYPES[info["dtype"]]).reshape(info["shape"])
-        except (OSError, ValueError, KeyError, TypeError, RuntimeError):
+        except OSError as exc:
+            if exc.errno == errno.ENOMEM:  # out of maps or address space: the file is fine, re-encoding it is not
+                raise
+            return None
+        except (ValueError, KeyError, TypeError, RuntimeError):
             return None
         return tensors if metadata.get("checksum") == tensor_checksum(tensors) else None
 
