@@ -549,6 +549,7 @@ def lite_rows(ctx: Context) -> dict:
     from omnieqa.memory import ProjectionSettings, build_memory
     from omnieqa.models.lite import LiteRelevance
     from omnieqa.models.lite_vision import HEAD
+    from omnieqa.onnx_cpu import import_onnxruntime
 
     cache = ctx.work / "lite-cache"
     os.environ["OMNIEQA_CACHE"] = str(cache)
@@ -566,7 +567,7 @@ def lite_rows(ctx: Context) -> dict:
                                                f"{rates['cpu'][0]:.1f} views/s", f"{views} cube faces")}
     label = "lite: ONNX Runtime CUDA provider forward"
     try:
-        import onnxruntime as ort
+        ort = import_onnxruntime()
     except ImportError:
         out[label] = {**row(None, ""), "status": "skipped: onnxruntime not installed"}
         return out

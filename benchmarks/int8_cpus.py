@@ -30,9 +30,9 @@ SESSIONS = ("ONNX Runtime default", "lite (OnnxModel)")
 def child(int8: str, pixels: str, out: str) -> None:
     """Run the int8 model on the saved pixels in both sessions on this (possibly emulated) CPU; save the outputs
     and whether NumPy's CPUID dispatch found VNNI here."""
-    import onnxruntime as ort
+    from omnieqa.onnx_cpu import OnnxSession, cpu_features, import_onnxruntime  # lite's session, without torch
 
-    from omnieqa.onnx_cpu import OnnxSession, cpu_features  # lite's session (OnnxModel is one), without torch
+    ort = import_onnxruntime()
 
     px = np.load(pixels)
     options = ort.SessionOptions()

@@ -542,3 +542,28 @@ def test_cache_holds_everything_select_writes_when_home_is_unwritable(sample_epi
         assert json.loads(done.stdout)["selected"]
     assert list((cache / "lite").glob("labels-*.npy")) and (cache / "file-hashes.json").is_file()
     assert len([p for p in cache.glob("*/settings.json")]) == 2 and list(work.iterdir()) == []
+
+
+def test_a_select_with_its_report_writes_nothing_in_the_home_and_sends_no_telemetry(sample_episode_dir, tmp_path,
+                                                                                    seed_lite):
+    """A writable HOME, none of the variables that point libraries elsewhere: `select --model lite --cache DIR`,
+    its report drawn, leaves the home empty. ONNX Runtime's Linux telemetry kept a device id there (and uploads a
+    process event) unless ORT_DISABLE_TELEMETRY is set before it loads; matplotlib its font cache."""
+    import subprocess
+    import sys
+
+    episode, home, cache = tmp_path / "ep", tmp_path / "home", seed_lite(tmp_path / "cache")
+    episode.mkdir()
+    home.mkdir()
+    shutil.copy(sample_episode_dir / "01_bedroom.jpg", episode)
+    # ONNX Runtime keeps its telemetry off by itself on CI machines (it reads these), which would hide a regression
+    ci = ("CI", "GITHUB_ACTIONS", "GITLAB_CI", "CIRCLECI", "TF_BUILD", "TRAVIS", "JENKINS_URL", "BUILDKITE")
+    gone = ("OMNIEQA_CACHE", "XDG_CACHE_HOME", "XDG_CONFIG_HOME", "MPLCONFIGDIR", "ORT_DISABLE_TELEMETRY", *ci)
+    env = {k: v for k, v in os.environ.items() if k not in gone} | {"HOME": str(home)}
+    done = subprocess.run([sys.executable, "-m", "omnieqa.cli", "select", str(episode), "Where is the bed?",
+                           "--model", "lite", "--face-size", "32", "--cache", str(cache), "--out",
+                           str(tmp_path / "out"), "-q"], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "out" / "report.html").is_file() and list((cache / "matplotlib").iterdir())
+    assert [p for p in home.rglob("*")] == []
+    assert "telemetry" not in done.stderr and "matplotlib" not in done.stderr, done.stderr

@@ -4,6 +4,7 @@ emulated under qemu-user (`benchmarks/int8_cpus.py`, where importing torch takes
 
 from __future__ import annotations
 
+import os
 import platform
 from pathlib import Path
 
@@ -32,12 +33,22 @@ def saturating_int8_cpu(machine: str | None = None, features: dict[str, bool] | 
     return not (cpu_features() if features is None else features).get("AVX512VNNI", False)
 
 
+def import_onnxruntime():
+    """The onnxruntime module, imported with its telemetry off: its recent Linux and macOS builds (1.32 here)
+    upload a process event to Microsoft and keep a device id under ~/.cache, outside the cache and the machine,
+    unless ORT_DISABLE_TELEMETRY is set before it loads (a user's own setting wins)."""
+    os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
+    import onnxruntime
+
+    return onnxruntime
+
+
 class OnnxSession:
     """An exported model in an ONNX Runtime session on the CPU, with exact int8 kernels where the fast ones
     saturate; `run` takes and gives NumPy arrays."""
 
     def __init__(self, path: Path, threads: int):
-        import onnxruntime as ort
+        ort = import_onnxruntime()
 
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads

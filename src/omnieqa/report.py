@@ -28,7 +28,7 @@ import numpy as np
 from .episode import Episode
 from .errors import counted
 from .images import write_image
-from .store import atomic_write, save_figure
+from .store import atomic_write, new_figure, save_figure
 from .layouts import parse_view_name
 from .projection import in_view
 from .projection.geometry import equirect_directions
@@ -62,13 +62,6 @@ def footprint_thumbnail(frame_rgb: np.ndarray, face: str | None, width: int = TH
     return np.ascontiguousarray(out)
 
 
-def _figure(width_in: float = 8.0, height_in: float = 3.2):
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width_in, height_in), dpi=110, layout="constrained")
-    return fig, fig.add_subplot()
-
-
 SUMMARY_ABOVE = 2000  # candidate views past which the plots summarise: one mark each was a smear of colour
 TIME_BINS = 200       # the summary timeline's most bins: about 4 px each on its axes
 MAX_GROUPS = 8        # face groups the summary draws a line each for; more are pooled into one
@@ -81,7 +74,7 @@ def score_distribution_figure(relevance: np.ndarray, chosen: Sequence[int], labe
     of the most relevant views, which are the chosen ones. Past `SUMMARY_ABOVE` candidates the counts are on a
     log scale, so the few views above gamma still show beside the many below; ranks of near-equal relevance share
     one label ("1,3"). Views without a score (-inf: outside a shortlist) are counted in the axis label."""
-    fig, ax = _figure()
+    fig, ax = new_figure(8.0, 3.2)
     finite = relevance[np.isfinite(relevance)]
     ax.hist(finite, bins=min(60, max(10, finite.size // 8)), color="#8aa4c8", edgecolor="white")
     if relevance.size > SUMMARY_ABOVE:
@@ -182,7 +175,7 @@ def timeline_figure(views: Sequence[CandidateView], relevance: np.ndarray, chose
     """Relevance of every candidate over the episode, by frame and face group, gamma's line and the chosen ones
     ringed and numbered, as a matplotlib Figure. Past `SUMMARY_ABOVE` candidates, per-bin summaries
     (`_timeline_summary`) instead of a mark per view; the chosen ones are still drawn one by one."""
-    fig, ax = _figure(9.0, 3.2)
+    fig, ax = new_figure(9.0, 3.2)
     frames = np.array([v.frame for v in views])
     names = np.array([v.face or "frame" for v in views])
     xlabel = "frame (time order)"

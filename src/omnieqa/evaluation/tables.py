@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from ..selection import FALLBACKS
-from ..store import atomic_write, save_figure
+from ..store import atomic_write, new_figure, save_figure
 from .judge import llm_match
 from .openeqa import CATEGORIES, load_questions
 from .runs import Key, record_key
@@ -148,10 +148,7 @@ def table_s4(res: Results, k: int) -> Table:
 
 
 def figure_vs_k(res: Results, path: Path) -> Path:
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(7, 4), dpi=110, layout="constrained")
-    ax = fig.add_subplot()
+    fig, ax = new_figure(7.0, 4.0)
     ks = res.ks()
     for m, s in res.groups():
         values = [res.score(res.keys(m, s, k)) for k in ks]

@@ -32,7 +32,8 @@ import torch
 
 from ..errors import OmniEQAError
 from ..store import HashLedger, publish, remove_orphans, replacing, scratch_folder
-from ..onnx_cpu import OnnxSession, cpu_features, saturating_int8_cpu  # noqa: F401 (lite's names for them)
+from ..onnx_cpu import (OnnxSession, cpu_features, import_onnxruntime,  # noqa: F401 (lite's names for them)
+                        saturating_int8_cpu)
 
 # 448 px, not the 224 px Lite0 was trained at: objects in a 90-degree face are small, and on the evidence set's fit
 # half 448 px ranks the evidence best of 320-512 px (docs/lite.md, "How the input size and the pooling were chosen");
@@ -128,7 +129,7 @@ def _threads() -> int:
 def export_onnx(model: _Head, path: Path, size: int = INPUT_SIZE) -> Path:
     """Export `model` for (N, 3, size, size) inputs to `path` (atomically), verified against its own torch output
     on random and flat inputs."""
-    import onnxruntime as ort
+    ort = import_onnxruntime()
 
     probe = torch.cat([torch.randn(2, 3, size, size, generator=torch.Generator().manual_seed(0)),
                        torch.zeros(1, 3, size, size)])
@@ -164,6 +165,7 @@ def quantise_onnx(fp32: Path, path: Path, pixels: np.ndarray) -> Path:
     """Quantise the fp32 export `fp32` to int8 at `path` (atomically) by the module docstring's recipe, activation
     ranges from `pixels` (V, 3, S, S), and check it against the fp32 export on them: every pooled feature's cosine
     >= INT8_MIN_COSINE and the same top-1 class for >= INT8_MIN_TOP1 of them, else ExportError."""
+    import_onnxruntime()  # its telemetry off before the quantiser loads it
     from onnxruntime import quantization as q
 
     class Reader(q.CalibrationDataReader):

@@ -140,6 +140,20 @@ def write_json(path: Path, document, indent: int | None = None, unless_same: boo
     atomic_write(path, data)
 
 
+def new_figure(width_in: float, height_in: float):
+    """(figure, axes) of a new matplotlib Figure (110 dpi, constrained layout). Before matplotlib's first import
+    its config and font cache folder is put in the cache folder ($MPLCONFIGDIR, unless the user set one), so a
+    report writes nothing outside it (by default matplotlib writes under the home, and where that is unwritable
+    warns and makes a temporary folder on every run)."""
+    from .cache import default_cache_dir
+
+    os.environ.setdefault("MPLCONFIGDIR", str(default_cache_dir() / "matplotlib"))
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(width_in, height_in), dpi=110, layout="constrained")
+    return figure, figure.add_subplot()
+
+
 def save_figure(figure, path: Path) -> Path:
     """A matplotlib figure saved at `path` (its format from the suffix, PNG without one), through `replacing`."""
     with replacing(path) as tmp:
