@@ -15,8 +15,8 @@ from omnieqa.episode import load_episode
 from omnieqa.episode_types import Episode, Frame
 from omnieqa.pipeline import Pipeline, SelectionResult
 from omnieqa.projection import FACES
-from omnieqa.report import (SUMMARY_ABOVE, TIME_BINS, frame_bin_edges, rank_labels, score_distribution_figure,
-                            time_bins, timeline_figure, write_selection_report)
+from omnieqa.report import (MAX_GROUPS, SUMMARY_ABOVE, TIME_BINS, frame_bin_edges, rank_labels,
+                            score_distribution_figure, time_bins, timeline_figure, write_selection_report)
 from omnieqa.selection import dags, earlier_similarity
 from omnieqa.views import CandidateView, view_layout
 
@@ -162,3 +162,26 @@ def test_the_report_of_20000_views_stays_the_size_of_a_short_ones(sample_episode
         sizes[n] = len(page.read_text())
         assert len(json.loads((out / "selection.json").read_text())["candidates"]) == n
     assert abs(sizes[20_000] - sizes[300]) < 64, sizes
+
+
+def test_a_timeline_of_many_face_groups_keeps_its_axes():
+    """`ring:126`: 126 face groups got a legend entry each, which squeezed the axes to nothing (matplotlib warned
+    that constrained layout collapsed them). Past `MAX_GROUPS` groups all views share one mark and one entry; every
+    view is still marked."""
+    import warnings
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from omnieqa.layouts import parse_layout
+
+    faces = parse_layout("ring:126").names
+    views = [CandidateView(f, face) for f in range(5) for face in faces]
+    relevance = _relevance(len(views))
+    fig = timeline_figure(views, relevance, [0, 1, 2], "match probability", 0.3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the collapse was only a warning
+        FigureCanvasAgg(fig).draw()
+    ax = fig.axes[0]
+    assert len(fig.legends[0].get_texts()) <= MAX_GROUPS + 1
+    assert ax.get_window_extent().height > 0.5 * fig.bbox.height
+    assert sum(len(line.get_xdata()) for line in ax.lines if line.get_markersize() == 3) == len(views)

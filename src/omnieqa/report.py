@@ -173,7 +173,8 @@ def _timeline_summary(ax, frames: np.ndarray, names: np.ndarray, relevance: np.n
 def timeline_figure(views: Sequence[CandidateView], relevance: np.ndarray, chosen: Sequence[int], label: str,
                     gamma: float | None):
     """Relevance of every candidate over the episode, by frame and face group, gamma's line and the chosen ones
-    ringed and numbered, as a matplotlib Figure. Past `SUMMARY_ABOVE` candidates, per-bin summaries
+    ringed and numbered, as a matplotlib Figure. Past `MAX_GROUPS` face groups (`ring:126`) one colour for all:
+    a legend entry each had squeezed the axes to nothing. Past `SUMMARY_ABOVE` candidates, per-bin summaries
     (`_timeline_summary`) instead of a mark per view; the chosen ones are still drawn one by one."""
     fig, ax = new_figure(9.0, 3.2)
     frames = np.array([v.frame for v in views])
@@ -182,9 +183,11 @@ def timeline_figure(views: Sequence[CandidateView], relevance: np.ndarray, chose
     if len(views) > SUMMARY_ABOVE:
         xlabel += f", bins of {counted(_timeline_summary(ax, frames, names, relevance), 'frame')}"
     else:
-        for name in dict.fromkeys(names):
-            sel = names == name
-            ax.plot(frames[sel], relevance[sel], marker="o", markersize=3, linestyle="none", label=name, alpha=0.8)
+        groups = list(dict.fromkeys(names))
+        for name in groups if len(groups) <= MAX_GROUPS else [None]:
+            sel = names == name if name is not None else slice(None)
+            ax.plot(frames[sel], relevance[sel], marker="o", markersize=3, linestyle="none", alpha=0.8,
+                    label=name or f"views of {len(groups)} face groups")
     if gamma is not None:
         ax.axhline(gamma, color="#c0392b", linestyle="--", linewidth=1)
     for rank, i in enumerate(chosen, 1):
