@@ -382,3 +382,18 @@ def test_a_read_only_embedding_array_is_checked_once_and_selects_as_a_fresh_copy
     assert dags(scores, writable, 5, 0.2, 0.9) == dags(scores, writable.copy(), 5, 0.2, 0.9)
     with pytest.raises(ValueError, match="must be \\(39, D\\) for 39 scores"):
         dags(scores[:39], emb, 5, 0.2, 0.9)
+
+
+def test_the_kept_checked_form_goes_with_its_array():
+    """The checked float64 copy of the last read-only array (120 MB for 20k BLIP-2 views) is let go with the
+    array, not kept until another array is checked."""
+    import weakref
+
+    from omnieqa import selection
+
+    emb = np.random.default_rng(4).normal(size=(30, 8)).astype(np.float32)
+    emb.setflags(write=False)
+    dags(np.linspace(0, 1, 30), emb, 3, 0.2, 0.9)
+    kept = weakref.ref(selection._last_checked[1])
+    del emb
+    assert selection._last_checked is None and kept() is None

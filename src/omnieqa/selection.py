@@ -54,6 +54,13 @@ def _check_k(k: int) -> int:
 _last_checked: tuple | None = None  # (weak reference to the last read-only input, its checked form)
 
 
+def _forget_checked(ref: weakref.ref) -> None:
+    """The last read-only input is gone: so goes its checked form (120 MB for 20k views of BLIP-2)."""
+    global _last_checked
+    if _last_checked is not None and _last_checked[0] is ref:
+        _last_checked = None
+
+
 def _check_embeddings(embeddings, n: int) -> np.ndarray:
     """(N, D) float64 unit rows of `embeddings`, checked. The checked form of a read-only array (a memory's
     embeddings, which every question selects with) is kept for the next call with that same array: converting
@@ -73,7 +80,7 @@ def _check_embeddings(embeddings, n: int) -> np.ndarray:
     checked = emb if np.all(np.abs(squared - 1.0) < 2e-6) else emb / np.sqrt(squared)[:, None]
     if isinstance(embeddings, np.ndarray) and not embeddings.flags.writeable:
         checked.setflags(write=False)
-        _last_checked = (weakref.ref(embeddings), checked)
+        _last_checked = (weakref.ref(embeddings, _forget_checked), checked)
     return checked
 
 
