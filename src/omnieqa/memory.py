@@ -37,7 +37,7 @@ from .memory_settings import (MemoryNotFoundError, ProjectionSettings, frame_rec
 from .models.base import Features, RelevanceModel, Scores, concat_features, description_key
 from .probe_rows import ProbeRows
 from .progress import progress_bar
-from .residency import MemoryBudget, check_map_slots, joined, lower, state_bytes_per_view
+from .residency import MemoryBudget, joined, next_level, state_bytes_per_view
 from .store import default_cache_dir, hash_recorded
 from .store.frames import FORMAT, FrameStore
 from .store.manifests import append_records, episode_id, known_hashes, manifest_path
@@ -144,18 +144,13 @@ class EpisodeMemory:
 
     def _level(self, state_bytes: int, lineage: Lineage | None = None,
                files_to_map: Callable[[str | None], int] | None = None) -> str:
-        """The level (`omnieqa.residency`) of this memory's lineage (or `lineage`) for states of `state_bytes`
-        in all: decided on first use, and only ever lowered (an append past the budget), never raised. Where it
-        is "mapped", `files_to_map(level before)` frame files are about to be mapped: a ParameterError before
-        anything changes if the kernel would refuse that many maps."""
+        """The level (`omnieqa.residency.next_level`) of this memory's lineage (or `lineage`) for states of
+        `state_bytes` in all: decided on first use, and only ever lowered (an append past the budget)."""
         lineage = lineage or self._lineage
         with lineage.lock:
-            level = self.budget.level(state_bytes, getattr(self.model, "device", "cpu"))
-            level = level if lineage.level is None else lower(lineage.level, level)
-            if level == "mapped" and files_to_map is not None:
-                check_map_slots(files_to_map(lineage.level), state_bytes)
-            lineage.level = level
-            return level
+            lineage.level = next_level(lineage.level, self.budget, state_bytes, getattr(self.model, "device", "cpu"),
+                                       files_to_map)
+            return lineage.level
 
     def embeddings(self) -> np.ndarray:
         """(N, D) L2-normalised view embeddings, read-only: computed once per memory object from its own

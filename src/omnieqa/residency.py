@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import re
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Callable, Literal, Sequence
 
 import torch
 
@@ -112,6 +112,18 @@ def check_map_slots(files: int, state_bytes: int) -> None:
 def lower(a: Level, b: Level) -> Level:
     """The leaner of two levels."""
     return a if LEVELS.index(a) >= LEVELS.index(b) else b
+
+
+def next_level(current: Level | None, budget: MemoryBudget, state_bytes: int, device: torch.device | str,
+               files_to_map: Callable[[Level | None], int] | None = None) -> Level:
+    """The level of states of `state_bytes` in all under `budget`, never above `current` (a lineage's level only
+    goes down). Where it is "mapped", `files_to_map(current)` frame files are about to be mapped: a ParameterError
+    first, before anything changes, if the kernel would refuse that many maps (`check_map_slots`)."""
+    level = budget.level(state_bytes, device)
+    level = level if current is None else lower(current, level)
+    if level == "mapped" and files_to_map is not None:
+        check_map_slots(files_to_map(current), state_bytes)
+    return level
 
 
 def joined(parts: Sequence[Features], mapped: Sequence[str] = ()) -> Features:
