@@ -131,6 +131,21 @@ def test_a_long_histogram_keeps_its_marks_legible():
 
 def test_near_equal_ranks_share_a_label():
     assert rank_labels(np.array([0.5, 0.9, 0.5001, 0.95]), 0.01) == [(0.5, "1,3"), (0.9, "2"), (0.95, "4")]
+    assert rank_labels(np.array([0.5, 0.5001]), 0.01, [2, 5]) == [(0.5, "2,5")]
+
+
+def test_ranks_ringed_at_one_frame_and_relevance_share_a_timeline_label():
+    """Views 1 and 3 of frame 2 at almost the same relevance were two numbers drawn over each other; the same
+    relevance at another frame keeps its own label."""
+    views = [CandidateView(f, face) for f in range(4) for face in FACES]
+    relevance = np.linspace(0.0, 0.5, len(views))
+    chosen = [13, 2, 14, 20]  # frame 2, frame 0, frame 2, frame 3
+    relevance[14] = relevance[13] + 1e-4
+    relevance[20] = relevance[13]
+    ax = timeline_figure(views, relevance, chosen, "match probability", None).axes[0]
+    labels = sorted((t.get_text(), t.xy[0]) for t in ax.texts)
+    assert labels == [("1,3", 2), ("2", 0), ("4", 3)]
+    assert len([line for line in ax.lines if line.get_markersize() == 11]) == len(chosen), "every view ringed"
 
 
 def _long_result(sample_episode_dir, n: int, cache):

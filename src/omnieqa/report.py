@@ -66,6 +66,7 @@ SUMMARY_ABOVE = 2000  # candidate views past which the plots summarise: one mark
 TIME_BINS = 200       # the summary timeline's most bins: about 4 px each on its axes
 MAX_GROUPS = 8        # face groups the summary draws a line each for; more are pooled into one
 _LABEL_GAP = 0.012    # ranks whose relevance lies closer than this share of the axis share one label
+_TIMELINE_GAP = 0.05  # the same on the timeline's vertical axis, where an 8 pt label is about 5% of its height
 
 
 def score_distribution_figure(relevance: np.ndarray, chosen: Sequence[int], label: str, gamma: float | None):
@@ -95,16 +96,17 @@ def score_distribution_figure(relevance: np.ndarray, chosen: Sequence[int], labe
     return fig
 
 
-def rank_labels(values: np.ndarray, gap: float) -> list[tuple[float, str]]:
-    """The labels of ranked marks at (K,) `values` (rank r at values[r - 1]): marks closer than `gap` to the
-    previous one in value order share one label at their first mark, ranks joined by commas."""
+def rank_labels(values: np.ndarray, gap: float, ranks: Sequence[int] | None = None) -> list[tuple[float, str]]:
+    """The labels of ranked marks at (K,) `values` (rank `ranks[j]`, default j + 1, at values[j]): marks closer
+    than `gap` to the previous one in value order share one label at their first mark, ranks joined by commas."""
+    ranks = list(range(1, len(values) + 1)) if ranks is None else list(ranks)
     labels: list[tuple[float, list[int]]] = []
     last = None
     for i in np.argsort(values, kind="stable"):
         if last is not None and values[i] - last < gap:
-            labels[-1][1].append(int(i) + 1)
+            labels[-1][1].append(ranks[i])
         else:
-            labels.append((float(values[i]), [int(i) + 1]))
+            labels.append((float(values[i]), [ranks[i]]))
         last = values[i]
     return [(x, ",".join(map(str, sorted(ranks)))) for x, ranks in labels]
 
@@ -190,9 +192,14 @@ def timeline_figure(views: Sequence[CandidateView], relevance: np.ndarray, chose
                     label=name or f"views of {len(groups)} face groups")
     if gamma is not None:
         ax.axhline(gamma, color="#c0392b", linestyle="--", linewidth=1)
-    for rank, i in enumerate(chosen, 1):
+    for i in chosen:
         ax.plot(frames[i], relevance[i], marker="o", markersize=11, markerfacecolor="none", color="#e67e22")
-        ax.annotate(str(rank), (frames[i], relevance[i]), xytext=(5, 5), textcoords="offset points", fontsize=8)
+    finite = relevance[np.isfinite(relevance)]
+    gap = _TIMELINE_GAP * (float(np.ptp(finite)) or 1.0) if finite.size else 0.0
+    for frame in dict.fromkeys(frames[list(chosen)].tolist()):  # ranks ringed at one frame and relevance share a label
+        at = [j for j, i in enumerate(chosen) if frames[i] == frame]
+        for y, text in rank_labels(relevance[[chosen[j] for j in at]], gap, [j + 1 for j in at]):
+            ax.annotate(text, (frame, y), xytext=(5, 5), textcoords="offset points", fontsize=8)
     from matplotlib.ticker import MaxNLocator
 
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
