@@ -52,10 +52,10 @@ qemu:
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq qemu-user >/dev/null; fi
 
 # The tests wait for events (a line, a file), never for a deadline, so they run side by side: one worker per core
-# (pytest-xdist), at most 4, since each Ray test starts a cluster of its own. On 2 cores the suite takes about 4
-# minutes instead of 6.5.
+# (pytest-xdist), at most 4; the Ray tests share one worker and its cluster (tests/conftest.py). On 2 cores the
+# suite takes about 4 minutes instead of 6.5.
 test: $(STAMP) chromium qemu
-	$(PY) -m pytest -q --numprocesses auto --maxprocesses 4
+	$(PY) -m pytest -q --numprocesses auto --maxprocesses 4 --dist loadgroup
 
 $(VENV)/.omnieqa-bench: $(STAMP)
 	@$(PIP) install -e ".[test,render,serve,ray,recordings,bench]" 2>&1 | grep -v "^WARNING: Location" || true

@@ -116,3 +116,11 @@ class CountingModel:
             raise KeyboardInterrupt("simulated kill")
         self.encoded += len(views)
         return self.inner.encode(views)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (`make test`), the tests that use the session's Ray cluster run on one worker
+    (`--dist loadgroup`): spread over two, each worker started a cluster of its own on the same cores."""
+    for item in items:
+        if "ray_cluster" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("ray"))

@@ -11,7 +11,6 @@ import shutil
 import signal
 import socket
 import threading
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -461,7 +460,6 @@ def _free_port() -> int:
 
 def test_unreachable_cluster_and_misused_options_are_one_line_errors(episodes, tmp_path):
     address = f"127.0.0.1:{_free_port()}"
-    start = time.perf_counter()
     result = runner.invoke(app, ["ingest", str(episodes / "site" / "walk0"), "--out", str(tmp_path), "--model",
                                  "lite", "--engine", "ray", "--ray-address", address])
     assert result.exit_code == 2 and f"--ray-address {address}: no Ray cluster answers there" in result.output
