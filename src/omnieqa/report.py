@@ -85,8 +85,7 @@ def score_distribution_figure(relevance: np.ndarray, chosen: Sequence[int], labe
     top = ax.get_xaxis_transform()  # x in data, y in axes fractions: the same place on a linear or log scale
     for i in chosen:
         ax.plot([relevance[i]], [0.92], marker="v", color="#e67e22", markersize=9, transform=top)
-    span = float(np.ptp(finite)) if finite.size else 0.0
-    for x, text in rank_labels(relevance[list(chosen)], _LABEL_GAP * (span or 1.0)):
+    for x, text in rank_labels(relevance[list(chosen)], _label_gap(finite, _LABEL_GAP)):
         ax.annotate(text, (x, 0.95), xycoords=top, ha="center", fontsize=8)
     ax.plot([], [], marker="v", color="#e67e22", linestyle="none", label="selected (rank)")
     unscored = relevance.size - finite.size
@@ -94,6 +93,11 @@ def score_distribution_figure(relevance: np.ndarray, chosen: Sequence[int], labe
     ax.set_ylabel("candidate views" + (" (log scale)" if relevance.size > SUMMARY_ABOVE else ""))
     fig.legend(loc="outside upper center", fontsize=8, ncol=2, frameon=False)
     return fig
+
+
+def _label_gap(finite: np.ndarray, share: float) -> float:
+    """`share` of the span of the (finite) relevance values an axis shows: closer ranks share a label."""
+    return share * ((float(np.ptp(finite)) if finite.size else 0.0) or 1.0)
 
 
 def rank_labels(values: np.ndarray, gap: float, ranks: Sequence[int] | None = None) -> list[tuple[float, str]]:
@@ -108,7 +112,7 @@ def rank_labels(values: np.ndarray, gap: float, ranks: Sequence[int] | None = No
         else:
             labels.append((float(values[i]), [ranks[i]]))
         last = values[i]
-    return [(x, ",".join(map(str, sorted(ranks)))) for x, ranks in labels]
+    return [(x, ",".join(map(str, sorted(shared)))) for x, shared in labels]
 
 
 def score_distribution_plot(path: Path, relevance: np.ndarray, chosen: Sequence[int], label: str,
@@ -194,8 +198,7 @@ def timeline_figure(views: Sequence[CandidateView], relevance: np.ndarray, chose
         ax.axhline(gamma, color="#c0392b", linestyle="--", linewidth=1)
     for i in chosen:
         ax.plot(frames[i], relevance[i], marker="o", markersize=11, markerfacecolor="none", color="#e67e22")
-    finite = relevance[np.isfinite(relevance)]
-    gap = _TIMELINE_GAP * (float(np.ptp(finite)) or 1.0) if finite.size else 0.0
+    gap = _label_gap(relevance[np.isfinite(relevance)], _TIMELINE_GAP)
     for frame in dict.fromkeys(frames[list(chosen)].tolist()):  # ranks ringed at one frame and relevance share a label
         at = [j for j, i in enumerate(chosen) if frames[i] == frame]
         for y, text in rank_labels(relevance[[chosen[j] for j in at]], gap, [j + 1 for j in at]):
