@@ -49,8 +49,8 @@ def paused_during_startup():
 
 
 def work_begins() -> None:
-    """Long work begins: if start-up paused the collector, freeze the objects alive now and turn it back on
-    (a no-op otherwise). Called where a long loop starts."""
+    """Work begins: if start-up paused the collector, freeze the objects alive now and turn it back on (a no-op
+    otherwise). Called where a checkpoint loads, a long loop starts or a server starts."""
     global _paused, _froze
     if _paused:
         _paused = False
